@@ -1,0 +1,34 @@
+"""State and helpers shared by the CLI commands (the only layer that prints)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from rich.console import Console
+
+from sgtool.errors import ConfigError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+@dataclass
+class CliState:
+    debug: bool = False
+    device: str = "auto"
+
+
+STATE = CliState()
+
+
+def resolve_device(name: str | None = None) -> torch.device:
+    """'auto' -> cuda if available else cpu; 'cuda' without CUDA is a user error."""
+    name = name or STATE.device
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise ConfigError(f"unknown device {name!r}; use auto, cpu or cuda")
+    return torch.device(name)

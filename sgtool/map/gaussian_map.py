@@ -1,0 +1,141 @@
+"""GaussianMap: the parameters of isotropic semantic Gaussians.
+
+Stored (optimised) parameters, N Gaussians, F embedding channels:
+    means           [N, 3] world, metres
+    log_radii       [N]    log of the isotropic standard deviation in metres
+    rgb             [N, 3] colour (nominally [0, 1]; not squashed, as in SplaTAM)
+    opacity_logits  [N]    opacity = sigmoid(opacity_logits)
+    embeddings      [N, F] semantic embedding (F = 16 by default)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+PARAM_NAMES = ("means", "log_radii", "rgb", "opacity_logits", "embeddings")
+
+
+class GaussianMap:
+    """A set of isotropic Gaussians held as a dict of leaf tensors (``self.params``).
+
+    The map owns no optimiser; strategies that add or remove Gaussians go through
+    :meth:`append` / :meth:`keep` and the caller updates its optimiser state.
+    """
+
+    def __init__(self, params: dict[str, Tensor]):
+        missing = [k for k in PARAM_NAMES if k not in params]
+        if missing:
+            raise ValueError(f"GaussianMap is missing parameters {missing}")
+        n = params["means"].shape[0]
+        for k in PARAM_NAMES:
+            if params[k].shape[0] != n:
+                raise ValueError(f"GaussianMap parameter {k} has {params[k].shape[0]} rows, not {n}")
+        self.params = {k: params[k] for k in PARAM_NAMES}
+
+    # construction -------------------------------------------------------------------------
+    @classmethod
+    def from_points(
+        cls,
+        means: Tensor,  # [N, 3]
+        radii: Tensor,  # [N] metres
+        rgb: Tensor,  # [N, 3]
+        embeddings: Tensor,  # [N, F]
+        opacity: float | Tensor = 0.5,
+    ) -> GaussianMap:
+        n = means.shape[0]
+        op = torch.as_tensor(opacity, dtype=means.dtype, device=means.device).expand(n)
+        op = op.clamp(1e-6, 1 - 1e-6)
+        return cls(
+            {
+                "means": means.clone(),
+                "log_radii": torch.log(radii.clamp_min(1e-8)).clone(),
+                "rgb": rgb.clone(),
+                "opacity_logits": torch.logit(op).clone(),
+                "embeddings": embeddings.clone(),
+            }
+        )
+
+    @classmethod
+    def empty(cls, num_features: int = 16, device: str | torch.device = "cpu") -> GaussianMap:
+        z = torch.zeros
+        return cls(
+            {
+                "means": z((0, 3), device=device),
+                "log_radii": z((0,), device=device),
+                "rgb": z((0, 3), device=device),
+                "opacity_logits": z((0,), device=device),
+                "embeddings": z((0, num_features), device=device),
+            }
+        )
+
+    # derived quantities (differentiable) ---------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.params["means"].shape[0])
+
+    @property
+    def num_features(self) -> int:
+        return int(self.params["embeddings"].shape[1])
+
+    @property
+    def device(self) -> torch.device:
+        return self.params["means"].device
+
+    @property
+    def means(self) -> Tensor:
+        return self.params["means"]
+
+    @property
+    def radii(self) -> Tensor:
+        return torch.exp(self.params["log_radii"])
+
+    @property
+    def rgb(self) -> Tensor:
+        return self.params["rgb"]
+
+    @property
+    def opacity(self) -> Tensor:
+        return torch.sigmoid(self.params["opacity_logits"])
+
+    @property
+    def embeddings(self) -> Tensor:
+        return self.params["embeddings"]
+
+    def render_inputs(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """(means, radii, rgb, opacity, embeddings) in the order ``render`` takes them."""
+        return self.means, self.radii, self.rgb, self.opacity, self.embeddings
+
+    # editing -------------------------------------------------------------------------------
+    def append(self, other: GaussianMap) -> None:
+        """Concatenate ``other``'s Gaussians (detached leaves; gradients are reset)."""
+        self.params = {
+            k: torch.cat([self.params[k].detach(), other.params[k].detach().to(self.device)])
+            for k in PARAM_NAMES
+        }
+
+    def keep(self, mask: Tensor) -> None:
+        """Keep only Gaussians where ``mask`` [N] bool is True."""
+        self.params = {k: self.params[k].detach()[mask] for k in PARAM_NAMES}
+
+    def to(self, device: str | torch.device) -> GaussianMap:
+        return GaussianMap({k: v.to(device) for k, v in self.params.items()})
+
+    def detached(self) -> GaussianMap:
+        return GaussianMap({k: v.detach().clone() for k, v in self.params.items()})
+
+    # persistence ---------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Tensor]:
+        return {k: v.detach().cpu() for k, v in self.params.items()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor]) -> GaussianMap:
+        return cls({k: state[k].float() if state[k].is_floating_point() else state[k] for k in PARAM_NAMES})
+
+    def save(self, path: str | Path) -> None:
+        torch.save(self.state_dict(), path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> GaussianMap:
+        return cls.from_state_dict(torch.load(path, map_location="cpu", weights_only=True))

@@ -1,0 +1,64 @@
+"""Projection of isotropic Gaussians into a pinhole camera (shared by the torch backends)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from sgtool.geometry.camera import Camera
+from sgtool.render.types import POWER_MAX
+
+
+@dataclass
+class Projected:
+    """Screen-space Gaussians. N Gaussians.
+
+    Attributes:
+        uv: [N, 2] centre in pixels (pixel (u, v) has its centre at (u, v)).
+        depth: [N] camera z in metres.
+        sigma: [N, 2] standard deviation in pixels along u and v: (fx r / d, fy r / d).
+        radii_px: [N] 3-sigma footprint radius in pixels (max over u, v), 0 where culled.
+        visible: [N] bool: depth >= near and the 3-sigma box overlaps the image.
+    """
+
+    uv: Tensor
+    depth: Tensor
+    sigma: Tensor
+    radii_px: Tensor
+    visible: Tensor
+
+
+def project_gaussians(
+    means: Tensor,  # [N, 3] world, metres
+    radii: Tensor,  # [N] metres
+    camera: Camera,
+    w2c: Tensor,  # [4, 4]
+    near: float = 0.01,
+) -> Projected:
+    """Project Gaussian centres and radii; differentiable in means, radii and w2c."""
+    p_cam = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = p_cam[:, 2]
+    in_front = z >= near
+    z_safe = torch.where(in_front, z, torch.ones_like(z))
+    u = camera.fx * p_cam[:, 0] / z_safe + camera.cx
+    v = camera.fy * p_cam[:, 1] / z_safe + camera.cy
+    su = camera.fx * radii / z_safe
+    sv = camera.fy * radii / z_safe
+    ext = (2.0 * POWER_MAX) ** 0.5  # 3 sigma
+    overlaps = (
+        (u + ext * su >= -0.5)
+        & (u - ext * su <= camera.width - 0.5)
+        & (v + ext * sv >= -0.5)
+        & (v - ext * sv <= camera.height - 0.5)
+    )
+    visible = in_front & overlaps & (radii > 0)
+    radii_px = torch.where(visible, ext * torch.maximum(su, sv), torch.zeros_like(su))
+    return Projected(
+        uv=torch.stack([u, v], -1),
+        depth=z,
+        sigma=torch.stack([su, sv], -1),
+        radii_px=radii_px.detach(),
+        visible=visible,
+    )
