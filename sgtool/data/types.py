@@ -26,6 +26,7 @@ class Frame:
         depth_m: [H, W] float32 metres, 0 = invalid.
         c2w: [4, 4] float64 camera-to-world ground-truth pose, or None.
         labels: [H, W] int64 class ids, ``IGNORE_LABEL`` (-1) for void, or None.
+        source_index: the frame's index in the original dataset (before start/stride), or None.
     """
 
     index: int
@@ -34,6 +35,7 @@ class Frame:
     depth_m: np.ndarray
     c2w: np.ndarray | None = None
     labels: np.ndarray | None = None
+    source_index: int | None = None
 
 
 @dataclass

@@ -1,0 +1,122 @@
+"""`sgtool info SEQ`: what a dataset folder holds, as sgtool reads it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sgtool.commands.common import console
+
+
+def describe(seq, samples: int = 5) -> dict:
+    """Summary of a Sequence: format, frames, camera, depth range (from ``samples`` frames
+    spread over the sequence), ground truth present, classes, warnings."""
+    import numpy as np
+
+    n = len(seq)
+    idx = (
+        sorted(set(np.linspace(0, n - 1, min(samples, n)).round().astype(int).tolist()))
+        if n
+        else []
+    )
+    lo, hi, med, valid = [], [], [], []
+    with_labels = 0
+    for i in idx:
+        f = seq[i]
+        d = f.depth_m[f.depth_m > 0]
+        valid.append(d.size / f.depth_m.size)
+        if d.size:
+            lo.append(float(d.min()))
+            hi.append(float(d.max()))
+            med.append(float(np.median(d)))
+        with_labels += f.labels is not None
+    cam = seq.camera
+    raw = getattr(seq, "raw_camera", None)
+    entries = getattr(seq, "entries", None)
+    n_poses = sum(e.c2w is not None for e in entries) if entries is not None else None
+    return {
+        "path": str(seq.path),
+        "format": seq.format_name,
+        "frames": n,
+        "raw_frames": getattr(seq, "num_raw_frames", n),
+        "resolution": [cam.width, cam.height],
+        "intrinsics": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
+        "undistorted": bool(raw is not None and raw.distortion and any(raw.distortion)),
+        "camera_preset": getattr(seq, "preset", None),
+        "depth_scale": getattr(seq, "depth_scale", None),
+        "depth_m": {
+            "min": min(lo) if lo else None,
+            "median": float(np.median(med)) if med else None,
+            "max": max(hi) if hi else None,
+            "valid_fraction": float(np.mean(valid)) if valid else None,
+            "sampled_frames": idx,
+        },
+        "gt_poses": bool(seq.has_poses),
+        "frames_with_pose": n_poses,
+        "labels": bool(seq.has_labels),
+        "mesh": str(seq.mesh_path) if seq.mesh_path else None,
+        "classes": seq.class_names,
+        "warnings": list(seq.warnings),
+    }
+
+
+def info(
+    seq_path: Annotated[Path, typer.Argument(metavar="SEQ", help="Dataset folder.")],
+    format: Annotated[  # noqa: A002
+        str | None,
+        typer.Option("--format", help="replica, replica_semnerf, tum, scannet or folder."),
+    ] = None,
+    camera: Annotated[
+        str | None,
+        typer.Option(help="TUM intrinsics preset: freiburg1, freiburg2, freiburg3, ros."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
+) -> None:
+    """Describe a sequence: format, frames, resolution, intrinsics, depth range, ground truth."""
+    from sgtool.data import open_sequence
+
+    seq = open_sequence(seq_path, format, camera=camera)
+    d = describe(seq)
+    if as_json:
+        print(json.dumps(d, indent=2))
+        return
+    yes = lambda b: "yes" if b else "no"  # noqa: E731
+    k = d["intrinsics"]
+    dep = d["depth_m"]
+    lines = [
+        f"sequence    {d['path']}",
+        f"format      {d['format']}"
+        + (f" (camera {d['camera_preset']})" if d["camera_preset"] else ""),
+        f"frames      {d['frames']}",
+        f"resolution  {d['resolution'][0]}x{d['resolution'][1]}",
+        f"intrinsics  fx {k['fx']:.2f}  fy {k['fy']:.2f}  cx {k['cx']:.2f}  cy {k['cy']:.2f}"
+        + ("  (images undistorted)" if d["undistorted"] else ""),
+    ]
+    if dep["min"] is not None:
+        lines.append(
+            f"depth       {dep['min']:.2f} - {dep['max']:.2f} m (median {dep['median']:.2f} m, "
+            f"{100 * dep['valid_fraction']:.0f}% valid, "
+            f"{len(dep['sampled_frames'])} frames sampled)"
+        )
+    else:
+        lines.append("depth       no valid depth in the sampled frames")
+    poses = yes(d["gt_poses"])
+    if d["gt_poses"] and d["frames_with_pose"] is not None and d["frames_with_pose"] < d["frames"]:
+        poses += f" ({d['frames_with_pose']} of {d['frames']} frames)"
+    lines += [
+        f"gt poses    {poses}",
+        f"labels      {yes(d['labels'])}",
+        f"mesh        {d['mesh'] or 'no'}",
+    ]
+    if d["classes"]:
+        lines.append(f"classes     {len(d['classes'])}: {', '.join(d['classes'])}")
+    for w in d["warnings"]:
+        lines.append(f"warning     {w}")
+    console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("info")(info)

@@ -1,0 +1,50 @@
+"""`sgtool synth OUT`: write a procedural semantic room in the Replica NICE-SLAM layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sgtool.commands.common import console
+
+
+def synth(
+    out: Annotated[Path, typer.Argument(help="Output folder (must not exist or be empty).")],
+    frames: Annotated[int, typer.Option(help="Frames on the camera path.")] = 100,
+    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 320,
+    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 240,
+    seed: Annotated[int, typer.Option(help="Seed of layout, textures, path and noise.")] = 0,
+    depth_noise: Annotated[
+        float, typer.Option(help="Std of Gaussian depth noise in metres (0 = off).")
+    ] = 0.0,
+    novel: Annotated[
+        int, typer.Option(help="Extra off-path views with ground truth, written to OUT/novel/.")
+    ] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
+) -> None:
+    """Render a synthetic room (colour, depth, labels, poses, mesh); same seed, same bytes."""
+    import time
+
+    from rich.progress import Progress
+
+    from sgtool.synth import SynthConfig, write_scene
+
+    cfg = SynthConfig(
+        frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel
+    )
+    cfg.check()
+    t0 = time.perf_counter()
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("rendering", total=frames)
+        write_scene(
+            out, cfg, overwrite=overwrite, progress=lambda i, n: bar.update(task, completed=i)
+        )
+    dt = time.perf_counter() - t0
+    extra = f" + {novel} novel views in {out / 'novel'}" if novel else ""
+    console.print(f"wrote {frames} frames ({width}x{height}){extra} to {out} in {dt:.1f} s")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("synth")(synth)

@@ -1,0 +1,40 @@
+"""Auto-detection of a dataset folder's format (``--format`` overrides it)."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from pathlib import Path
+
+from sgtool.data.types import Sequence
+from sgtool.errors import DataError
+
+#: format -> (module, opener function name), in detection order (most specific first).
+_OPENERS = {
+    "folder": ("sgtool.data.folder", "open_folder", "is_folder"),
+    "tum": ("sgtool.data.tum", "open_tum", "is_tum"),
+    "scannet": ("sgtool.data.scannet", "open_scannet", "is_scannet"),
+    "replica_semnerf": (
+        "sgtool.data.replica_semnerf",
+        "open_replica_semnerf",
+        "is_replica_semnerf",
+    ),
+    "replica": ("sgtool.data.replica", "open_replica", "is_replica"),
+}
+
+
+def opener(format: str) -> Callable[..., Sequence]:  # noqa: A002
+    module, fn, _ = _OPENERS[format]
+    return getattr(importlib.import_module(module), fn)
+
+
+def detect_format(path: Path) -> str:
+    """Name of the format of the folder ``path``; DataError when none matches."""
+    path = Path(path)
+    for name, (module, _, test) in _OPENERS.items():
+        if getattr(importlib.import_module(module), test)(path):
+            return name
+    raise DataError(
+        f"{path} is not a dataset folder of any known format ({', '.join(_OPENERS)}); "
+        "see docs/formats/ or pass --format"
+    )

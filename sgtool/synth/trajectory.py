@@ -1,0 +1,73 @@
+"""Smooth seeded camera paths inside the room (OpenCV camera axes, world z up)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def look_rotation(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """[3, 3] camera-to-world rotation: forward at ``yaw`` (about world z, 0 = +x) and
+    ``pitch`` (radians, positive up), then ``roll`` about the forward axis."""
+    f = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    cr, sr = np.cos(roll), np.sin(roll)
+    right, down = cr * right + sr * down, -sr * right + cr * down
+    return np.stack([right, down, f], 1)
+
+
+def orbit_trajectory(room_size: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
+    """A slow look-around: the camera circles the room centre (radius ~0.45 m, ~2 cm per
+    frame) at eye height with a little bobbing, turning ~1.3 degrees per frame while pitching
+    gently. Frame k's pose depends only on (seed, k), so longer paths extend shorter ones.
+
+    Returns:
+        c2w: [frames, 4, 4] float64.
+    """
+    rng = np.random.default_rng([seed, 37])
+    centre = np.array([room_size[0] / 2, room_size[1] / 2])
+    rx, ry = rng.uniform(0.35, 0.55), rng.uniform(0.3, 0.45)
+    w_orbit = rng.uniform(0.035, 0.05) * rng.choice([-1.0, 1.0])
+    yaw_rate = np.deg2rad(rng.uniform(1.1, 1.5)) * rng.choice([-1.0, 1.0])
+    ph = rng.uniform(0, 2 * np.pi, size=6)
+    height = rng.uniform(1.3, 1.5)
+    k = np.arange(frames, dtype=np.float64)
+    pos = np.stack(
+        [
+            centre[0] + rx * np.cos(w_orbit * k + ph[0]),
+            centre[1] + ry * np.sin(w_orbit * k + ph[0]),
+            height + 0.05 * np.sin(0.06 * k + ph[1]),
+        ],
+        1,
+    )
+    yaw = ph[2] + yaw_rate * k + 0.12 * np.sin(0.03 * k + ph[3])
+    pitch = np.deg2rad(-16.0 + 8.0 * np.sin(0.025 * k + ph[4]))
+    roll = np.deg2rad(2.0 * np.sin(0.04 * k + ph[5]))
+    out = np.tile(np.eye(4), (frames, 1, 1))
+    for i in range(frames):
+        out[i, :3, :3] = look_rotation(yaw[i], pitch[i], roll[i])
+        out[i, :3, 3] = pos[i]
+    return out
+
+
+def novel_views(path_c2w: np.ndarray, room_size: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` poses off the path: a path pose moved 0.15-0.3 m and turned 5-15 degrees.
+
+    Returns:
+        c2w: [n, 4, 4] float64, all inside the room (>= 0.8 m from the walls).
+    """
+    rng = np.random.default_rng([seed, 41])
+    out = np.tile(np.eye(4), (n, 1, 1))
+    lo = np.array([0.8, 0.8, 1.0])
+    hi = np.array([room_size[0] - 0.8, room_size[1] - 0.8, 1.8])
+    for i in range(n):
+        base = path_c2w[rng.integers(len(path_c2w))]
+        step = rng.normal(size=3)
+        step *= rng.uniform(0.15, 0.3) / np.linalg.norm(step)
+        f = base[:3, 2]
+        yaw = np.arctan2(f[1], f[0]) + np.deg2rad(rng.uniform(5, 15)) * rng.choice([-1, 1])
+        pitch = np.arcsin(np.clip(f[2], -1, 1)) + np.deg2rad(rng.uniform(-5, 5))
+        out[i, :3, :3] = look_rotation(yaw, pitch)
+        out[i, :3, 3] = np.clip(base[:3, 3] + step, lo, hi)
+    return out

@@ -1,0 +1,222 @@
+"""Write a synthetic scene in the Replica NICE-SLAM layout (read by sgtool.data.replica).
+
+Output folder::
+
+    OUT/results/frame%06d.jpg   colour, JPEG quality 95
+    OUT/results/depth%06d.png   uint16, metres = value / 6553.5
+    OUT/results/label%06d.png   uint8 class ids (classes.json), 255 = no class
+    OUT/traj.txt                one row-major 4x4 camera-to-world per line
+    OUT/cam_params.json         {"camera": {w, h, fx, fy, cx, cy, scale}}
+    OUT/classes.json            class ids, names, display colours, ignore value
+    OUT/mesh.ply                binary ground-truth mesh, per-vertex colour and label
+    OUT/synth.json              the generator settings (seed, frames, ...)
+    OUT/novel/...               with --novel N: N off-path views in the same layout (no mesh)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sgtool.errors import ConfigError
+from sgtool.geometry.camera import Camera
+from sgtool.synth.render import RoomRenderer
+from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
+from sgtool.synth.trajectory import novel_views, orbit_trajectory
+
+log = logging.getLogger(__name__)
+
+DEPTH_SCALE = 6553.5
+JPEG_QUALITY = 95
+
+
+@dataclass
+class SynthConfig:
+    frames: int = 100  # frames on the camera path
+    width: int = 320  # image width, pixels
+    height: int = 240  # image height, pixels
+    seed: int = 0  # scene layout, textures, trajectory and noise
+    depth_noise: float = 0.0  # std of Gaussian depth noise in metres (0 = off)
+    novel: int = 0  # extra off-path views written to OUT/novel/
+
+    def check(self) -> None:
+        if self.frames < 1:
+            raise ConfigError(f"--frames must be >= 1; got {self.frames}")
+        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
+            raise ConfigError(f"--width/--height must be 16..4096; got {self.width}x{self.height}")
+        if self.depth_noise < 0:
+            raise ConfigError(f"--depth-noise must be >= 0 metres; got {self.depth_noise}")
+        if self.novel < 0:
+            raise ConfigError(f"--novel must be >= 0; got {self.novel}")
+
+
+def synth_camera(width: int, height: int) -> Camera:
+    """Intrinsics of synthetic views: fx = fy = 0.6 * width (an 80 degree horizontal view)."""
+    f = 0.6 * width
+    return Camera(width=width, height=height, fx=f, fy=f, cx=(width - 1) / 2, cy=(height - 1) / 2)
+
+
+def write_ply(
+    path: Path, vertices: np.ndarray, colors: np.ndarray, labels: np.ndarray, triangles: np.ndarray
+) -> None:
+    """Binary little-endian PLY: x y z (float32), red green blue (uchar), label (int32) per
+    vertex; vertex_indices (uchar count, int32) per face."""
+    vdt = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("label", "<i4"),
+        ]
+    )
+    v = np.empty(len(vertices), dtype=vdt)
+    v["x"], v["y"], v["z"] = vertices.T.astype(np.float32)
+    c = np.clip(np.round(colors * 255), 0, 255).astype(np.uint8)
+    v["red"], v["green"], v["blue"] = c.T
+    v["label"] = labels
+    fdt = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+    f = np.empty(len(triangles), dtype=fdt)
+    f["n"] = 3
+    f["i"] = triangles
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment sgtool synthetic room\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty int label\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    path.write_bytes(header.encode("ascii") + v.tobytes() + f.tobytes())
+
+
+def _write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def _write_views(
+    folder: Path,
+    renderer: RoomRenderer,
+    camera: Camera,
+    poses: np.ndarray,
+    cfg: SynthConfig,
+    noise_stream: int,
+    progress: Callable[[int, int], None] | None,
+) -> None:
+    results = folder / "results"
+    results.mkdir(parents=True)
+    lines = []
+    for i, c2w in enumerate(poses):
+        rgb, depth, labels = renderer.render(camera, c2w)
+        if cfg.depth_noise > 0:
+            rng = np.random.default_rng([cfg.seed, noise_stream, i])
+            noisy = depth + rng.normal(0.0, cfg.depth_noise, size=depth.shape).astype(np.float32)
+            depth = np.where(depth > 0, np.maximum(noisy, 0.0), 0.0)
+        bgr = cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        cv2.imwrite(
+            str(results / f"frame{i:06d}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+        )
+        d16 = np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(results / f"depth{i:06d}.png"), d16)
+        lab = np.where(labels < 0, LABEL_IGNORE_VALUE, labels).astype(np.uint8)
+        cv2.imwrite(str(results / f"label{i:06d}.png"), lab)
+        lines.append(" ".join(f"{x:.18e}" for x in c2w.ravel()))
+        if progress is not None:
+            progress(i + 1, len(poses))
+    (folder / "traj.txt").write_text("\n".join(lines) + "\n")
+    _write_json(
+        folder / "cam_params.json",
+        {
+            "camera": {
+                "w": camera.width,
+                "h": camera.height,
+                "fx": camera.fx,
+                "fy": camera.fy,
+                "cx": camera.cx,
+                "cy": camera.cy,
+                "scale": DEPTH_SCALE,
+            }
+        },
+    )
+    _write_json(
+        folder / "classes.json",
+        {
+            "classes": [
+                {"id": i, "name": name, "color": list(color)}
+                for i, (name, color) in enumerate(CLASSES)
+            ],
+            "ignore_value": LABEL_IGNORE_VALUE,
+        },
+    )
+
+
+def write_scene(
+    out: str | Path,
+    cfg: SynthConfig | None = None,
+    *,
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Render and write a synthetic semantic scene to ``out`` (atomically: a temporary sibling
+    folder renamed at the end, so a failed run leaves nothing half-written).
+
+    Same ``cfg`` -> byte-identical files. Returns the output folder.
+    """
+    cfg = cfg or SynthConfig()
+    cfg.check()
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
+        raise ConfigError(
+            f"{out} already exists and is not empty; pass --overwrite or pick another"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    room = build_room(cfg.seed)
+    renderer = RoomRenderer(room)
+    camera = synth_camera(cfg.width, cfg.height)
+    poses = orbit_trajectory(room.size, cfg.frames, cfg.seed)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        _write_views(tmp, renderer, camera, poses, cfg, 0, progress)
+        write_ply(
+            tmp / "mesh.ply",
+            room.vertices,
+            room.vertex_colors(),
+            room.vertex_labels,
+            room.triangles,
+        )
+        if cfg.novel:
+            _write_views(
+                tmp / "novel",
+                renderer,
+                camera,
+                novel_views(poses, room.size, cfg.novel, cfg.seed),
+                cfg,
+                1,
+                None,
+            )
+        _write_json(tmp / "synth.json", {"generator": "sgtool synth", **asdict(cfg)})
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("wrote %d frames of a synthetic room to %s", cfg.frames, out)
+    return out
+
+
+def describe_room(room: Room) -> dict:
+    """Small summary (for logs and `sgtool demo`)."""
+    return {
+        "size_m": [float(x) for x in room.size],
+        "triangles": int(len(room.triangles)),
+        "classes": [n for n, _ in CLASSES],
+    }

@@ -1,0 +1,147 @@
+"""Bad input: one `error: ...` line on stderr naming the file, exit 2, no traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sgtool.errors import DataError
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_nonexistent_path(sgtool_cli, one_line_error, tmp_path):
+    missing = tmp_path / "nope"
+    code, out, err = sgtool_cli("info", missing)
+    one_line_error(code, err, str(missing), "does not exist")
+
+
+@pytest.mark.slow  # a fresh interpreter importing torch: ~3-6 s
+def test_nonexistent_path_console_script():
+    """The installed console script itself (a real process): exit 2, one line."""
+    exe = Path(sys.executable).parent / "sgtool"
+    if not exe.exists():
+        pytest.skip(f"console script {exe} is not installed")
+    r = subprocess.run(
+        [str(exe), "info", "/nonexistent"], capture_output=True, text=True, timeout=120
+    )
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ")
+    assert "/nonexistent" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_folder_of_no_known_format(sgtool_cli, one_line_error, tmp_path):
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "readme.txt").write_text("hi")
+    code, _, err = sgtool_cli("info", tmp_path / "junk")
+    one_line_error(code, err, "junk", "not a dataset folder", "--format")
+
+
+def test_colour_depth_count_mismatch_folder(sgtool_cli, one_line_error, make_folder):
+    root, _ = make_folder(3)
+    (root / "depth" / "2.png").unlink()
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(root), "3 colour images but 2 depth images")
+
+
+def test_colour_depth_count_mismatch_replica(sgtool_cli, one_line_error, make_replica):
+    root, _ = make_replica(3)
+    (root / "results" / "depth000001.png").unlink()
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, "results", "3 colour images but 2 depth images")
+
+
+def test_unreadable_colour_image(sgtool_cli, one_line_error, make_replica):
+    root, _ = make_replica(2)
+    bad = root / "results" / "frame000000.jpg"
+    bad.write_bytes(b"not a jpeg at all")
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(bad), "cannot read colour image")
+
+
+def test_depth_not_16_bit(sgtool_cli, one_line_error, make_folder):
+    import cv2
+
+    root, frames = make_folder(2)
+    bad = root / "depth" / "0.png"
+    cv2.imwrite(str(bad), (frames[0][1] // 20).astype(np.uint8))
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, f"depth image {bad} is 8-bit; expected 16-bit PNG")
+
+
+@pytest.mark.parametrize(
+    "line, needle",
+    [
+        ("1 2 3 oops 5 6 7 8 9 10 11 12 13 14 15 16", "line 2 is malformed"),
+        ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0", "line 2 has 15 numbers"),
+        ("1 0 0 nan 0 1 0 0 0 0 1 0 0 0 0 1", "line 2 holds non-finite"),
+        ("1 0 0 inf 0 1 0 0 0 0 1 0 0 0 0 1", "line 2 holds non-finite"),
+    ],
+)
+def test_bad_pose_lines_replica(sgtool_cli, one_line_error, make_replica, line, needle):
+    root, _ = make_replica(3)
+    traj = root / "traj.txt"
+    rows = traj.read_text().splitlines()
+    rows[1] = line
+    traj.write_text("\n".join(rows) + "\n")
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(traj), needle)
+
+
+def test_bad_groundtruth_line_tum(sgtool_cli, one_line_error, make_tum):
+    root, _ = make_tum(3)
+    gt = root / "groundtruth.txt"
+    rows = gt.read_text().splitlines()
+    rows[3] = "1000.01 0.1 nan 1.0 0 0 0 1"
+    gt.write_text("\n".join(rows) + "\n")
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(gt), "non-finite")
+
+
+def test_bad_pose_file_folder(sgtool_cli, one_line_error, make_folder):
+    root, _ = make_folder(2)
+    (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n1 0 0 x\n")
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, "poses.txt line 2 is malformed")
+
+
+def test_unknown_format_and_camera(sgtool_cli, one_line_error, make_tum):
+    root, _ = make_tum(2)
+    code, _, err = sgtool_cli("info", root, "--format", "kitti")
+    one_line_error(code, err, "unknown format 'kitti'")
+    code, _, err = sgtool_cli("info", root, "--camera", "freiburg9")
+    one_line_error(code, err, "unknown TUM camera 'freiburg9'")
+
+
+def test_debug_shows_the_exception(tmp_path):
+    """--debug re-raises instead of printing one line (the traceback path)."""
+    from sgtool.cli import main
+
+    old = sys.argv
+    sys.argv = ["sgtool", "--debug", "info", str(tmp_path / "nope")]
+    try:
+        with pytest.raises(DataError, match="does not exist"):
+            main()
+    finally:
+        sys.argv = old
+        from sgtool.commands.common import STATE
+
+        STATE.debug = False
+
+
+def test_synth_refuses_existing_folder_and_bad_options(sgtool_cli, one_line_error, tmp_path):
+    out = tmp_path / "scene"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    code, _, err = sgtool_cli("synth", out, "--frames", "2")
+    one_line_error(code, err, str(out), "--overwrite")
+    assert (out / "keep.txt").exists()
+    code, _, err = sgtool_cli("synth", tmp_path / "b", "--frames", "0")
+    one_line_error(code, err, "--frames must be >= 1")
+    code, _, err = sgtool_cli("synth", tmp_path / "c", "--depth-noise", "-1")
+    one_line_error(code, err, "--depth-noise")
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()

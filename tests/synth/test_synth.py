@@ -1,0 +1,128 @@
+"""The synthetic room: geometry/label consistency, determinism, trajectory, file formats."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sgtool.data import open_sequence
+from sgtool.synth import CLASSES, SynthConfig, build_room, orbit_trajectory, write_scene
+
+
+def _read_mesh(path):
+    import plyfile
+
+    ply = plyfile.PlyData.read(str(path))
+    v = ply["vertex"].data
+    faces = np.stack(ply["face"].data["vertex_indices"]).astype(np.int64)
+    verts = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
+    colors = np.stack([v["red"], v["green"], v["blue"]], 1)
+    return verts, faces, colors, np.asarray(v["label"]).astype(np.int64)
+
+
+def _backproject(f, cam):
+    v, u = np.nonzero((f.depth_m > 0) & (f.labels >= 0))
+    z = f.depth_m[v, u].astype(np.float64)
+    pc = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], 1)
+    return pc @ f.c2w[:3, :3].T + f.c2w[:3, 3], f.labels[v, u]
+
+
+def test_labelled_pixels_land_on_faces_of_their_class(synth_scene):
+    import open3d as o3d
+
+    seq = open_sequence(synth_scene)
+    verts, faces, _, vlabels = _read_mesh(seq.mesh_path)
+    face_label = vlabels[faces[:, 0]]
+    assert (vlabels[faces] == face_label[:, None]).all()  # faces never mix classes
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(faces.astype(np.uint32)))
+    for i in (0, 15, 29):
+        pts, labels = _backproject(seq[i], seq.camera)
+        ans = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
+        hit = face_label[ans["primitive_ids"].numpy().astype(np.int64)]
+        dist = np.linalg.norm(ans["points"].numpy() - pts, axis=1)
+        assert (hit == labels).mean() >= 0.99
+        assert np.median(dist) < 1e-3  # depth quantisation is 0.15 mm
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+    cfg = SynthConfig(frames=4, width=96, height=72, seed=5, depth_noise=0.01, novel=1)
+    a = write_scene(tmp_path / "a", cfg)
+    b = write_scene(tmp_path / "b", cfg)
+    c = write_scene(tmp_path / "c", SynthConfig(frames=4, width=96, height=72, seed=6))
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert files_a == files_b and len(files_a) == 4 * 3 + 5 + 3 + 3  # frames, top files, novel
+    for rel in files_a:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    assert (a / "mesh.ply").read_bytes() != (c / "mesh.ply").read_bytes()
+    assert (a / "traj.txt").read_text() != (c / "traj.txt").read_text()
+
+
+def test_depth_noise_has_the_requested_std(tmp_path):
+    clean = open_sequence(write_scene(tmp_path / "clean", SynthConfig(frames=1, seed=2)))[0]
+    noisy = open_sequence(
+        write_scene(tmp_path / "noisy", SynthConfig(frames=1, seed=2, depth_noise=0.02))
+    )[0]
+    diff = (noisy.depth_m - clean.depth_m)[clean.depth_m > 0]
+    assert diff.std() == pytest.approx(0.02, rel=0.05)
+    assert abs(diff.mean()) < 1e-3
+    np.testing.assert_array_equal(noisy.rgb, clean.rgb)
+
+
+def test_scene_content_and_files(synth_scene):
+    seq = open_sequence(synth_scene)
+    assert seq.format_name == "replica" and len(seq) == 30
+    assert seq.has_poses and seq.has_labels and seq.mesh_path.name == "mesh.ply"
+    assert len(seq.class_names) >= 8 and seq.class_names == [n for n, _ in CLASSES]
+    cls = json.loads((synth_scene / "classes.json").read_text())
+    assert cls["ignore_value"] == 255 and len(cls["classes"]) == len(CLASSES)
+    cam = json.loads((synth_scene / "cam_params.json").read_text())["camera"]
+    assert set(cam) == {"w", "h", "fx", "fy", "cx", "cy", "scale"} and cam["scale"] == 6553.5
+    room = build_room(3)
+    furniture = set(np.unique(room.tri_labels)) - {0, 1, 2}
+    assert len(furniture) >= 6
+    seen = set()
+    depths = []
+    for i in range(0, 30, 3):
+        f = seq[i]
+        seen |= set(np.unique(f.labels).tolist())
+        depths.append(f.depth_m[f.depth_m > 0])
+        # textured: colour gradients over most of the image
+        g = np.abs(np.diff(f.rgb.mean(-1), axis=1))
+        assert (g > 1e-3).mean() > 0.5
+    d = np.concatenate(depths)
+    assert ((d > 0.5) & (d < 5.0)).mean() > 0.98
+    assert len(seen) >= 5
+    novel = open_sequence(synth_scene / "novel")
+    assert len(novel) == 2 and novel.has_poses and novel.has_labels
+
+
+def test_open3d_reads_the_mesh_with_colours(synth_scene):
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(synth_scene / "mesh.ply"))
+    verts, faces, colors, labels = _read_mesh(synth_scene / "mesh.ply")
+    assert len(mesh.vertices) == len(verts) and len(mesh.triangles) == len(faces)
+    assert mesh.has_vertex_colors()
+    np.testing.assert_allclose(np.asarray(mesh.vertex_colors), colors / 255.0, atol=1e-6)
+    assert labels.min() >= 0 and labels.max() < len(CLASSES)
+
+
+def test_trajectory_is_smooth_and_inside_the_room():
+    room = build_room(0)
+    c2w = orbit_trajectory(room.size, 300, seed=0)
+    pos = c2w[:, :3, 3]
+    assert (pos > 0.8).all() and (pos < room.size - 0.8).all()
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    rel = np.einsum("nji,njk->nik", c2w[:-1, :3, :3], c2w[1:, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert 0.005 < step.mean() < 0.05 and step.max() < 0.06  # metres per frame
+    assert 0.5 < ang.mean() < 2.5 and ang.max() < 3.0  # degrees per frame
+    for r in c2w[:, :3, :3]:
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-9)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+    # the first frames of a longer path are the shorter path
+    np.testing.assert_allclose(orbit_trajectory(room.size, 10, seed=0), c2w[:10])
