@@ -7,12 +7,23 @@ Camera frame: x right, y down, z forward.
 """
 
 from sgtool.geometry.camera import Camera
-from sgtool.geometry.se3 import (
-    c2w_to_w2c,
-    matrix_to_quaternion,
-    pose_from_quaternion_translation,
-    quaternion_to_matrix,
+
+_SE3 = (
+    "c2w_to_w2c",
+    "matrix_to_quaternion",
+    "pose_from_quaternion_translation",
+    "quaternion_to_matrix",
 )
+
+
+def __getattr__(name: str):
+    # SE(3) helpers need torch; import them lazily so the data layer stays torch-free.
+    if name in _SE3:
+        from sgtool.geometry import se3
+
+        return getattr(se3, name)
+    raise AttributeError(f"module 'sgtool.geometry' has no attribute {name!r}")
+
 
 __all__ = [
     "Camera",
