@@ -1,0 +1,390 @@
+"""The evaluation protocol of ``sgtool eval``: a run folder against its sequence.
+
+Three frame sets, each rendered from the run's final map:
+
+- ``tracked``: every ``every``-th processed frame (held-out and skipped frames excluded),
+  rendered at its *estimated* pose (what SplaTAM / SemGauss-SLAM evaluate);
+- ``holdout``: frames kept out of keyframes and mapping (``sgtool slam --set
+  eval.holdout_every=K``; indices in the checkpoint's ``extra["holdout"]``), rendered at their
+  *ground-truth* pose moved into the estimate's world frame;
+- ``novel``: the extra views of ``sgtool synth --novel N`` (``SEQ/novel``), likewise at their
+  ground-truth poses aligned to the estimate.
+
+Per frame: PSNR and SSIM over pixels with ground-truth depth; the authors' protocol (colour
+zeroed where the ground truth has no depth in both images, then PSNR / MS-SSIM / LPIPS over the
+whole image); depth L1 (cm) over pixels with ground-truth depth; semantic confusion with
+ground-truth labels (void where there is no depth). See docs/metrics.md for every definition.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sgtool.eval.image import (
+    depth_l1_cm,
+    load_lpips,
+    lpips,
+    ms_ssim,
+    ms_ssim_levels,
+    psnr,
+    ssim,
+)
+from sgtool.eval.semantic import PerFrameMIoU
+from sgtool.eval.trajectory import ate, ate_errors, rpe
+from sgtool.eval.views import (
+    cameras_match,
+    class_palette,
+    load_frame,
+    open_run_sequence,
+    render_view,
+)
+from sgtool.run_folder import Run, load_run
+
+log = logging.getLogger(__name__)
+
+LPIPS_ENV = "SGTOOL_LPIPS_WEIGHTS"
+NO_LPIPS = "n/a (no LPIPS weights)"
+IMAGE_KEYS = ("psnr_db", "ssim", "psnr_paper_db", "ms_ssim", "lpips", "depth_l1_cm")
+SETS = {"tracked": "", "holdout": "holdout_", "novel": "novel_"}
+
+
+@dataclass
+class Sample:
+    """Images kept for the report grid (H x W at the SLAM resolution)."""
+
+    kind: str
+    index: int
+    gt_rgb: np.ndarray
+    rgb: np.ndarray
+    depth_err_cm: np.ndarray  # NaN where the ground truth has no depth
+    gt_labels: np.ndarray | None
+    labels: np.ndarray | None
+
+
+@dataclass
+class EvalResult:
+    """What :func:`evaluate_run` found. ``metrics`` is what goes into metrics.json."""
+
+    metrics: dict[str, Any]
+    per_frame: dict[str, Any]
+    samples: list[Sample] = field(default_factory=list)
+    class_names: list[str] | None = None
+    palette: np.ndarray | None = None
+    trajectory: dict[str, np.ndarray] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def lpips_weights_path(option: str | Path | None) -> Path | None:
+    """The --lpips-weights option, else $SGTOOL_LPIPS_WEIGHTS, else None."""
+    if option:
+        return Path(option)
+    env = os.environ.get(LPIPS_ENV)
+    return Path(env) if env else None
+
+
+def align_for_views(est_c2w: np.ndarray, gt_c2w: np.ndarray) -> np.ndarray:
+    """[4, 4] rigid S with ``est_i ~ S @ gt_i``, fitted on whole poses (not centres only).
+
+    Rotation: the rotation closest (Frobenius) to ``sum_i R_est_i R_gt_i^T`` (chordal L2 mean
+    of the per-frame rotation offsets); translation: ``mean_i (c_est_i - R c_gt_i)``. Exact
+    when the estimate is a rigidly moved copy of the ground truth, and well posed for short or
+    straight trajectories where camera centres alone leave the rotation free or let position
+    drift tilt it (what moving ground-truth poses of novel views into the map frame needs).
+    """
+    est = np.asarray(est_c2w, dtype=np.float64)
+    gt = np.asarray(gt_c2w, dtype=np.float64)
+    m = np.einsum("nij,nkj->ik", est[:, :3, :3], gt[:, :3, :3])  # sum R_est R_gt^T
+    u, _, vt = np.linalg.svd(m)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ d @ vt
+    t = (est[:, :3, 3] - gt[:, :3, 3] @ rot.T).mean(0)
+    s = np.eye(4)
+    s[:3, :3], s[:3, 3] = rot, t
+    return s
+
+
+def _gt_poses(run: Run, sequence, src: list[int]) -> list[np.ndarray | None]:
+    """Ground-truth c2w of each processed frame: from the checkpoint, else from the sequence."""
+    rec = run.extra.get("gt_c2w")
+    if rec is not None and len(rec) >= len(run.c2w):
+        return [None if g is None else np.asarray(g, dtype=np.float64) for g in rec[: len(run.c2w)]]
+    return [sequence[i].c2w for i in src]
+
+
+class _SetAccumulator:
+    """Per-frame values and the semantic confusion of one frame set."""
+
+    def __init__(self, num_classes: int):
+        self.values: dict[str, list[float]] = {k: [] for k in IMAGE_KEYS}
+        self.values["miou"] = []
+        self.frames: list[int] = []
+        self.sem = PerFrameMIoU(num_classes) if num_classes else None
+
+    def summary(self, prefix: str, class_names: list[str] | None) -> dict[str, Any]:
+        out: dict[str, Any] = {f"{prefix}eval_frames" if prefix else "eval_frames": self.frames}
+        for k in IMAGE_KEYS:
+            vals = [v for v in self.values[k] if v is not None and math.isfinite(v)]
+            out[prefix + k] = float(np.mean(vals)) if vals else None
+        if self.sem is not None and self.sem.global_cm.total > 0:
+            cm = self.sem.global_cm
+            names = class_names or [str(c) for c in range(cm.num_classes)]
+            iou = cm.per_class_iou()
+            out[prefix + "miou"] = cm.miou()
+            out[prefix + "miou_per_frame"] = self.sem.mean()
+            out[prefix + "pixel_accuracy"] = cm.pixel_accuracy()
+            out[prefix + "per_class_iou"] = {
+                names[c]: float(iou[c]) for c in range(len(iou)) if not math.isnan(iou[c])
+            }
+            out[prefix + "classes_absent"] = [names[c] for c in cm.absent_classes()]
+        return out
+
+
+def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, float] | None:
+    gt_rgb = frame.rgb.numpy()
+    gt_depth = frame.depth.numpy()
+    valid = gt_depth > 0
+    if not valid.any():
+        return None
+    vz = valid[..., None].astype(np.float32)
+    rz, gz = view.rgb * vz, gt_rgb * vz
+    rec = {
+        "psnr_db": psnr(view.rgb, gt_rgb, mask=valid),
+        "ssim": ssim(view.rgb, gt_rgb, mask=valid) if min(valid.shape) >= 11 else math.nan,
+        "psnr_paper_db": psnr(rz, gz),
+        "ms_ssim": ms_ssim(rz, gz) if min(valid.shape) >= 11 else math.nan,
+        "lpips": lpips(rz, gz, lp_model) if lp_model is not None else None,
+        "depth_l1_cm": depth_l1_cm(view.depth, gt_depth),
+        "miou": None,
+    }
+    if acc.sem is not None and view.labels is not None and frame.labels is not None:
+        gl = frame.labels.numpy().copy()
+        gl[~valid] = -1
+        rec["miou"] = acc.sem.update(view.labels, gl)
+    for k, v in rec.items():
+        acc.values[k].append(v)
+    return rec
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    *,
+    seq: str | Path | None = None,
+    fmt: str | None = None,
+    every: int = 5,
+    novel: bool = False,
+    lpips_weights: str | Path | None = None,
+    backend: str = "auto",
+    device: torch.device | str = "cpu",
+    num_samples: int = 4,
+    progress: Callable[[int, int], None] | None = None,
+) -> EvalResult:
+    """Evaluate a run folder against its sequence (see the module docstring).
+
+    Args:
+        run_dir: the ``--out`` folder of ``sgtool slam``.
+        seq: dataset folder; default: the path recorded in the checkpoint.
+        fmt: dataset format; default: the recorded one.
+        every: evaluate every k-th processed frame of the ``tracked`` set.
+        novel: also evaluate ``SEQ/novel`` (DataError when it is missing).
+        lpips_weights: local AlexNet-LPIPS state dict (else ``$SGTOOL_LPIPS_WEIGHTS``, else
+            LPIPS is reported as ``n/a``).
+        backend, device: renderer backend and torch device.
+        num_samples: tracked frames kept for the report grid (plus one held-out / novel view).
+        progress: called as ``progress(done, total)`` after each rendered frame.
+
+    Returns:
+        :class:`EvalResult` (nothing is written; see :func:`write_metrics`).
+    """
+    from sgtool.errors import ConfigError, DataError
+
+    if every < 1:
+        raise ConfigError(f"--every must be >= 1, got {every}")
+    run = load_run(run_dir)
+    n = len(run.c2w)
+    if n == 0:
+        raise DataError(
+            f"{Path(run_dir) / 'checkpoint.pt'} holds no frames; run `sgtool slam` longer"
+        )
+    sequence, dc, src = open_run_sequence(run, seq, fmt)
+    warnings: list[str] = []
+    names = run.class_names
+    num_classes = run.classifier.out_features if run.classifier is not None else 0
+    if names and len(names) != num_classes:
+        names = None
+    metrics: dict[str, Any] = {}
+    per_frame: dict[str, Any] = {}
+    traj: dict[str, np.ndarray] = {}
+
+    # trajectory ---------------------------------------------------------------------------
+    gt = _gt_poses(run, sequence, src)
+    idx = [i for i, g in enumerate(gt) if g is not None]
+    view_align = np.eye(4)
+    if len(idx) >= 3:
+        est_g = run.c2w[idx]
+        gt_g = np.stack([gt[i] for i in idx])
+        a = ate(est_g, gt_g)
+        errs = ate_errors(est_g, gt_g) * 100.0
+        metrics.update({f"ate_{k}": v for k, v in a.items() if k != "frames"})
+        metrics["ate_frames"] = a["frames"]
+        consecutive = idx == list(range(idx[0], idx[0] + len(idx)))
+        if not consecutive:
+            warnings.append("RPE uses consecutive frames that have ground truth (gaps skipped)")
+        r = rpe(est_g, gt_g, delta=1)
+        metrics.update({f"rpe_{k}": r[k] for k in ("trans_rmse_cm", "trans_mean_cm",
+                                                   "rot_rmse_deg", "rot_mean_deg")})  # fmt: skip
+        per_frame["ate_cm"] = dict(zip(idx, errs.tolist(), strict=True))
+        from sgtool.eval.trajectory import align_trajectory
+
+        aligned, _ = align_trajectory(est_g, gt_g)
+        traj = {
+            "index": np.asarray(idx),
+            "est": aligned[:, :3, 3],
+            "gt": gt_g[:, :3, 3],
+            "err_cm": errs,
+        }
+        view_align = align_for_views(est_g, gt_g)
+    else:
+        warnings.append("fewer than 3 frames with ground-truth poses: no ATE/RPE")
+
+    # frame sets ---------------------------------------------------------------------------
+    stats = run.extra.get("frame_stats") or []
+    skipped = {int(s["index"]) for s in stats if s.get("skipped")}
+    holdout = sorted(int(i) for i in run.extra.get("holdout", []) if int(i) < n)
+    hset = set(holdout)
+    tracked = [i for i in range(0, n, every) if i not in hset and i not in skipped]
+    jobs: list[tuple[str, int]] = [("tracked", i) for i in tracked]
+    if holdout and len(idx) < 3:
+        warnings.append("held-out frames need ground-truth poses; not evaluated")
+    else:
+        jobs += [("holdout", i) for i in holdout if gt[i] is not None]
+    novel_seq = None
+    if novel:
+        npath = (Path(seq) if seq else Path(run.sequence.get("path", ""))) / "novel"
+        if not npath.is_dir():
+            raise DataError(
+                f"{npath}: no novel views; write them with `sgtool synth OUT --novel N`"
+            )
+        from sgtool.data import open_sequence
+
+        novel_seq = open_sequence(npath, format=fmt or run.sequence.get("format") or None)
+        from sgtool.slam.frames import slam_camera
+
+        ncam = slam_camera(novel_seq.camera, dc)
+        if not cameras_match(ncam, run.camera):
+            raise DataError(
+                f"{npath}: the novel views' camera at the SLAM resolution differs from the run's; "
+                "write them with the same `sgtool synth` settings as the sequence"
+            )
+        if len(idx) < 3:
+            warnings.append("novel views are placed with the ground-truth world frame unaligned")
+        jobs += [("novel", j) for j in range(len(novel_seq))]
+
+    lp_path = lpips_weights_path(lpips_weights)
+    lp_model = load_lpips(lp_path) if lp_path is not None else None
+    accs = {k: _SetAccumulator(num_classes) for k in SETS}
+    pick_frames: set[tuple[str, int]] = set()
+    if tracked and num_samples > 0:
+        spots = np.linspace(0, len(tracked) - 1, num_samples).round().astype(int)
+        pick_frames = {("tracked", tracked[int(p)]) for p in spots}
+    if holdout:
+        pick_frames.add(("holdout", holdout[len(holdout) // 2]))
+    if novel_seq is not None and len(novel_seq):
+        pick_frames.add(("novel", 0))
+    samples: list[Sample] = []
+    records: dict[str, dict[int, dict]] = {k: {} for k in SETS}
+    cache: dict = {}
+    for done, (kind, i) in enumerate(jobs, 1):
+        if kind == "tracked":
+            frame = load_frame(sequence, src[i], sequence.camera, dc)
+            pose = run.c2w[i]
+        elif kind == "holdout":
+            frame = load_frame(sequence, src[i], sequence.camera, dc)
+            pose = view_align @ gt[i]
+        else:
+            frame = load_frame(novel_seq, i, novel_seq.camera, dc)
+            if frame.gt_c2w is None:
+                raise DataError(f"{novel_seq.path}: novel view {i} has no pose")
+            pose = view_align @ frame.gt_c2w
+        if tuple(frame.rgb.shape[:2]) != (run.camera.height, run.camera.width):
+            raise DataError(
+                f"{sequence.path}: frames at the SLAM resolution are "
+                f"{frame.rgb.shape[1]}x{frame.rgb.shape[0]}, the run's camera is "
+                f"{run.camera.width}x{run.camera.height}; pass the sequence the run used with --seq"
+            )
+        view = render_view(run, pose, backend=backend, device=device, _cache=cache)
+        rec = _frame_metrics(view, frame, accs[kind], lp_model)
+        if rec is not None:
+            accs[kind].frames.append(i)
+            records[kind][i] = rec
+            if (kind, i) in pick_frames:
+                gd = frame.depth.numpy()
+                err = np.where(gd > 0, np.abs(view.depth - gd) * 100.0, np.nan)
+                gl = None if frame.labels is None else frame.labels.numpy()
+                samples.append(Sample(kind, i, frame.rgb.numpy(), view.rgb, err, gl, view.labels))
+        if progress is not None:
+            progress(done, len(jobs))
+
+    for kind, prefix in SETS.items():
+        if kind != "tracked" and not accs[kind].frames:
+            continue
+        metrics.update(accs[kind].summary(prefix, names))
+    if novel_seq is not None:
+        metrics["novel_views"] = len(novel_seq)
+    if not accs["tracked"].frames:
+        warnings.append("no tracked frame with ground-truth depth to evaluate")
+    metrics["eval"] = {
+        "every": every,
+        "sequence": str(sequence.path),
+        "backend": backend,
+        "lpips": str(lp_path) if lp_path is not None else NO_LPIPS,
+        "holdout_frames": holdout,
+        "ms_ssim_scales": ms_ssim_levels(run.camera.height, run.camera.width),
+        "warnings": warnings,
+    }
+    per_frame["frames"] = {k: {str(i): r for i, r in v.items()} for k, v in records.items()}
+    palette = class_palette(run, num_classes) if num_classes else None
+    return EvalResult(metrics, per_frame, samples, names, palette, traj, warnings)
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, np.generic):
+        return _json_safe(v.item())
+    if isinstance(v, np.ndarray):
+        return _json_safe(v.tolist())
+    return v
+
+
+def write_metrics(run_dir: str | Path, result: EvalResult) -> Path:
+    """Merge ``result.metrics`` into RUN/metrics.json (existing keys kept; atomic write)."""
+    import json
+
+    from sgtool.errors import RunFolderError
+    from sgtool.run_folder import write_json
+
+    path = Path(run_dir) / "metrics.json"
+    old: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RunFolderError(
+                f"{path}: not valid JSON ({exc}); delete it and re-run `sgtool eval`"
+            ) from exc
+    old.update(_json_safe(result.metrics))
+    write_json(path, old)
+    return path
