@@ -52,7 +52,19 @@ def available_backends() -> list[str]:
 def resolve_backend(backend: str, device: torch.device | str) -> str:
     """Map "auto" to gsplat on CUDA, else native, else reference; validate explicit names."""
     if backend not in BACKENDS:
-        raise ConfigError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        raise ConfigError(
+            f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}"
+        )
+    if backend == "native" and not _native_available():
+        raise ConfigError(
+            "render backend 'native' is not available (build it with "
+            "`python -m sgtool.render.native --build`); use backend 'reference' instead"
+        )
+    if backend == "gsplat" and not _gsplat_available():
+        raise ConfigError(
+            "render backend 'gsplat' is not available (it needs CUDA and `pip install gsplat`); "
+            "use backend 'reference' instead"
+        )
     if backend != "auto":
         return backend
     if torch.device(device).type == "cuda" and _gsplat_available():
@@ -92,6 +104,10 @@ def render(
         radii_px [N] and visible [N]. Differentiable w.r.t. means, radii, rgb, opacity,
         features and w2c (not w.r.t. the discrete culling, sorting and thresholds).
 
+    Raises:
+        ValueError: wrong shapes, mixed dtypes or devices, non-float inputs (a caller bug).
+        ConfigError: unknown backend, or "native"/"gsplat" asked for where unavailable.
+
     Example:
         >>> cam = Camera(32, 24, 30.0, 30.0, 15.5, 11.5)
         >>> out = render(torch.tensor([[0.0, 0, 2]]), torch.tensor([0.1]),
@@ -100,7 +116,7 @@ def render(
         >>> out.rgb.shape
         torch.Size([24, 32, 3])
     """
-    _check_inputs(means, radii, rgb, opacity, features, w2c)
+    _check_inputs(means, radii, rgb, opacity, features, camera, w2c)
     if features is None:
         features = means.new_zeros((means.shape[0], 0))
     name = resolve_backend(backend, means.device)
@@ -115,7 +131,13 @@ def render(
     return fn(means, radii, rgb, opacity, features, camera, w2c, near=near)
 
 
-def _check_inputs(means, radii, rgb, opacity, features, w2c) -> None:
+def _check_inputs(means, radii, rgb, opacity, features, camera, w2c) -> None:
+    """Shapes, dtypes and devices, checked once at the entry point (ValueError: a caller bug)."""
+    tensors = [means, radii, rgb, opacity, w2c] + ([features] if features is not None else [])
+    if not all(isinstance(t, Tensor) for t in tensors):
+        raise ValueError("render: means, radii, rgb, opacity, features and w2c must be tensors")
+    if not isinstance(camera, Camera):
+        raise ValueError(f"render: camera must be a sgtool Camera, got {type(camera).__name__}")
     n = means.shape[0] if means.ndim == 2 else -1
     problems = []
     if means.ndim != 2 or means.shape[1] != 3:
@@ -130,10 +152,13 @@ def _check_inputs(means, radii, rgb, opacity, features, w2c) -> None:
         problems.append(f"features must be [{n}, F], got {list(features.shape)}")
     if w2c.shape != (4, 4):
         problems.append(f"w2c must be [4, 4], got {list(w2c.shape)}")
-    tensors = [means, radii, rgb, opacity, w2c] + ([features] if features is not None else [])
-    if len({t.device for t in tensors}) > 1:
-        problems.append("all inputs must be on one device")
-    if len({t.dtype for t in tensors}) > 1:
-        problems.append(f"all inputs must share one dtype, got {sorted({str(t.dtype) for t in tensors})}")
+    devices = sorted({str(t.device) for t in tensors})
+    if len(devices) > 1:
+        problems.append(f"all inputs must be on one device, got {devices}")
+    dtypes = sorted({str(t.dtype) for t in tensors})
+    if len(dtypes) > 1:
+        problems.append(f"all inputs must share one dtype, got {dtypes}")
+    elif not means.is_floating_point():
+        problems.append(f"inputs must be floating point, got {dtypes[0]}")
     if problems:
         raise ValueError("render: " + "; ".join(problems))

@@ -1,0 +1,101 @@
+"""`sgtool bench ...`: speed and memory measurements that print JSON (never asserted in tests).
+
+A typer sub-app, so later benchmarks are added as ``@bench_app.command("<thing>")``.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+
+from sgtool.commands.common import console, resolve_device
+from sgtool.errors import ConfigError
+
+bench_app = typer.Typer(
+    help="Measure speed and memory (prints one JSON object per line with --json).",
+    no_args_is_help=True,
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("render")
+def bench_render_cmd(
+    backend: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--backend",
+            help="Backend to measure (repeatable); default: every available one except dense.",
+        ),
+    ] = None,
+    width: Annotated[int, typer.Option("--width", help="Image width in pixels.")] = 160,
+    height: Annotated[int, typer.Option("--height", help="Image height in pixels.")] = 120,
+    gaussians: Annotated[int, typer.Option("--gaussians", help="Number of Gaussians.")] = 20_000,
+    features: Annotated[int, typer.Option("--features", help="Feature channels F.")] = 16,
+    repeats: Annotated[int, typer.Option("--repeats", help="Timed runs (median).")] = 5,
+    seed: Annotated[int, typer.Option("--seed", help="Scene seed.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
+) -> None:
+    """Forward + backward time and peak memory of render() on a fixed seeded scene.
+
+    Scene: Gaussians in the view frustum at 1-5 m, on-screen sigma 0.5-2.5 px, opacity 0.2-1.
+
+    Timings are medians after one warm-up run; the format is in docs/rendering.md.
+    """
+    import torch
+
+    from sgtool.render import available_backends, resolve_backend
+    from sgtool.render.bench_scene import bench_render, make_bench_scene
+
+    for name, value, low in (
+        ("--width", width, 1),
+        ("--height", height, 1),
+        ("--gaussians", gaussians, 0),
+        ("--features", features, 0),
+        ("--repeats", repeats, 1),
+    ):
+        if value < low:
+            raise ConfigError(f"{name} must be at least {low}, got {value}")
+    device = resolve_device()
+    # default: every available backend that runs on this device (native is CPU-only, gsplat
+    # CUDA-only; dense is O(pixels x Gaussians) and only for tiny scenes)
+    device_only = {"cpu": "gsplat", "cuda": "native"}.get(device.type)
+    names = backend or [b for b in available_backends() if b not in ("dense", device_only)]
+    for name in names:
+        if name == "auto":
+            raise ConfigError("--backend auto is not measurable; name a backend, e.g. reference")
+        resolve_backend(name, device)  # unknown or unavailable -> ConfigError
+    if "dense" in names and width * height * gaussians > 20_000_000:
+        raise ConfigError(
+            "--backend dense needs pixels x gaussians floats; use at most 20 million "
+            "(e.g. --width 64 --height 48 --gaussians 2000)"
+        )
+
+    rows = []
+    for name in names:
+        scene = make_bench_scene(width, height, gaussians, features, seed=seed, device=device)
+        row = bench_render(name, scene, repeats=repeats)
+        rows.append(row)
+        if as_json:
+            print(json.dumps(row), flush=True)
+    if not as_json:
+        from rich.table import Table
+
+        table = Table(title=f"render {width}x{height}, {gaussians} Gaussians, F={features}")
+        for col in ("backend", "device", "forward ms", "backward ms", "total ms", "peak MB"):
+            table.add_column(col, justify="right" if "ms" in col or "MB" in col else "left")
+        for r in rows:
+            table.add_row(
+                r["backend"],
+                r["device"],
+                f"{r['forward_ms']:.1f}",
+                f"{r['backward_ms']:.1f}",
+                f"{r['total_ms']:.1f}",
+                f"{r['peak_mb']:.1f}",
+            )
+        console.print(table)
+        console.print(f"torch threads: {torch.get_num_threads()}")
