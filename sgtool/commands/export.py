@@ -1,0 +1,132 @@
+"""`sgtool export [RUN] --format ply|points|mesh|colmap`: write a run's map for other tools."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sgtool.commands.common import console
+
+_MESH = "Mesh (TSDF)"
+
+
+def resolve_run_dir(run: Path | None) -> Path:
+    """RUN, or the newest run folder under runs/ (and say which one was taken)."""
+    from sgtool.run_folder import newest_run
+
+    if run is not None:
+        return run
+    run = newest_run()
+    console.print(f"using the newest run folder: {run}", markup=False)
+    return run
+
+
+def export(
+    run: Annotated[
+        Path | None, typer.Argument(help="Run folder (default: the newest under runs/).")
+    ] = None,
+    format: Annotated[  # noqa: A002 - the option's name
+        str, typer.Option("--format", "-f", help="ply, points, mesh or colmap.")
+    ] = "ply",
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Output .ply file (colmap: folder); a folder gets the default name. "
+            "Default: RUN/export/."
+        ),
+    ] = None,
+    color: Annotated[str, typer.Option(help="points: colour by rgb or by semantic class.")] = "rgb",
+    voxel_size: Annotated[
+        float, typer.Option(help="TSDF voxel size, metres.", rich_help_panel=_MESH)
+    ] = 0.02,
+    trunc: Annotated[
+        float | None,
+        typer.Option(help="TSDF truncation, metres (default 4 voxels).", rich_help_panel=_MESH),
+    ] = None,
+    render_scale: Annotated[
+        float,
+        typer.Option(
+            help="Render views at this fraction of the run's resolution.", rich_help_panel=_MESH
+        ),
+    ] = 1.0,
+    backend: Annotated[
+        str, typer.Option(help="Render backend for the mesh views.", rich_help_panel=_MESH)
+    ] = "auto",
+) -> None:
+    """Export the map as a Gaussian PLY, a MeshLab point cloud, TSDF meshes or a COLMAP model."""
+    from sgtool.commands.common import resolve_device
+    from sgtool.export.from_run import check_format, resolve_out
+    from sgtool.export.points import COLOR_MODES
+    from sgtool.run_folder import load_run
+
+    check_format(format)
+    if color not in COLOR_MODES:
+        from sgtool.errors import ConfigError
+
+        raise ConfigError(f"unknown --color {color!r}; use one of {', '.join(COLOR_MODES)}")
+    run_dir = resolve_run_dir(run)
+    loaded = load_run(run_dir)
+    target = resolve_out(loaded, format, out)
+    result = run_export(
+        loaded,
+        format,
+        target,
+        color=color,
+        voxel_size=voxel_size,
+        trunc=trunc,
+        render_scale=render_scale,
+        backend=backend,
+        device=str(resolve_device()),
+    )
+    counts = ", ".join(f"{v} {k}" for k, v in result.counts.items())
+    console.print(f"wrote {format} export ({counts}):")
+    for p in result.paths:
+        console.print(f"  {p}", markup=False, highlight=False)
+    for note in result.notes:
+        console.print(f"note: {note}", markup=False)
+
+
+def run_export(
+    loaded,
+    fmt: str,
+    target: Path,
+    *,
+    color: str = "rgb",
+    voxel_size: float = 0.02,
+    trunc: float | None = None,
+    render_scale: float = 1.0,
+    backend: str = "auto",
+    device: str = "cpu",
+):
+    """Run one export with a progress bar for the mesh views; returns the ExportResult."""
+    from sgtool.export import from_run
+
+    if fmt == "ply":
+        return from_run.export_ply(loaded, target)
+    if fmt == "points":
+        return from_run.export_points(loaded, target, color)
+    if fmt == "colmap":
+        return from_run.export_colmap(loaded, target)
+    from rich.progress import Progress
+
+    from sgtool.export.mesh import TSDFOptions
+
+    options = TSDFOptions(voxel_size=voxel_size, trunc=trunc)
+    options.check()
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("rendering + fusing views", total=None)
+        return from_run.export_mesh(
+            loaded,
+            target,
+            options,
+            backend=backend,
+            render_scale=render_scale,
+            device=device,
+            progress=lambda i, n: bar.update(task, completed=i, total=n),
+        )
+
+
+def register(app: typer.Typer) -> None:
+    app.command("export")(export)
