@@ -1,0 +1,445 @@
+"""Semantic-informed bundle adjustment (SemGauss-SLAM, DESIGN.md "Semantic-informed BA").
+
+Every ``ba.every`` frames the pipeline calls :func:`bundle_adjust` after mapping. It picks a
+window of ``ba.window`` keyframes (the newest plus those that see most of it, or simply the
+most recent ones: ``ba.selection``), keeps the pairs that see each other (co-visibility measured
+by projecting sampled observed pixels), and jointly optimises the keyframe poses (the oldest of
+the window stays fixed: gauge freedom) and the Gaussians with Adam on
+
+    L = L_BA + obs_weight * mean_k L_obs(k)
+    L_BA = mean over directed pairs (i, j) of
+           sem_weight L1(E_i, warp(E_j)) + rgb_weight L1(C_i, warp(C_j))
+           + depth_weight L1(z_i->j, warp(D_j))
+
+E, C, D are the feature, colour and depth renders at the keyframes' current poses; D is
+normalised by the silhouette. ``warp`` back-projects each pixel of i with D_i, moves it by
+``w2c_j @ c2w_i``, projects it into j and samples j's render bilinearly
+(:func:`sgtool.geometry.warp.warp_to`); ``z_i->j`` is the depth of that point in camera j.
+Pixels count when they are in j's view, both silhouettes exceed ``ba.sil_threshold`` and the
+projected depth agrees with D_j to within ``ba.occlusion_threshold_m`` (else occluded).
+
+Render-to-render terms alone are satisfied by any map that is self-consistent, so the map may
+drift away from the data; ``L_obs`` anchors it: each keyframe's render against its own
+observation with the mapping weights (``mapping.rgb_weight`` L1 rgb, ``mapping.depth_weight``
+L1 depth, ``mapping.feature_weight`` L1 features, ``mapping.ce_weight`` CE of the frozen
+classifier) over pixels with valid depth and silhouette above ``ba.sil_threshold``, as in
+tracking (no SSIM term: on CPU it costs more than a render).
+Adam starts close to an optimum and oscillates around it, so, as in tracking, the iterate with
+the lowest objective (the initial state included) is the one written back; when no iterate
+beats the start nothing changes (``reverted``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from typing import Any, Protocol
+
+import torch
+from torch import Tensor
+
+from sgtool.config import BAConfig, MappingConfig
+from sgtool.errors import ConfigError
+from sgtool.geometry.camera import Camera
+from sgtool.geometry.se3 import c2w_to_w2c, pose_from_quaternion_translation
+from sgtool.geometry.warp import backproject, warp_to
+from sgtool.map.gaussian_map import GaussianMap
+from sgtool.render import render
+from sgtool.slam.losses import cross_entropy_loss, l1_loss
+
+__all__ = ["bundle_adjust", "covisibility", "select_keyframes", "select_pairs"]
+
+log = logging.getLogger(__name__)
+
+TERMS = ("sem", "rgb", "depth")
+
+
+class KeyframeLike(Protocol):
+    """What BA reads from a keyframe (sgtool.slam.keyframes.Keyframe satisfies it)."""
+
+    frame_index: int
+    c2w: Tensor  # [4, 4] float32, current estimate; updated in place by BA
+    rgb: Tensor  # [H, W, 3]
+    depth: Tensor  # [H, W] metres, 0 = invalid
+    labels: Tensor | None  # [H, W] int64
+    feature_target: Tensor | None  # [H, W, F]
+
+
+# co-visibility --------------------------------------------------------------------------------
+def _sample_points(kf: KeyframeLike, K: Tensor, samples: int, device) -> Tensor:  # noqa: N803
+    """World points [P, 3] of up to ``samples`` valid-depth pixels of ``kf`` (regular stride)."""
+    depth = kf.depth.to(device=device, dtype=torch.float32)
+    pts = backproject(depth, K)[depth > 0]
+    if pts.shape[0] > samples:
+        step = pts.shape[0] / samples
+        pts = pts[(torch.arange(samples, device=device) * step).long()]
+    c2w = kf.c2w.to(device=device, dtype=torch.float32)
+    return pts @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def covisibility(
+    keyframes: list[KeyframeLike], camera: Camera, samples: int = 400, device="cpu"
+) -> Tensor:
+    """[M, M] fraction of keyframe i's sampled valid pixels that project inside keyframe j.
+
+    Uses the observed depth and the current pose estimates (not a render), so it is cheap.
+    """
+    K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
+    m = len(keyframes)
+    out = torch.zeros(m, m)
+    pts = [_sample_points(kf, K, samples, device) for kf in keyframes]
+    w2cs = [c2w_to_w2c(kf.c2w.to(device=device, dtype=torch.float32)) for kf in keyframes]
+    for i in range(m):
+        if pts[i].shape[0] == 0:
+            continue
+        for j in range(m):
+            out[i, j] = 1.0 if i == j else _inside_fraction(pts[i], w2cs[j], camera)
+    return out
+
+
+def select_keyframes(
+    keyframes: list[KeyframeLike], camera: Camera, ba: BAConfig, device="cpu"
+) -> list[KeyframeLike]:
+    """The BA window, oldest first.
+
+    ``ba.selection = "recent"``: the last ``ba.window`` keyframes. ``"covisible"``: the newest
+    keyframe plus the ``ba.window - 1`` keyframes (of all so far) that see most of it (overlap
+    >= ``ba.min_overlap``), so an old, well-anchored keyframe that sees the current area joins
+    the window and, being the oldest, holds the gauge.
+    """
+    if ba.window <= 0 or not keyframes:
+        return []
+    if ba.selection == "recent" or len(keyframes) <= ba.window:
+        return list(keyframes[-ba.window :])
+    newest = keyframes[-1]
+    K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
+    pts = _sample_points(newest, K, ba.overlap_samples, device)
+    scores = []
+    for idx, kf in enumerate(keyframes[:-1]):
+        w2c = c2w_to_w2c(kf.c2w.to(device=device, dtype=torch.float32))
+        scores.append((_inside_fraction(pts, w2c, camera), idx))
+    scores.sort(key=lambda x: (-x[0], -x[1]))
+    chosen = sorted(i for f, i in scores[: ba.window - 1] if f >= ba.min_overlap)
+    return [keyframes[i] for i in chosen] + [newest]
+
+
+def _inside_fraction(pts: Tensor, w2c: Tensor, camera: Camera) -> float:
+    """Fraction of world points [P, 3] that project inside the image of camera ``w2c``."""
+    if pts.shape[0] == 0:
+        return 0.0
+    p = pts @ w2c[:3, :3].T + w2c[:3, 3]
+    z = p[:, 2]
+    zs = z.clamp_min(1e-6)
+    u = camera.fx * p[:, 0] / zs + camera.cx
+    v = camera.fy * p[:, 1] / zs + camera.cy
+    inside = (z > 0.01) & (u >= 0) & (u <= camera.width - 1)
+    inside &= (v >= 0) & (v <= camera.height - 1)
+    return float(inside.float().mean())
+
+
+def select_pairs(overlap: Tensor, min_overlap: float, max_pairs: int) -> list[tuple[int, int]]:
+    """Directed pairs (i, j), i != j, with overlap >= ``min_overlap``, most co-visible first,
+    at most ``max_pairs`` (0 = no limit). A pair is kept only if both directions qualify."""
+    m = overlap.shape[0]
+    sym = torch.minimum(overlap, overlap.T)
+    cands = [(float(sym[i, j]), i, j) for i in range(m) for j in range(m) if i != j]
+    cands = [c for c in cands if c[0] >= min_overlap]
+    cands.sort(key=lambda c: (-c[0], c[1], c[2]))
+    if max_pairs > 0:
+        cands = cands[:max_pairs]
+    return [(i, j) for _, i, j in cands]
+
+
+# the optimisation -----------------------------------------------------------------------------
+def _delta_pose(q: Tensor, t: Tensor) -> Tensor:
+    return pose_from_quaternion_translation(q, t)
+
+
+def _settings(cfg: Any) -> tuple[BAConfig, MappingConfig, str, float]:
+    ba = getattr(cfg, "ba", cfg)
+    mapping = getattr(cfg, "mapping", MappingConfig())
+    render_cfg = getattr(cfg, "render", None)
+    near = float(getattr(render_cfg, "near", 0.01))
+    backend = str(getattr(render_cfg, "backend", "auto"))
+    bad = [t for t in ba.terms if t not in TERMS]
+    if bad:
+        raise ConfigError(f"ba.terms has unknown entries {bad}; use any of {', '.join(TERMS)}")
+    if ba.selection not in ("covisible", "recent"):
+        raise ConfigError(f"ba.selection = {ba.selection!r}; use covisible or recent")
+    return ba, mapping, backend, near
+
+
+def bundle_adjust(
+    gmap: GaussianMap,
+    keyframes: list[KeyframeLike],
+    camera: Camera,
+    cfg: Any,
+    *,
+    classifier: torch.nn.Module | None = None,
+    backend: str | None = None,
+    device: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """Jointly refine the last ``cfg.ba.window`` keyframe poses and the map (in place).
+
+    Args:
+        gmap: the map; its parameters are updated in place (same tensor objects).
+        keyframes: all keyframes so far, oldest first; only the last ``ba.window`` are used.
+            Their ``c2w`` [4, 4] tensors are overwritten in place with the refined poses.
+        camera: SLAM-resolution intrinsics (keyframe images are camera.height x camera.width).
+        cfg: a SlamConfig (uses ``.ba``, ``.mapping`` weights/learning rates, ``.render``) or a
+            bare BAConfig (then mapping defaults and render backend "auto" apply).
+        classifier: frozen head F -> C for the cross-entropy part of the observation loss, or
+            None (no CE term).
+        backend: render backend; None = ``cfg.render.backend`` (or "auto").
+        device: where the optimisation runs.
+
+    Returns:
+        stats dict: ``seconds``, ``iterations``, ``loss_before``, ``loss_after`` (full
+        objective at the start and at the kept iterate), ``ba_loss_before/after`` (warp part),
+        ``pairs`` (directed pairs used), ``keyframes`` (frame indices in the window),
+        ``max_pose_change_cm`` / ``max_pose_change_deg``, ``reverted`` (no iterate beat
+        the start, nothing changed) and ``skipped`` (a reason string, or "" when BA ran).
+    """
+    t0 = time.perf_counter()
+    ba, mapping, cfg_backend, near = _settings(cfg)
+    backend = backend or cfg_backend
+    device = torch.device(device)
+    window = select_keyframes(keyframes, camera, ba, device)
+    stats: dict[str, Any] = {
+        "seconds": 0.0,
+        "iterations": 0,
+        "loss_before": float("nan"),
+        "loss_after": float("nan"),
+        "ba_loss_before": float("nan"),
+        "ba_loss_after": float("nan"),
+        "pairs": 0,
+        "keyframes": [int(kf.frame_index) for kf in window],
+        "max_pose_change_cm": 0.0,
+        "max_pose_change_deg": 0.0,
+        "reverted": False,
+        "skipped": "",
+    }
+
+    def done(reason: str = "") -> dict[str, Any]:
+        stats["skipped"] = reason
+        stats["seconds"] = time.perf_counter() - t0
+        if reason:
+            log.info("bundle adjustment skipped: %s", reason)
+        return stats
+
+    if len(window) < 2:
+        return done("fewer than two keyframes in the window")
+    if len(gmap) == 0:
+        return done("the map is empty")
+    overlap = covisibility(window, camera, ba.overlap_samples, device)
+    pairs = select_pairs(overlap, ba.min_overlap, ba.max_pairs)
+    if not pairs:
+        return done(f"no keyframe pair in the window overlaps by >= {ba.min_overlap}")
+    stats["pairs"] = len(pairs)
+    # keyframes rendered each iteration: those in a pair, plus all when L_obs anchors the map
+    used = sorted(
+        {k for p in pairs for k in p} | (set(range(len(window))) if ba.obs_weight > 0 else set())
+    )
+
+    K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
+    obs = [_observation(kf, device) for kf in window]
+    c2w0 = [kf.c2w.detach().to(device=device, dtype=torch.float32).clone() for kf in window]
+    fixed = 0  # the oldest keyframe of the window anchors the gauge
+    quats = [torch.tensor([1.0, 0, 0, 0], device=device, requires_grad=True) for _ in window]
+    trans = [torch.zeros(3, device=device, requires_grad=True) for _ in window]
+
+    # optimise copies of the map parameters; written back into gmap's tensors at the end
+    map_params = {k: v.detach().to(device).clone() for k, v in gmap.params.items()}
+    lrs = {
+        "means": mapping.lr_means,
+        "log_radii": mapping.lr_log_radii,
+        "rgb": mapping.lr_rgb,
+        "opacity_logits": mapping.lr_opacity,
+        "embeddings": mapping.lr_embeddings,
+    }
+    groups = []
+    groups_map = ba.map_lr_scale > 0
+    if groups_map:
+        for k, v in map_params.items():
+            v.requires_grad_(True)
+            groups.append({"params": [v], "lr": lrs[k] * ba.map_lr_scale})
+    movable = [k for k in range(len(window)) if k != fixed]
+    groups.append({"params": [quats[k] for k in movable], "lr": ba.lr_quat})
+    groups.append({"params": [trans[k] for k in movable], "lr": ba.lr_trans})
+    opt = torch.optim.Adam(groups)
+    base_lrs = [g["lr"] for g in opt.param_groups]
+    if classifier is not None:
+        classifier_state = [p.requires_grad for p in classifier.parameters()]
+        for p in classifier.parameters():
+            p.requires_grad_(False)
+
+    def objective() -> tuple[Tensor, Tensor, Tensor]:
+        """(total, warp part, [len(used)] covered valid pixels per rendered keyframe)."""
+        c2ws = {k: c2w0[k] @ _delta_pose(quats[k], trans[k]) for k in used}
+        w2cs = {k: c2w_to_w2c(c2ws[k]) for k in used}
+        gm = GaussianMap(map_params)
+        inputs = gm.render_inputs()
+        outs = {k: render(*inputs, camera, w2cs[k], backend=backend, near=near) for k in used}
+        warp_loss = _warp_loss(outs, pairs, c2ws, w2cs, K, ba, near)
+        total = warp_loss
+        if ba.obs_weight > 0:
+            obs_loss = sum(
+                _obs_loss(outs[k], obs[k], mapping, classifier, ba.sil_threshold) for k in used
+            )
+            total = total + ba.obs_weight * obs_loss / len(used)
+        coverage = torch.stack(
+            [((obs[k].depth > 0) & (outs[k].silhouette > ba.sil_threshold)).sum() for k in used]
+        )
+        return total, warp_loss, coverage.detach().float()
+
+    def snapshot() -> tuple[list[Tensor], list[Tensor], dict[str, Tensor] | None]:
+        maps = {k: v.detach().clone() for k, v in map_params.items()} if groups_map else None
+        return [q.detach().clone() for q in quats], [t.detach().clone() for t in trans], maps
+
+    # Adam oscillates around an optimum it starts close to, so (like tracking) the best
+    # iterate by total loss is kept, the initial state included
+    best: tuple[float, float, Any] | None = None
+    loss_before = (math.nan, math.nan)
+    try:
+        for it in range(ba.iterations + 1):
+            last = it == ba.iterations
+            opt.zero_grad(set_to_none=True)
+            with torch.set_grad_enabled(not last):
+                loss, warp_loss, coverage = objective()
+            val = float(loss.detach())
+            if it == 0:
+                loss_before = (val, float(warp_loss.detach()))
+                coverage0 = coverage
+            # masked losses can be "won" by looking away from the map: an iterate that loses
+            # half of some keyframe's covered pixels, or moves a keyframe by more than
+            # ba.max_jump_m, has diverged and ends the optimisation
+            jump = max(float(trans[k].detach().norm()) for k in range(len(window)))
+            diverged = bool((coverage < 0.5 * coverage0).any()) or jump > ba.max_jump_m
+            if not math.isfinite(val) or diverged:
+                log.warning("bundle adjustment diverged at iteration %d; stopping early", it)
+                break
+            if best is None or val < best[0]:
+                best = (val, float(warp_loss.detach()), snapshot())
+            if last:
+                break
+            loss.backward()
+            # cosine decay to 10 %: L1 minima are sharp and Adam's constant step would keep
+            # hopping across them
+            decay = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(ba.iterations, 1)))
+            for group, lr0 in zip(opt.param_groups, base_lrs, strict=True):
+                group["lr"] = lr0 * decay
+            opt.step()
+            stats["iterations"] += 1
+    finally:
+        if classifier is not None:
+            for p, rg in zip(classifier.parameters(), classifier_state, strict=True):
+                p.requires_grad_(rg)
+    stats["loss_before"], stats["ba_loss_before"] = loss_before
+    if best is None:
+        stats["reverted"] = True
+        return done()
+    stats["loss_after"], stats["ba_loss_after"] = best[0], best[1]
+    best_q, best_t, best_map = best[2]
+    if not best[0] < loss_before[0]:  # no iterate improved on the start: change nothing
+        stats["reverted"] = True
+        return done()
+
+    with torch.no_grad():
+        for k in movable:
+            new = c2w0[k] @ _delta_pose(best_q[k], best_t[k])
+            kf = window[k]
+            dt = (new[:3, 3] - c2w0[k][:3, 3]).norm()
+            cos = ((new[:3, :3].T @ c2w0[k][:3, :3]).diagonal().sum() - 1) / 2
+            stats["max_pose_change_cm"] = max(stats["max_pose_change_cm"], float(dt) * 100)
+            stats["max_pose_change_deg"] = max(
+                stats["max_pose_change_deg"], math.degrees(math.acos(float(cos.clamp(-1, 1))))
+            )
+            kf.c2w.copy_(new.to(device=kf.c2w.device, dtype=kf.c2w.dtype))
+        if best_map is not None:
+            for k, v in best_map.items():
+                gmap.params[k].copy_(v.to(gmap.params[k].device))
+    loss_after = (best[0], best[1])
+    log.info(
+        "bundle adjustment: %d keyframes, %d pairs, loss %.4f -> %.4f, max pose change %.2f cm",
+        len(window), len(pairs), loss_before[0], loss_after[0], stats["max_pose_change_cm"],
+    )  # fmt: skip
+    return done()
+
+
+def _observation(kf: KeyframeLike, device) -> KeyframeLike:
+    """``kf`` with its images on ``device`` (the same object when already there)."""
+    if kf.rgb.device.type == torch.device(device).type:
+        return kf
+    moved = copy.copy(kf)
+    for name in ("rgb", "depth", "labels", "feature_target"):
+        x = getattr(kf, name, None)
+        if x is not None:
+            setattr(moved, name, x.to(device))
+    return moved
+
+
+def _normalised_depth(out) -> Tensor:
+    sil = out.silhouette
+    return torch.where(sil > 1e-3, out.depth / sil.clamp_min(1e-3), torch.zeros_like(out.depth))
+
+
+def _warp_loss(outs, pairs, c2ws, w2cs, K, ba: BAConfig, near: float) -> Tensor:  # noqa: N803
+    """Mean over directed pairs of the weighted warp terms (see the module docstring)."""
+    terms = set(ba.terms)
+    depths = {k: _normalised_depth(o) for k, o in outs.items()}
+    total = next(iter(outs.values())).depth.sum() * 0.0
+    for i, j in pairs:
+        oi, oj = outs[i], outs[j]
+        chans = [oj.silhouette[..., None]]
+        if "rgb" in terms:
+            chans.append(oj.rgb)
+        if "sem" in terms and oj.features.shape[-1] > 0:
+            chans.append(oj.features)
+        if "depth" in terms:
+            chans.append(depths[j][..., None])
+        target = torch.cat(chans, dim=-1)
+        w = warp_to(
+            depths[i],
+            target,
+            K,
+            c2ws[i],
+            w2cs[j],
+            target_depth=depths[j].detach(),
+            occlusion_threshold=ba.occlusion_threshold_m,
+            near=near,
+            src_valid=oi.silhouette.detach() > ba.sil_threshold,
+        )
+        mask = w.valid & (w.warped[..., 0].detach() > ba.sil_threshold)
+        if not bool(mask.any()):
+            continue
+        c = 1
+        if "rgb" in terms:
+            total = total + ba.rgb_weight * l1_loss(oi.rgb, w.warped[..., c : c + 3], mask)
+            c += 3
+        if "sem" in terms and oj.features.shape[-1] > 0:
+            f = oj.features.shape[-1]
+            total = total + ba.sem_weight * l1_loss(oi.features, w.warped[..., c : c + f], mask)
+            c += f
+        if "depth" in terms:
+            total = total + ba.depth_weight * l1_loss(w.projected_depth, w.warped[..., c], mask)
+    return total / len(pairs)
+
+
+def _obs_loss(out, kf: KeyframeLike, mapping: MappingConfig, classifier, sil_threshold: float):
+    """A keyframe's render against its own observation with the mapping weights, over pixels
+    with valid depth and silhouette above ``sil_threshold`` (as tracking does: where the map
+    is thin the unnormalised rendered depth is biased short and would drag the pose)."""
+    mask = (kf.depth > 0) & (out.silhouette.detach() > sil_threshold)
+    loss = mapping.rgb_weight * l1_loss(out.rgb, kf.rgb, mask)
+    loss = loss + mapping.depth_weight * l1_loss(out.depth, kf.depth, mask)
+    labels = getattr(kf, "labels", None)
+    target = getattr(kf, "feature_target", None)
+    if labels is not None and target is not None and out.features.shape[-1] == target.shape[-1]:
+        labelled = mask & (labels >= 0)
+        loss = loss + mapping.feature_weight * l1_loss(out.features, target, labelled)
+        if classifier is not None and mapping.ce_weight > 0:
+            masked = torch.where(labelled, labels, torch.full_like(labels, -1))
+            loss = loss + mapping.ce_weight * cross_entropy_loss(classifier(out.features), masked)
+    return loss

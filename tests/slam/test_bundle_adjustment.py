@@ -1,0 +1,230 @@
+"""Tests for sgtool.slam.bundle_adjustment on a tiny rendered scene (dense backend)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pytest
+import torch
+from torch import Tensor
+
+from sgtool.config import BAConfig, SlamConfig
+from sgtool.errors import ConfigError
+from sgtool.geometry.camera import Camera
+from sgtool.geometry.se3 import c2w_to_w2c, pose_from_quaternion_translation
+from sgtool.map.gaussian_map import GaussianMap
+from sgtool.render import render
+from sgtool.slam.bundle_adjustment import (
+    _warp_loss,
+    bundle_adjust,
+    covisibility,
+    select_keyframes,
+    select_pairs,
+)
+
+CAM = Camera(32, 24, 24.0, 24.0, 15.5, 11.5)
+NUM_FEATURES = 4
+
+
+@dataclass
+class _Keyframe:  # the fields BA reads (sgtool.slam.keyframes.Keyframe has them too)
+    frame_index: int
+    c2w: Tensor
+    rgb: Tensor
+    depth: Tensor
+    labels: Tensor | None
+    feature_target: Tensor | None
+
+
+def _pose(axis_angle, t) -> Tensor:
+    a = torch.tensor(axis_angle, dtype=torch.float32)
+    angle = a.norm()
+    if float(angle) == 0.0:
+        q = torch.tensor([1.0, 0, 0, 0])
+    else:
+        q = torch.cat([torch.cos(angle / 2)[None], torch.sin(angle / 2) * a / angle])
+    return pose_from_quaternion_translation(q, torch.tensor(t, dtype=torch.float32))
+
+
+def _plane(origin, u, v, nu: int, nv: int, step: float) -> Tensor:
+    """[nu * nv, 3] grid points origin + a u + b v (u, v unit vectors, step metres apart)."""
+    a = torch.arange(nu, dtype=torch.float32) * step
+    b = torch.arange(nv, dtype=torch.float32) * step
+    aa, bb = torch.meshgrid(a, b, indexing="ij")
+    o, u, v = (torch.tensor(x, dtype=torch.float32) for x in (origin, u, v))
+    return (o + aa.reshape(-1, 1) * u + bb.reshape(-1, 1) * v).reshape(-1, 3)
+
+
+def _scene() -> GaussianMap:
+    """A small room: back wall (z = 2.4 m), floor (y = 0.7 m), left wall (x = -1.0 m) and a
+    box, smoothly textured (colour period ~0.7 m, ~1.5 px per Gaussian), three classes."""
+    s = 0.2
+    parts = [
+        _plane([-1.0, -1.2, 2.4], [1, 0, 0], [0, 1, 0], 14, 10, s),  # back wall
+        _plane([-1.0, 0.7, 0.8], [1, 0, 0], [0, 0, 1], 14, 9, s),  # floor
+        _plane([-1.0, -1.2, 0.8], [0, 1, 0], [0, 0, 1], 10, 9, s),  # left wall
+    ]
+    box = [
+        _plane([0.2, 0.3, 1.5], [1, 0, 0], [0, 1, 0], 3, 3, s),  # front face
+        _plane([0.2, 0.3, 1.5], [0, 0, 1], [0, 1, 0], 3, 3, s),  # left face
+        _plane([0.2, 0.3, 1.5], [1, 0, 0], [0, 0, 1], 3, 3, s),  # top face
+    ]
+    means = torch.cat(parts + box)
+    classes = torch.cat(
+        [torch.full((len(p),), 0) for p in parts[:1]]
+        + [torch.full((len(p),), 1) for p in parts[1:]]
+        + [torch.full((len(p),), 2) for p in box]
+    )
+    freq = 1.3 * torch.tensor([[5.0, 3.0, 4.0], [-3.0, 6.0, 2.0], [2.0, -4.0, 7.0]])
+    rgb = 0.5 + 0.4 * torch.sin(means @ freq.T + torch.tensor([0.0, 1.0, 2.0]))
+    emb = torch.nn.functional.one_hot(classes, NUM_FEATURES).float()
+    return GaussianMap.from_points(means, torch.full((len(means),), 0.8 * s), rgb, emb, 0.97)
+
+
+GT_POSES = [
+    _pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+    _pose([0.0, 0.04, 0.0], [0.06, -0.02, 0.03]),
+    _pose([0.02, 0.08, 0.0], [0.12, 0.0, 0.05]),
+]
+
+
+def _keyframes(gmap: GaussianMap) -> list[_Keyframe]:
+    kfs = []
+    with torch.no_grad():
+        for i, c2w in enumerate(GT_POSES):
+            out = render(*gmap.render_inputs(), CAM, c2w_to_w2c(c2w), backend="dense")
+            sil = out.silhouette
+            depth = torch.where(sil > 0.5, out.depth / sil.clamp_min(1e-3), torch.zeros_like(sil))
+            labels = out.features.argmax(-1)
+            kfs.append(_Keyframe(i * 5, c2w.clone(), out.rgb, depth, labels, out.features))
+    return kfs
+
+
+def _pose_error(a: Tensor, b: Tensor) -> tuple[float, float]:
+    dt = float((a[:3, 3] - b[:3, 3]).norm())
+    cos = float(((a[:3, :3].T @ b[:3, :3]).diagonal().sum() - 1) / 2)
+    return dt, math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+def _cfg(**ba) -> SlamConfig:
+    cfg = SlamConfig()
+    cfg.render.backend = "dense"
+    cfg.ba = BAConfig(enabled=True, window=3, **ba)
+    return cfg
+
+
+def test_covisibility_and_pairs():
+    gmap = _scene()
+    kfs = _keyframes(gmap)
+    far = _Keyframe(99, _pose([0.0, math.pi, 0.0], [0.0, 0.0, 0.0]), kfs[0].rgb, kfs[0].depth,
+                    None, None)  # fmt: skip  # looks backwards: sees nothing of the others
+    ov = covisibility(kfs + [far], CAM, samples=200)
+    assert ov.shape == (4, 4)
+    torch.testing.assert_close(ov.diagonal(), torch.ones(4))
+    assert (ov[:3, :3] > 0.6).all()  # small motions: mostly co-visible
+    assert (ov[3, :3] == 0).all() and (ov[:3, 3] == 0).all()
+    pairs = select_pairs(ov, min_overlap=0.2, max_pairs=0)
+    assert sorted(pairs) == [(i, j) for i in range(3) for j in range(3) if i != j]
+    assert len(select_pairs(ov, 0.2, 2)) == 2
+    assert select_pairs(ov, 1.01, 0) == []
+
+
+def test_window_selection_prefers_covisible_keyframes():
+    gmap = _scene()
+    kfs = _keyframes(gmap)
+    far = _Keyframe(7, _pose([0.0, math.pi, 0.0], [0.0, 0.0, 0.0]), kfs[0].rgb, kfs[0].depth,
+                    None, None)  # fmt: skip
+    history = [kfs[0], far, kfs[1], kfs[2]]
+    cov = select_keyframes(history, CAM, BAConfig(window=3), "cpu")
+    assert [kf.frame_index for kf in cov] == [0, 5, 10]  # the backwards keyframe is skipped
+    recent = select_keyframes(history, CAM, BAConfig(window=3, selection="recent"), "cpu")
+    assert [kf.frame_index for kf in recent] == [7, 5, 10]
+    assert select_keyframes(history, CAM, BAConfig(window=0), "cpu") == []
+
+
+@pytest.mark.slow
+def test_ba_reduces_perturbed_keyframe_pose_error():
+    # keyframe 1 is 4.9 cm / 1.7 deg off; its pose (and keyframe 2's) are refined with all
+    # warp terms and the observation loss against the (true) map
+    gmap = _scene()
+    kfs = _keyframes(gmap)
+    kfs[1].c2w = GT_POSES[1] @ _pose([0.0, 0.0, 0.03], [0.02, -0.02, 0.04])
+    before = _pose_error(kfs[1].c2w, GT_POSES[1])
+    anchor = kfs[0].c2w.clone()
+    c2w_obj = kfs[1].c2w
+    means = gmap.params["means"].clone()
+    cfg = _cfg(iterations=25, lr_quat=0.004, lr_trans=0.004, map_lr_scale=0.0)
+    stats = bundle_adjust(gmap, kfs, CAM, cfg, classifier=None, device="cpu")
+    after = _pose_error(kfs[1].c2w, GT_POSES[1])
+    assert stats["skipped"] == "" and not stats["reverted"]
+    assert stats["pairs"] == 6 and stats["iterations"] == 25
+    assert stats["loss_after"] < 0.9 * stats["loss_before"]  # measured 0.062 -> 0.053
+    assert kfs[1].c2w is c2w_obj  # updated in place
+    assert torch.equal(kfs[0].c2w, anchor)  # gauge: oldest keyframe fixed
+    assert torch.equal(gmap.params["means"], means)  # map_lr_scale=0: poses only
+    assert after[0] < 0.5 * before[0], (before, after)  # measured: 4.9 -> 1.8 cm
+    assert after[1] < 0.9 * before[1], (before, after)  # measured: 1.7 -> 1.35 deg
+    # the keyframe that was right stays close (measured 0.9 cm)
+    assert _pose_error(kfs[2].c2w, GT_POSES[2])[0] < 0.013
+
+
+def test_warp_loss_is_small_at_true_poses_and_grows_with_pose_error():
+    # renders at the true poses; the warp uses either those poses or a wrong one for view 1
+    gmap = _scene()
+    ba = BAConfig(occlusion_threshold_m=0.05)
+    K = torch.as_tensor(CAM.K, dtype=torch.float32)  # noqa: N806
+    with torch.no_grad():
+        outs = {
+            k: render(*gmap.render_inputs(), CAM, c2w_to_w2c(c), backend="dense")
+            for k, c in enumerate(GT_POSES)
+        }
+    pairs = [(i, j) for i in range(3) for j in range(3) if i != j]
+
+    def loss(c2ws, terms):
+        cfg = BAConfig(terms=terms, occlusion_threshold_m=ba.occlusion_threshold_m)
+        w2cs = {k: c2w_to_w2c(c) for k, c in c2ws.items()}
+        return float(_warp_loss(outs, pairs, c2ws, w2cs, K, cfg, 0.01))
+
+    true = dict(enumerate(GT_POSES))
+    slid, pushed = dict(true), dict(true)
+    slid[1] = GT_POSES[1] @ _pose([0.0, 0.0, 0.0], [0.15, 0.0, 0.0])  # ~1.5 px sideways
+    pushed[1] = GT_POSES[1] @ _pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.03])  # 3 cm forward
+    for terms in (["rgb"], ["sem"]):
+        assert loss(slid, terms) > 1.5 * loss(true, terms), terms
+    # depth residuals within the occlusion threshold (5 cm) grow with the error along z
+    assert loss(pushed, ["depth"]) > 1.5 * loss(true, ["depth"])
+    # absolute scale: at the true poses only resampling error remains
+    assert loss(true, ["depth"]) < 0.015  # metres (x depth_weight 1): bilinear taps at edges
+    assert loss(true, ["rgb"]) < 0.5 * 0.05  # rgb L1 below 0.05, x rgb_weight 0.5
+    # the combined loss is the weighted sum of the terms
+    all3 = loss(true, ["sem", "rgb", "depth"])
+    parts = sum(loss(true, [t]) for t in ("sem", "rgb", "depth"))
+    assert abs(all3 - parts) < 1e-6
+
+
+def test_skips_and_validation():
+    gmap = _scene()
+    kfs = _keyframes(gmap)
+    one = bundle_adjust(gmap, kfs[:1], CAM, _cfg(), device="cpu")
+    assert one["skipped"] and one["iterations"] == 0
+    empty = bundle_adjust(GaussianMap.empty(NUM_FEATURES), kfs, CAM, _cfg(), device="cpu")
+    assert empty["skipped"] == "the map is empty"
+    with pytest.raises(ConfigError, match="ba.terms"):
+        bundle_adjust(gmap, kfs, CAM, _cfg(terms=["sem", "colour"]), device="cpu")
+    with pytest.raises(ConfigError, match="ba.selection"):
+        bundle_adjust(gmap, kfs, CAM, _cfg(selection="newest"), device="cpu")
+
+
+def test_divergent_step_is_reverted():
+    gmap = _scene()
+    kfs = _keyframes(gmap)
+    poses = [kf.c2w.clone() for kf in kfs]
+    means = gmap.params["means"].clone()
+    stats = bundle_adjust(gmap, kfs, CAM, _cfg(iterations=1, lr_quat=0.5, lr_trans=0.5),
+                          device="cpu")  # fmt: skip
+    assert stats["reverted"]
+    assert stats["loss_after"] >= stats["loss_before"]
+    for kf, p in zip(kfs, poses, strict=True):
+        assert torch.equal(kf.c2w, p)
+    assert torch.equal(gmap.params["means"], means)
