@@ -1,0 +1,270 @@
+"""`sgtool slam SEQ`: semantic Gaussian SLAM over an RGB-D sequence into a run folder."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from sgtool.commands.common import STATE, console, err_console, resolve_device
+
+PANEL_RUN = "Run"
+PANEL_CFG = "Configuration"
+
+SUMMARY_KEYS = (
+    ("frames", "frames", "{:d}"),
+    ("seconds_per_frame", "s/frame", "{:.2f}"),
+    ("num_gaussians", "Gaussians", "{:d}"),
+    ("ate_rmse_cm", "ATE RMSE [cm]", "{:.2f}"),
+    ("ate_mean_cm", "ATE mean [cm]", "{:.2f}"),
+    ("psnr_db", "PSNR [dB]", "{:.2f}"),
+    ("ssim", "SSIM", "{:.3f}"),
+    ("depth_l1_cm", "depth L1 [cm]", "{:.2f}"),
+    ("miou", "mIoU [%]", "{:.2f}"),
+    ("peak_rss_mb", "peak RSS [MB]", "{:.0f}"),
+)
+
+
+def build_config(
+    recipe: str | None,
+    overrides: list[str],
+    *,
+    semantics: str | None = None,
+    max_frames: int | None = None,
+    stride: int | None = None,
+    seed: int | None = None,
+    base: dict | None = None,
+):
+    """Recipe (or a resumed run's config ``base``) + ``--set`` + the dedicated options."""
+    from sgtool.config import SlamConfig, apply_override, load_config, validate
+
+    if base is not None:
+        cfg = SlamConfig.from_dict(base, source="checkpoint config")
+        for ov in overrides:
+            apply_override(cfg, ov)
+    else:
+        cfg = load_config(recipe, overrides)
+    if semantics is not None:
+        cfg.semantics.source = semantics
+    if max_frames is not None:
+        cfg.data.max_frames = max_frames
+    if stride is not None:
+        cfg.data.stride = stride
+    if seed is not None:
+        cfg.seed = seed
+    if STATE.device != "auto" and not any(o.strip().startswith("device=") for o in overrides):
+        cfg.device = STATE.device
+    validate(cfg)
+    return cfg
+
+
+def run_slam(
+    seq_path: Path,
+    out: Path | None,
+    cfg,
+    *,
+    fmt: str | None = None,
+    resume: bool = False,
+    checkpoint: dict | None = None,
+    semantics_explicit: bool = False,
+    quiet: bool = False,
+) -> tuple[Path, dict[str, Any]]:
+    """Open the sequence, run the pipeline with a progress bar, write the run folder.
+
+    Returns (run folder, public metrics)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from sgtool.data import open_sequence
+    from sgtool.errors import ConfigError, DataError
+    from sgtool.slam.metrics import run_metrics, running_ate_cm
+    from sgtool.slam.outputs import write_config, write_outputs
+    from sgtool.slam.pipeline import SlamPipeline
+
+    resolve_device(cfg.device)
+    seq = open_sequence(seq_path, fmt)
+    if cfg.semantics.source == "gt" and not seq.class_names:
+        if semantics_explicit:
+            raise ConfigError(f"{seq_path} has no semantic labels; use --semantics none")
+        cfg.semantics.source = "none"
+        if not quiet:
+            err_console.print(f"note: {seq_path} has no labels; running with --semantics none")
+    if out is None:
+        out = Path("runs") / f"{seq.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = Path(out)
+    if not resume and (out / "checkpoint.pt").exists():
+        raise ConfigError(
+            f"{out} already holds a run; pass --resume to continue it or another --out"
+        )
+    pipe = SlamPipeline(cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""))
+    if checkpoint is not None:
+        if checkpoint.get("sequence", {}).get("path") not in (None, str(seq.path)):
+            err_console.print(
+                f"note: resuming a run made on {checkpoint['sequence']['path']} with {seq.path}"
+            )
+        pipe.load_checkpoint(checkpoint)
+    for w in seq.warnings:
+        err_console.print(f"warning: {w}", markup=False)
+    write_config(out, pipe)
+
+    has_gt = seq.has_poses
+    columns = [
+        TextColumn("[bold]slam"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+    ]
+    start = pipe.next_frame
+    try:
+        with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
+            task = bar.add_task("slam", total=len(pipe), completed=start, info="")
+
+            def on_frame(p, st) -> None:
+                info = f"{st.seconds:.2f} s/frame  {st.num_gaussians} Gaussians"
+                if has_gt:
+                    a = running_ate_cm(p.poses, p.gt_poses)
+                    if a is not None:
+                        info += f"  ATE {a:.2f} cm"
+                bar.update(task, completed=p.next_frame, info=info)
+                for w in st.warnings:
+                    bar.console.print(f"warning: {w}", markup=False, highlight=False)
+
+            pipe.run(out, on_frame=on_frame)
+    except KeyboardInterrupt:
+        err_console.print(
+            f"interrupted after {pipe.next_frame} frames; checkpoint saved. Continue with: "
+            f"sgtool slam {seq_path} --out {out} --resume",
+            markup=False,
+        )
+        raise
+    if not pipe.initialised:
+        raise DataError(f"{seq_path}: no frame has valid depth; check the depth images")
+    metrics = write_outputs(out, pipe, run_metrics(pipe))
+    return out, metrics
+
+
+def default_recipe(seq: Path, fmt: str | None) -> str | None:
+    """The recipe matching the dataset: synthetic for `sgtool synth` output, else the format's
+    own recipe when one exists (tum, replica, scannet), else None (the built-in defaults)."""
+    from sgtool.config import recipe_names
+
+    if (Path(seq) / "synth.json").is_file():
+        return "synthetic"
+    if fmt is None:
+        try:
+            from sgtool.data.detect import detect_format
+
+            fmt = detect_format(Path(seq))
+        except Exception:  # noqa: BLE001 - open_sequence reports a bad folder properly later
+            return None
+    fmt = fmt.split("_")[0]
+    return fmt if fmt in recipe_names() else None
+
+
+def print_summary(metrics: dict[str, Any], out: Path, title: str = "sgtool slam") -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(title=f"{title}: {out}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for key, label, fmt in SUMMARY_KEYS:
+        v = metrics.get(key)
+        if v is None:
+            continue
+        t.add_row(escape(label), fmt.format(int(v)) if fmt == "{:d}" else fmt.format(v))
+    console.print(t)
+
+
+def slam(
+    seq: Annotated[Path, typer.Argument(help="RGB-D sequence folder (any supported format).")],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Run folder (default runs/<sequence>-<time>).", rich_help_panel=PANEL_RUN
+        ),
+    ] = None,
+    recipe: Annotated[
+        str | None,
+        typer.Option(
+            help="Recipe name (synthetic, tum, replica, scannet) or .toml path.",
+            rich_help_panel=PANEL_CFG,
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a recipe key, e.g. --set tracking.iterations=60.",
+            rich_help_panel=PANEL_CFG,
+        ),
+    ] = None,
+    semantics: Annotated[
+        str | None, typer.Option(help="gt (dataset labels) or none.", rich_help_panel=PANEL_CFG)
+    ] = None,
+    max_frames: Annotated[
+        int | None, typer.Option(help="Process at most N frames.", rich_help_panel=PANEL_CFG)
+    ] = None,
+    stride: Annotated[
+        int | None, typer.Option(help="Use every S-th frame.", rich_help_panel=PANEL_CFG)
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option(help="Random seed.", rich_help_panel=PANEL_CFG)
+    ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            help="Continue the run in --out from its checkpoint.", rich_help_panel=PANEL_RUN
+        ),
+    ] = False,
+    format_: Annotated[
+        str | None,
+        typer.Option(
+            "--format", help="Dataset format (default: detected).", rich_help_panel=PANEL_RUN
+        ),
+    ] = None,
+    json_out: Annotated[
+        bool,
+        typer.Option(
+            "--json", help="Print metrics.json instead of a table.", rich_help_panel=PANEL_RUN
+        ),
+    ] = False,
+) -> None:
+    """Track and map SEQ into a semantic Gaussian map; writes the run folder (docs/outputs.md)."""
+    from sgtool.errors import ConfigError
+
+    overrides = list(set_ or [])
+    ck = None
+    if resume:
+        if out is None:
+            raise ConfigError("--resume needs --out RUN, the run folder to continue")
+        from sgtool.run_folder import load_checkpoint_dict
+
+        ck = load_checkpoint_dict(out)
+        if recipe is not None:
+            err_console.print("note: --resume uses the run's own config; --recipe is ignored")
+    if recipe is None and not resume:
+        recipe = default_recipe(seq, format_)
+    cfg = build_config(
+        recipe,
+        overrides,
+        semantics=semantics,
+        max_frames=max_frames,
+        stride=stride,
+        seed=seed,
+        base=ck["config"] if ck else None,
+    )
+    run_dir, metrics = run_slam(
+        seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
+        semantics_explicit=semantics is not None,
+    )  # fmt: skip
+    if json_out:
+        console.print_json(json.dumps(metrics))
+    else:
+        print_summary(metrics, run_dir)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("slam")(slam)

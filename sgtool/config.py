@@ -1,0 +1,391 @@
+"""Dataclass configs for `sgtool slam`; TOML recipes and ``--set key=value`` overrides.
+
+A recipe is a TOML file whose tables mirror the dataclasses below::
+
+    seed = 0
+    [tracking]
+    iterations = 40
+    [mapping]
+    every = 2
+
+Resolution order: dataclass defaults < recipe < ``--set`` overrides (dotted keys such as
+``tracking.iterations=60``). Unknown keys raise :class:`~sgtool.errors.ConfigError` naming the
+key and the closest valid names; values are coerced to the field's type (``int``, ``float``,
+``bool``, ``str``, ``list[str]``).
+
+Example:
+    >>> cfg = load_config("synthetic", ["tracking.iterations=10"])
+    >>> cfg.tracking.iterations
+    10
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from sgtool.errors import ConfigError
+
+RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
+
+
+@dataclass
+class DataConfig:
+    """Which frames are read and at what resolution the SLAM runs."""
+
+    downscale: float = 0.5  # SLAM image size = source size x downscale
+    crop: int = 0  # pixels removed from every border after downscaling
+    start: int = 0  # first source frame
+    stride: int = 1  # use every stride-th source frame
+    max_frames: int = 0  # 0 = all frames
+    depth_max_m: float = 0.0  # depths beyond this are treated as invalid (0 = no limit)
+
+
+@dataclass
+class RenderConfig:
+    backend: str = "auto"  # auto | native | reference | gsplat | dense
+    near: float = 0.01  # metres
+
+
+@dataclass
+class TrackingConfig:
+    """Per-frame camera pose optimisation (Gaussians frozen)."""
+
+    iterations: int = 40  # Adam steps per frame
+    first_iterations: int = 0  # unused for frame 0 (its pose is the identity / GT anchor)
+    lr_quat: float = 0.002  # learning rate of the unnormalised w2c quaternion
+    lr_trans: float = 0.002  # learning rate of the w2c translation, metres
+    lr_decay: float = 0.1  # learning rates decay exponentially to this fraction at the end
+    rgb_weight: float = 0.5
+    depth_weight: float = 1.0
+    sil_threshold: float = 0.99  # pixels used: silhouette above this and valid depth
+    min_pixels: int = 100  # fewer usable pixels -> fall back to silhouette > 0.5
+    normalize_depth: bool = True  # compare depth / silhouette (removes the 1 - Sil shrink)
+    constant_velocity: bool = True  # initialise with the previous relative motion
+    max_jump_m: float = 0.3  # pose farther than this from the initial guess = failure
+    max_jump_deg: float = 20.0  # rotation farther than this from the guess = failure
+    explode_factor: float = 20.0  # loss above this x the running median = failure
+    use_gt_first_pose: bool = True  # anchor frame 0 at its ground-truth pose when known
+
+
+@dataclass
+class MappingConfig:
+    """Map optimisation on a window of keyframes plus the current frame."""
+
+    every: int = 1  # map on every k-th frame (the paper uses 8)
+    iterations: int = 30  # Adam steps per mapping call
+    first_iterations: int = 100  # steps on the first frame
+    lr_means: float = 0.00002
+    first_lr_means: float = 0.002  # on the first frame: lets the map absorb the compositing bias
+    lr_log_radii: float = 0.001
+    lr_rgb: float = 0.0025
+    lr_opacity: float = 0.05
+    lr_embeddings: float = 0.0025
+    lr_classifier: float = 0.001
+    feature_weight: float = 0.01
+    ce_weight: float = 0.01
+    rgb_weight: float = 0.5
+    ssim_lambda: float = 0.2  # rgb term = (1 - l) L1 + l (1 - SSIM)
+    depth_weight: float = 1.0
+    current_frame_share: float = 0.5  # probability that an iteration uses the current frame
+
+
+@dataclass
+class KeyframeConfig:
+    every: int = 5  # every k-th frame becomes a keyframe (the first always does)
+    window: int = 4  # keyframes (besides the current frame) used per mapping call
+    overlap_samples: int = 1600  # pixels of the current frame projected into keyframes
+    min_overlap: float = 0.05  # keyframes seeing less than this fraction are never chosen
+
+
+@dataclass
+class DensifyConfig:
+    enabled: bool = True
+    sil_threshold: float = 0.5  # add where silhouette is below this
+    depth_error_factor: float = 50.0  # ... or rendered depth behind by > factor x median error
+    subsample: int = 1  # use every k-th candidate pixel along rows and columns
+    init_opacity: float = 0.99
+    radius_factor: float = 0.8  # radius = factor x depth / focal length
+
+
+@dataclass
+class PruneConfig:
+    enabled: bool = True
+    min_opacity: float = 0.005
+    max_radius_fraction: float = 0.1  # of the scene radius
+    min_age: int = 0  # mapping calls a Gaussian survives before opacity pruning applies
+
+
+@dataclass
+class SemanticsConfig:
+    source: str = "gt"  # gt | none (a segmentation-network source is a later addition)
+    num_features: int = 16  # embedding channels per Gaussian
+    classifier_init_scale: float = 10.0  # classifier weight = scale x prototypes at start
+
+
+@dataclass
+class EvalConfig:
+    every: int = 5  # evaluate renders on every k-th frame
+    holdout_every: int = 0  # every k-th frame (k > 0) is kept out of keyframes and mapping
+
+
+@dataclass
+class BAConfig:
+    """Semantic-informed bundle adjustment (sgtool/slam/bundle_adjustment.py)."""
+
+    enabled: bool = False
+    every: int = 16  # run after mapping on every k-th frame
+    window: int = 8  # keyframes per call
+    selection: str = "covisible"  # covisible: newest + those seeing it most | recent: last k
+    iterations: int = 10  # Adam steps per call
+    terms: list[str] = field(default_factory=lambda: ["sem", "rgb", "depth"])  # warp terms used
+    sem_weight: float = 0.004  # L_BA = sem_weight L_sem + rgb_weight L_rgb + depth_weight L_depth
+    rgb_weight: float = 0.5
+    depth_weight: float = 1.0
+    obs_weight: float = 1.0  # x each keyframe's own observation loss (0 = warp terms only)
+    min_overlap: float = 0.2  # keyframe pairs co-visible below this fraction are not used
+    max_pairs: int = 8  # at most this many directed pairs (the most co-visible ones)
+    sil_threshold: float = 0.9  # warp pixels need silhouette above this in both views
+    occlusion_threshold_m: float = 0.05  # |projected depth - partner depth| above = occluded
+    lr_quat: float = 0.001  # learning rate of each keyframe's rotation correction
+    lr_trans: float = 0.001  # learning rate of each keyframe's translation correction, metres
+    map_lr_scale: float = 1.0  # x mapping.lr_* for the Gaussians (0 = poses only)
+    overlap_samples: int = 400  # pixels per keyframe projected to measure co-visibility
+    max_jump_m: float = 0.1  # a keyframe moved further than this = diverged, stop
+
+
+@dataclass
+class CheckpointConfig:
+    every: int = 10  # write RUN/checkpoint.pt every k frames (and at the end); 0 = end only
+
+
+@dataclass
+class SlamConfig:
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    data: DataConfig = field(default_factory=DataConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+    prune: PruneConfig = field(default_factory=PruneConfig)
+    semantics: SemanticsConfig = field(default_factory=SemanticsConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    ba: BAConfig = field(default_factory=BAConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        return dump_toml(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> SlamConfig:
+        cfg = cls()
+        _apply_table(cfg, d, prefix="", source=source)
+        validate(cfg)
+        return cfg
+
+
+# loading ------------------------------------------------------------------------------------
+def recipe_names() -> list[str]:
+    return sorted(p.stem for p in RECIPE_DIR.glob("*.toml"))
+
+
+def recipe_path(recipe: str | Path) -> Path:
+    """A recipe name (``synthetic``) or a path to a ``.toml`` file -> existing path."""
+    p = Path(recipe)
+    if p.suffix == ".toml" or p.exists() or "/" in str(recipe):
+        if not p.is_file():
+            raise ConfigError(f"recipe file {p} does not exist; pass a .toml path or a recipe name")
+        return p
+    cand = RECIPE_DIR / f"{recipe}.toml"
+    if not cand.is_file():
+        names = recipe_names()
+        close = difflib.get_close_matches(str(recipe), names, n=3)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise ConfigError(
+            f"unknown recipe {recipe!r}{hint}; "
+            f"choose one of {', '.join(names)} or pass a .toml path"
+        )
+    return cand
+
+
+def load_config(
+    recipe: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> SlamConfig:
+    """Defaults, then the recipe (name or path), then ``key=value`` overrides."""
+    cfg = SlamConfig()
+    if recipe is not None:
+        path = recipe_path(recipe)
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"recipe {path} is not valid TOML ({exc}); fix the file") from exc
+        _apply_table(cfg, data, prefix="", source=f"recipe {path}")
+    for ov in overrides:
+        apply_override(cfg, ov)
+    validate(cfg)
+    return cfg
+
+
+def apply_override(cfg: SlamConfig, text: str) -> None:
+    """Apply one ``section.key=value`` override in place."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not key=value; write e.g. tracking.iterations=60")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    parts = key.split(".")
+    obj: Any = cfg
+    for i, part in enumerate(parts):
+        names = [f.name for f in dataclasses.fields(obj)]
+        if part not in names:
+            _unknown(
+                ".".join(parts[: i + 1]), part, obj, prefix=".".join(parts[:i]), source="--set"
+            )
+        if i < len(parts) - 1:
+            obj = getattr(obj, part)
+            if not dataclasses.is_dataclass(obj):
+                raise ConfigError(f"--set {key}: {'.'.join(parts[: i + 1])} is not a section")
+    hint = _hints(type(obj))[parts[-1]]
+    if dataclasses.is_dataclass(getattr(obj, parts[-1])):
+        raise ConfigError(f"--set {key}: is a section; set one of its keys, e.g. {key}.<name>=...")
+    setattr(obj, parts[-1], _coerce(_parse_scalar(raw), hint, key, "--set"))
+
+
+def _parse_scalar(raw: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if "," in raw:
+            return [s.strip() for s in raw.split(",") if s.strip()]
+        return raw
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _unknown(full: str, part: str, obj: Any, prefix: str, source: str) -> None:
+    names = [f.name for f in dataclasses.fields(obj)]
+    dotted = [f"{prefix}.{n}" if prefix else n for n in names]
+    close = difflib.get_close_matches(part, names, n=3, cutoff=0.5)
+    close_full = [f"{prefix}.{c}" if prefix else c for c in close]
+    hint = f"did you mean {', '.join(close_full)}?" if close else f"valid keys: {', '.join(dotted)}"
+    raise ConfigError(f"{source}: unknown key {full!r}; {hint}")
+
+
+def _apply_table(obj: Any, table: dict[str, Any], prefix: str, source: str) -> None:
+    hints = _hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in table.items():
+        full = f"{prefix}.{key}" if prefix else key
+        if key not in names:
+            _unknown(full, key, obj, prefix, source)
+        cur = getattr(obj, key)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: {full} must be a table [{full}], not a value")
+            _apply_table(cur, value, full, source)
+        else:
+            setattr(obj, key, _coerce(value, hints[key], full, source))
+
+
+def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            if isinstance(value, bool):
+                return value
+            if isinstance(value, str) and value.lower() in ("true", "yes", "on", "1"):
+                return True
+            if isinstance(value, str) and value.lower() in ("false", "no", "off", "0"):
+                return False
+            if isinstance(value, int) and value in (0, 1):
+                return bool(value)
+            raise ValueError
+        if hint is int:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError
+            return int(value)
+        if hint is float:
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        if hint is str:
+            if isinstance(value, dict | list):
+                raise ValueError
+            return str(value)
+        if origin is list:
+            (inner,) = typing.get_args(hint)
+            if isinstance(value, str):
+                value = [s.strip() for s in value.split(",") if s.strip()]
+            if not isinstance(value, list):
+                raise ValueError
+            return [_coerce(v, inner, key, source) for v in value]
+    except (ValueError, TypeError):
+        pass
+    else:
+        return value
+    tname = getattr(hint, "__name__", str(hint))
+    raise ConfigError(f"{source}: {key} = {value!r} is not a valid {tname}; fix the value")
+
+
+def validate(cfg: SlamConfig) -> None:
+    """Range checks that a type check cannot do."""
+    from sgtool.render import BACKENDS
+
+    checks = [
+        (cfg.data.downscale > 0, "data.downscale must be > 0"),
+        (cfg.data.crop >= 0, "data.crop must be >= 0"),
+        (cfg.data.stride >= 1, "data.stride must be >= 1"),
+        (cfg.data.max_frames >= 0, "data.max_frames must be >= 0 (0 = all)"),
+        (cfg.render.backend in BACKENDS, f"render.backend must be one of {', '.join(BACKENDS)}"),
+        (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
+        (cfg.mapping.every >= 1, "mapping.every must be >= 1"),
+        (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
+        (cfg.keyframes.every >= 1, "keyframes.every must be >= 1"),
+        (cfg.keyframes.window >= 0, "keyframes.window must be >= 0"),
+        (cfg.semantics.source in ("gt", "none"), "semantics.source must be gt or none"),
+        (cfg.semantics.num_features >= 1, "semantics.num_features must be >= 1"),
+        (cfg.eval.every >= 1, "eval.every must be >= 1"),
+        (cfg.eval.holdout_every >= 0, "eval.holdout_every must be >= 0 (0 = off)"),
+        (cfg.eval.holdout_every != 1, "eval.holdout_every=1 would hold out every frame"),
+        (cfg.checkpoint.every >= 0, "checkpoint.every must be >= 0"),
+        (cfg.device in ("auto", "cpu") or cfg.device.startswith("cuda"), "device: auto|cpu|cuda"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ConfigError(f"invalid config: {msg}")
+
+
+# TOML output --------------------------------------------------------------------------------
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if v is None:
+        return '""'
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(d: dict[str, Any]) -> str:
+    """Write a dict of scalars and (one level of) tables as TOML; ``tomllib`` reads it back."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"]
+            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"

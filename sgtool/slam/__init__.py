@@ -1,0 +1,5 @@
+"""Semantic Gaussian SLAM: tracker, mapper, keyframes, losses and the pipeline loop."""
+
+from sgtool.slam.pipeline import FrameStats, SlamPipeline
+
+__all__ = ["FrameStats", "SlamPipeline"]

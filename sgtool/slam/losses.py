@@ -1,0 +1,87 @@
+"""Loss terms of tracking and mapping (DESIGN.md, "The method in one page").
+
+All image tensors are HWC: rgb [H, W, 3], depth [H, W], features [H, W, F]; masks [H, W] bool.
+Each masked loss is the mean over the masked pixels (0 when the mask is empty).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor
+
+
+def l1_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean absolute error over masked pixels; pred/target [H, W] or [H, W, C]."""
+    diff = (pred - target).abs()
+    if diff.ndim == 3:
+        diff = diff.mean(-1)
+    if mask is None:
+        return diff.mean()
+    m = mask.to(diff.dtype)
+    return (diff * m).sum() / m.sum().clamp_min(1.0)
+
+
+def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return g[:, None] * g[None, :]
+
+
+def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM of two [H, W, 3] images in [0, 1] (Gaussian 11x11 window, sigma 1.5, valid
+    windows only, C1 = 0.01^2, C2 = 0.03^2), differentiable."""
+    x = pred.permute(2, 0, 1)[None]
+    y = target.permute(2, 0, 1)[None]
+    c = x.shape[1]
+    w = _gaussian_window(window, sigma, x.dtype, x.device).expand(c, 1, window, window)
+
+    def filt(z: Tensor) -> Tensor:
+        return F.conv2d(z, w, groups=c)
+
+    mu_x, mu_y = filt(x), filt(y)
+    sxx = filt(x * x) - mu_x**2
+    syy = filt(y * y) - mu_y**2
+    sxy = filt(x * y) - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def rgb_mapping_loss(pred: Tensor, target: Tensor, mask: Tensor | None, ssim_lambda: float = 0.2):
+    """(1 - lambda) L1 + lambda (1 - SSIM); SSIM on the whole image (masked pixels of both
+    images set to the target so that they do not count as structure)."""
+    l1 = l1_loss(pred, target, mask)
+    if ssim_lambda <= 0:
+        return l1
+    p = pred if mask is None else torch.where(mask[..., None], pred, target)
+    return (1 - ssim_lambda) * l1 + ssim_lambda * (1 - ssim(p, target))
+
+
+def cross_entropy_loss(logits: Tensor, labels: Tensor, ignore_index: int = -1) -> Tensor:
+    """Pixel-wise CE of logits [H, W, C] against labels [H, W] (ignore_index skipped)."""
+    flat = labels.reshape(-1)
+    if not bool((flat != ignore_index).any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), flat, ignore_index=ignore_index)
+
+
+def feature_l1_loss(features: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """L1 between rendered features [H, W, F] and the feature target [H, W, F]."""
+    return l1_loss(features, target, mask)
+
+
+def tracking_loss(
+    rgb: Tensor,
+    depth: Tensor,
+    target_rgb: Tensor,
+    target_depth: Tensor,
+    mask: Tensor,
+    rgb_weight: float = 0.5,
+    depth_weight: float = 1.0,
+) -> Tensor:
+    """rgb_weight L1(rgb) + depth_weight L1(depth) over ``mask`` (silhouette and valid depth)."""
+    return rgb_weight * l1_loss(rgb, target_rgb, mask) + depth_weight * l1_loss(
+        depth, target_depth, mask
+    )

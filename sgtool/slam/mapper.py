@@ -1,0 +1,114 @@
+"""Mapping: optimise the Gaussians (and the classifier head) on a window of views.
+
+Each iteration renders one view of the window (the current frame with probability
+``current_frame_share``, else a uniformly chosen window keyframe) at its pose estimate and
+takes an Adam step on
+
+    L = w_f L1(feature) + w_ce CE(labels) + w_rgb ((1-l) L1 + l (1 - SSIM))(rgb) + w_d L1(depth)
+
+over valid-depth pixels (feature / CE only on labelled pixels). The optimiser is rebuilt on
+every call, so adding or removing Gaussians between calls needs no optimiser-state surgery.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sgtool.config import MappingConfig
+from sgtool.geometry.camera import Camera
+from sgtool.geometry.se3 import c2w_to_w2c
+from sgtool.map.gaussian_map import GaussianMap
+from sgtool.render import render
+from sgtool.slam.keyframes import Keyframe
+from sgtool.slam.losses import (
+    cross_entropy_loss,
+    feature_l1_loss,
+    l1_loss,
+    rgb_mapping_loss,
+)
+
+_LR_FIELDS = {
+    "means": "lr_means",
+    "log_radii": "lr_log_radii",
+    "rgb": "lr_rgb",
+    "opacity_logits": "lr_opacity",
+    "embeddings": "lr_embeddings",
+}
+
+
+def mapping_loss(
+    out, view: Keyframe, cfg: MappingConfig, classifier: torch.nn.Module | None
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted mapping loss of one render ``out`` against ``view``; returns (loss, terms)."""
+    valid = view.depth > 0
+    terms = {
+        "rgb": rgb_mapping_loss(out.rgb, view.rgb, valid, cfg.ssim_lambda),
+        "depth": l1_loss(out.depth, view.depth, valid),
+    }
+    loss = cfg.rgb_weight * terms["rgb"] + cfg.depth_weight * terms["depth"]
+    if classifier is not None and view.labels is not None:
+        labelled = view.labels >= 0
+        terms["feature"] = feature_l1_loss(out.features, view.feature_target, labelled & valid)
+        logits = classifier(out.features)
+        labels = torch.where(valid, view.labels, torch.full_like(view.labels, -1))
+        terms["ce"] = cross_entropy_loss(logits, labels)
+        loss = loss + cfg.feature_weight * terms["feature"] + cfg.ce_weight * terms["ce"]
+    return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+
+class Mapper:
+    def __init__(self, cfg: MappingConfig, camera: Camera, backend: str = "auto", near=0.01):
+        self.cfg = cfg
+        self.camera = camera
+        self.backend = backend
+        self.near = near
+
+    def optimize(
+        self,
+        gmap: GaussianMap,
+        classifier: torch.nn.Module | None,
+        current: Keyframe,
+        window: list[Keyframe],
+        iterations: int,
+        rng: np.random.Generator,
+        lr_means: float | None = None,
+    ) -> dict[str, float]:
+        """Run ``iterations`` Adam steps in place on ``gmap`` (and ``classifier``);
+        ``lr_means`` overrides the configured learning rate of the centres."""
+        cfg = self.cfg
+        if iterations <= 0 or len(gmap) == 0:
+            return {"iterations": 0}
+        for v in gmap.params.values():
+            v.requires_grad_(True)
+        lrs = {k: getattr(cfg, f) for k, f in _LR_FIELDS.items()}
+        if lr_means is not None:
+            lrs["means"] = lr_means
+        groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
+        if classifier is not None:
+            groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
+        opt = torch.optim.Adam(groups)
+        w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
+        views = [current] + list(window)
+        last: dict[str, float] = {}
+        for _ in range(iterations):
+            if window and rng.random() >= cfg.current_frame_share:
+                j = 1 + int(rng.integers(len(window)))
+            else:
+                j = 0
+            view = views[j]
+            means, radii, colors, opacity, emb = gmap.render_inputs()
+            out = render(
+                means, radii, colors, opacity, emb if classifier is not None else None,
+                self.camera, w2cs[j], backend=self.backend, near=self.near,
+            )  # fmt: skip
+            loss, last = mapping_loss(out, view, cfg, classifier)
+            if not torch.isfinite(loss):
+                break
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        for k in list(gmap.params):
+            gmap.params[k] = gmap.params[k].detach()
+        last["iterations"] = iterations
+        return last

@@ -1,0 +1,58 @@
+"""Writing the run folder (contract in sgtool/run_folder.py and docs/outputs.md)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sgtool.run_folder import atomic_write_text, write_json, write_tum_trajectory
+
+log = logging.getLogger(__name__)
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, np.generic):
+        return _json_safe(v.item())
+    return v
+
+
+def write_config(run_dir: Path, pipeline) -> None:
+    atomic_write_text(Path(run_dir) / "config.toml", pipeline.cfg.to_toml())
+
+
+def write_trajectories(run_dir: Path, pipeline) -> None:
+    run_dir = Path(run_dir)
+    write_tum_trajectory(run_dir / "trajectory.txt", pipeline.timestamps, pipeline.estimated_c2w())
+    idx = [i for i, g in enumerate(pipeline.gt_poses) if g is not None]
+    if idx:
+        write_tum_trajectory(
+            run_dir / "trajectory_gt.txt",
+            [pipeline.timestamps[i] for i in idx],
+            np.stack([pipeline.gt_poses[i] for i in idx]),
+        )
+
+
+def write_outputs(run_dir: Path, pipeline, metrics: dict[str, Any]) -> dict[str, Any]:
+    """config.toml, trajectory*.txt, metrics.json and plots/*.png; returns the public metrics."""
+    run_dir = Path(run_dir)
+    write_config(run_dir, pipeline)
+    write_trajectories(run_dir, pipeline)
+    public = _json_safe({k: v for k, v in metrics.items() if not k.startswith("_")})
+    write_json(run_dir / "metrics.json", public)
+    try:
+        from sgtool.slam.plots import write_plots
+
+        write_plots(run_dir / "plots", pipeline, metrics)
+    except Exception as exc:  # noqa: BLE001 - plots are a convenience, never fatal
+        log.warning("could not write plots: %s", exc)
+    return public

@@ -1,0 +1,480 @@
+"""The SLAM loop: track every frame, map every k-th, keep keyframes, checkpoint, resume.
+
+``SlamPipeline(config, sequence)`` exposes ``run()`` (all remaining frames, with checkpoints
+when given a run folder) and ``step(frame)`` (one frame). Tracking and mapping sit behind the
+small :class:`~sgtool.slam.tracker.Tracker` and :class:`~sgtool.slam.mapper.Mapper` objects and
+densify / prune behind strategy objects, so a variant replaces one of them, not the loop.
+
+Per processed frame i (index into the start/stride-selected frames):
+
+1. frame 0 (the first with valid depth): pose = ground truth if known (else identity), the
+   map is initialised by back-projecting every valid pixel, then mapped.
+2. later frames: constant-velocity guess ``c2w_{i-1} (c2w_{i-2}^-1 c2w_{i-1})``, tracking;
+   a failed track (non-finite loss, jump beyond the bounds, exploding loss) logs a warning
+   and keeps the guess. A frame without valid depth is skipped with a warning (its pose is the
+   guess and it is never mapped).
+3. every ``mapping.every`` frames (not held-out ones): densify at the estimated pose, pick the
+   keyframe window by overlap, optimise the map, prune.
+4. every ``keyframes.every`` frames (not held out): the frame becomes a keyframe.
+5. bundle adjustment (``ba.enabled``, every ``ba.every`` frames), see :meth:`_bundle_adjust`.
+
+Determinism: every random choice uses ``numpy.random.default_rng([seed, i])``, so a run
+resumed from a checkpoint repeats the uninterrupted run exactly on CPU.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sgtool import __version__
+from sgtool.config import SlamConfig
+from sgtool.data.types import Sequence
+from sgtool.errors import DataError, RunFolderError
+from sgtool.geometry.se3 import c2w_to_w2c
+from sgtool.map.densify import DensifyStrategy
+from sgtool.map.gaussian_map import GaussianMap
+from sgtool.map.init import gaussians_from_frame
+from sgtool.map.prune import PruneStrategy
+from sgtool.render import render, resolve_backend
+from sgtool.semantics import make_classifier, make_source
+from sgtool.semantics.prototypes import feature_targets
+from sgtool.slam.frames import SlamFrame, prepare_frame, slam_camera
+from sgtool.slam.keyframes import Keyframe, select_window
+from sgtool.slam.mapper import Mapper
+from sgtool.slam.tracker import Tracker
+
+log = logging.getLogger(__name__)
+
+#: a frame with less than this fraction of valid-depth pixels is skipped
+MIN_VALID_FRACTION = 0.01
+
+
+@dataclass
+class FrameStats:
+    index: int
+    seconds: float = 0.0
+    track_loss: float = math.nan
+    track_initial_loss: float = math.nan
+    track_failed: bool = False
+    skipped: bool = False
+    mapped: bool = False
+    keyframe: bool = False
+    held_out: bool = False
+    added: int = 0
+    removed: int = 0
+    num_gaussians: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class SlamPipeline:
+    """Semantic Gaussian SLAM over one sequence (see the module docstring).
+
+    Args:
+        config: resolved :class:`~sgtool.config.SlamConfig`.
+        sequence: any :class:`~sgtool.data.types.Sequence`.
+        sequence_format: recorded in the checkpoint ("replica", "tum", ...).
+    """
+
+    def __init__(self, config: SlamConfig, sequence: Sequence, sequence_format: str = ""):
+        self.cfg = config
+        self.sequence = sequence
+        self.sequence_format = sequence_format or getattr(sequence, "format_name", "")
+        self.device = resolve_device(config.device)
+        d = config.data
+        ids = list(range(d.start, len(sequence), d.stride))
+        if d.max_frames:
+            ids = ids[: d.max_frames]
+        if not ids:
+            raise DataError(
+                f"{sequence.path}: no frames selected (start={d.start}, stride={d.stride})"
+            )
+        self.source_ids = ids
+        self.camera = slam_camera(sequence.camera, d)
+        self.backend = resolve_backend(config.render.backend, self.device)
+        self.semantics = make_source(
+            config.semantics.source, sequence.class_names, config.semantics.num_features,
+            config.seed, self.device, str(sequence.path),
+        )  # fmt: skip
+        self.tracker = Tracker(config.tracking, self.camera, self.backend, config.render.near)
+        self.mapper = Mapper(config.mapping, self.camera, self.backend, config.render.near)
+        dc = config.densify
+        self.densify = DensifyStrategy(
+            dc.sil_threshold, dc.depth_error_factor, dc.subsample, dc.init_opacity, dc.radius_factor
+        )
+        self.prune = PruneStrategy(config.prune.min_opacity, config.prune.max_radius_fraction)
+        self.classifier: torch.nn.Linear | None = None
+        if self.semantics.enabled:
+            self.classifier = make_classifier(
+                self.semantics.prototypes, config.semantics.classifier_init_scale
+            )
+        self.gmap = GaussianMap.empty(config.semantics.num_features, self.device)
+        self.initialised = False
+        self.poses: list[np.ndarray] = []  # [4, 4] float64 c2w per processed frame
+        self.timestamps: list[float] = []
+        self.gt_poses: list[np.ndarray | None] = []
+        self.keyframes: list[Keyframe] = []
+        self.stats: list[FrameStats] = []
+        self.track_losses: list[float] = []
+        self.scene_radius = 0.0
+        self.ba_seconds = 0.0
+        self.elapsed = 0.0
+        self.next_frame = 0
+
+    # frames -----------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.source_ids)
+
+    def load_frame(self, i: int) -> SlamFrame:
+        """Processed frame ``i`` at the SLAM resolution on the SLAM device."""
+        raw = self.sequence[self.source_ids[i]]
+        return prepare_frame(raw, i, self.sequence.camera, self.cfg.data, self.device)
+
+    def is_held_out(self, i: int) -> bool:
+        k = self.cfg.eval.holdout_every
+        return k > 0 and i > 0 and i % k == 0
+
+    @property
+    def holdout(self) -> list[int]:
+        return [i for i in range(len(self)) if self.is_held_out(i)]
+
+    def _targets(self, frame: SlamFrame):
+        labels, feat = self.semantics.targets(frame.labels, tuple(frame.depth.shape))
+        return labels, feat
+
+    def _keyframe_of(self, frame: SlamFrame, c2w: np.ndarray) -> Keyframe:
+        labels, feat = self._targets(frame)
+        return Keyframe(
+            frame_index=frame.index,
+            c2w=torch.from_numpy(c2w).float().to(self.device),
+            rgb=frame.rgb,
+            depth=frame.depth,
+            labels=labels if self.semantics.enabled else None,
+            feature_target=feat,
+        )
+
+    def _rng(self, i: int) -> np.random.Generator:
+        return np.random.default_rng([int(self.cfg.seed), int(i)])
+
+    # the loop ---------------------------------------------------------------------------
+    def guess_pose(self, i: int) -> np.ndarray:
+        """Constant-velocity guess for frame i from the poses of frames i-1 and i-2."""
+        if i == 0 or not self.poses:
+            return np.eye(4)
+        prev = self.poses[i - 1]
+        if i < 2 or not self.cfg.tracking.constant_velocity:
+            return prev.copy()
+        rel = np.linalg.inv(self.poses[i - 2]) @ prev
+        return prev @ rel
+
+    def step(self, frame: SlamFrame) -> FrameStats:
+        """Process the next frame (``frame.index`` must equal ``self.next_frame``)."""
+        if frame.index != self.next_frame:
+            raise ValueError(f"step expected frame {self.next_frame}, got {frame.index}")
+        t0 = time.perf_counter()
+        i = frame.index
+        st = FrameStats(index=i, held_out=self.is_held_out(i))
+        rng = self._rng(i)
+        guess = self.guess_pose(i)
+        bad = frame.valid_fraction < MIN_VALID_FRACTION
+        if bad:
+            msg = f"frame {i}: no valid depth ({frame.valid_fraction:.1%} valid pixels); skipped"
+            log.warning(msg)
+            st.warnings.append(msg)
+            st.skipped = True
+            pose = guess
+        elif not self.initialised:
+            pose = guess
+            if self.cfg.tracking.use_gt_first_pose and frame.gt_c2w is not None and i == 0:
+                pose = frame.gt_c2w.copy()
+            self._initialise(frame, pose)
+            st.added = len(self.gmap)
+            st.mapped = st.keyframe = True
+        else:
+            ref = float(np.median(self.track_losses[-10:])) if len(self.track_losses) >= 3 else None
+            res = self.tracker.track(
+                self.gmap, frame.rgb, frame.depth, torch.from_numpy(guess), reference_loss=ref
+            )
+            st.track_loss, st.track_initial_loss = res.loss, res.initial_loss
+            if res.failed:
+                msg = (
+                    f"frame {i}: tracking failed ({res.reason}); "
+                    "re-initialised from constant velocity"
+                )
+                log.warning(msg)
+                st.warnings.append(msg)
+                st.track_failed = True
+            else:
+                self.track_losses.append(res.loss)
+            pose = res.c2w.cpu().numpy().astype(np.float64)
+        self.poses.append(pose)
+        self.timestamps.append(frame.timestamp)
+        self.gt_poses.append(frame.gt_c2w)
+
+        if not bad and not st.mapped and not st.held_out:
+            if i % self.cfg.mapping.every == 0:
+                st.added, st.removed = self._map(frame, pose, rng, self.cfg.mapping.iterations)
+                st.mapped = True
+            if i % self.cfg.keyframes.every == 0:
+                self.keyframes.append(self._keyframe_of(frame, pose))
+                st.keyframe = True
+        if self.cfg.ba.enabled and i > 0 and i % self.cfg.ba.every == 0 and len(self.keyframes) > 1:
+            self._bundle_adjust()
+        st.num_gaussians = len(self.gmap)
+        self.next_frame = i + 1
+        st.seconds = time.perf_counter() - t0
+        self.elapsed += st.seconds
+        self.stats.append(st)
+        return st
+
+    def _initialise(self, frame: SlamFrame, pose: np.ndarray) -> None:
+        labels, feat = self._targets(frame)
+        c2w = torch.from_numpy(pose).float().to(self.device)
+        dc = self.cfg.densify
+        self.gmap = gaussians_from_frame(
+            frame.rgb, frame.depth, feat, self.camera, c2w, subsample=dc.subsample,
+            opacity=dc.init_opacity, radius_factor=dc.radius_factor,
+        )  # fmt: skip
+        valid = frame.depth[frame.depth > 0]
+        self.scene_radius = float(valid.max()) / 3.0
+        self.initialised = True
+        kf = self._keyframe_of(frame, pose)
+        self.keyframes.append(kf)
+        mc = self.cfg.mapping
+        self.mapper.optimize(
+            self.gmap, self.classifier, kf, [], mc.first_iterations, self._rng(frame.index),
+            lr_means=mc.first_lr_means,
+        )  # fmt: skip
+        if self.cfg.prune.enabled:
+            self.prune.step_post_mapping(self.gmap, self.scene_radius)
+
+    def _map(self, frame: SlamFrame, pose: np.ndarray, rng, iterations: int) -> tuple[int, int]:
+        cur = self._keyframe_of(frame, pose)
+        added = removed = 0
+        if self.cfg.densify.enabled:
+            with torch.no_grad():
+                means, radii, colors, opacity, _ = self.gmap.render_inputs()
+                out = render(
+                    means, radii, colors, opacity, None, self.camera, c2w_to_w2c(cur.c2w),
+                    backend=self.backend, near=self.cfg.render.near,
+                )  # fmt: skip
+            added = self.densify.step_pre_mapping(
+                self.gmap, out.silhouette, out.depth, cur.rgb, cur.depth, cur.feature_target,
+                self.camera, cur.c2w,
+            )  # fmt: skip
+        kc = self.cfg.keyframes
+        sel = select_window(
+            cur.depth, cur.c2w, self.keyframes, self.camera, kc.window, kc.overlap_samples,
+            kc.min_overlap, rng,
+        )  # fmt: skip
+        window = [self.keyframes[j] for j in sel]
+        self.mapper.optimize(self.gmap, self.classifier, cur, window, iterations, rng)
+        if self.cfg.prune.enabled:
+            removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
+        return added, removed
+
+    def _bundle_adjust(self) -> None:
+        """Call ``bundle_adjust`` (given the whole SlamConfig; it reads ``.ba``, ``.mapping``
+        and ``.render``) and keep the trajectory consistent.
+
+        Keyframe poses after BA are copied into ``self.poses``. Non-keyframe frames after the
+        last keyframe are moved with that keyframe's correction ``new_k @ old_k^-1``, so the next
+        constant-velocity guess uses the corrected motion relative to the last keyframe.
+        """
+        try:
+            from sgtool.slam.bundle_adjustment import bundle_adjust
+        except ImportError as exc:
+            log.warning("bundle adjustment is enabled but unavailable (%s); skipped", exc)
+            return
+        last = self.keyframes[-1]
+        old_last = last.c2w.detach().double().cpu().numpy()
+        t0 = time.perf_counter()
+        bundle_adjust(
+            self.gmap, self.keyframes, self.camera, self.cfg, classifier=self.classifier,
+            backend=self.backend, device=self.device,
+        )  # fmt: skip
+        self.ba_seconds += time.perf_counter() - t0
+        for k, v in self.gmap.params.items():
+            self.gmap.params[k] = v.detach()
+        for kf in self.keyframes:
+            self.poses[kf.frame_index] = kf.c2w.detach().double().cpu().numpy()
+        delta = self.poses[last.frame_index] @ np.linalg.inv(old_last)
+        kf_ids = {kf.frame_index for kf in self.keyframes}
+        for j in range(last.frame_index + 1, len(self.poses)):
+            if j not in kf_ids:
+                self.poses[j] = delta @ self.poses[j]
+
+    def run(
+        self,
+        run_dir: Path | None = None,
+        on_frame: Callable[[SlamPipeline, FrameStats], None] | None = None,
+    ) -> None:
+        """Process all remaining frames; checkpoint every ``checkpoint.every`` frames and at the
+        end when ``run_dir`` is given. On KeyboardInterrupt the state of the last completed
+        frame is checkpointed before the interrupt propagates."""
+        every = self.cfg.checkpoint.every
+        while self.next_frame < len(self):
+            snap = self._snapshot()
+            try:
+                st = self.step(self.load_frame(self.next_frame))
+            except KeyboardInterrupt:
+                self._restore(snap)
+                if run_dir is not None:
+                    self.save_checkpoint(run_dir)
+                raise
+            if on_frame is not None:
+                on_frame(self, st)
+            if run_dir is not None and every and self.next_frame % every == 0:
+                self.save_checkpoint(run_dir)
+        if run_dir is not None:
+            self.save_checkpoint(run_dir)
+
+    # snapshots for Ctrl-C -----------------------------------------------------------------
+    def _snapshot(self) -> dict[str, Any]:
+        return {
+            "map": self.gmap.detached(),
+            "classifier": None
+            if self.classifier is None
+            else {k: v.detach().clone() for k, v in self.classifier.state_dict().items()},
+            "n": len(self.poses),
+            "kf": [(kf, kf.c2w.clone()) for kf in self.keyframes],
+            "track_losses": len(self.track_losses),
+            "scalars": (self.initialised, self.scene_radius, self.ba_seconds, self.elapsed),
+            "next": self.next_frame,
+            "poses": [p.copy() for p in self.poses],
+        }
+
+    def _restore(self, s: dict[str, Any]) -> None:
+        self.gmap = s["map"]
+        if s["classifier"] is not None:
+            self.classifier.load_state_dict(s["classifier"])
+        n = s["n"]
+        self.poses = s["poses"]
+        del self.timestamps[n:], self.gt_poses[n:], self.stats[n:]
+        self.keyframes = []
+        for kf, c2w in s["kf"]:
+            kf.c2w = c2w
+            self.keyframes.append(kf)
+        del self.track_losses[s["track_losses"] :]
+        self.initialised, self.scene_radius, self.ba_seconds, self.elapsed = s["scalars"]
+        self.next_frame = s["next"]
+
+    # checkpoints --------------------------------------------------------------------------
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The checkpoint dict of :mod:`sgtool.run_folder` for the current state."""
+        names = self.sequence.class_names if self.semantics.enabled else None
+        colors = None
+        if names and self.sequence.classes is not None and self.sequence.classes.colors:
+            colors = [tuple(int(x) for x in c) for c in self.sequence.classes.colors]
+        d = self.cfg.data
+        c2w = np.stack(self.poses) if self.poses else np.zeros((0, 4, 4))
+        return {
+            "version": __version__,
+            "map": self.gmap.state_dict(),
+            "c2w": c2w,
+            "timestamps": list(self.timestamps),
+            "keyframes": [kf.frame_index for kf in self.keyframes],
+            "classifier": None
+            if self.classifier is None
+            else {k: v.detach().cpu() for k, v in self.classifier.state_dict().items()},
+            "class_names": names,
+            "class_colors": colors,
+            "camera": self.camera.to_dict(),
+            "next_frame": self.next_frame,
+            "config": self.cfg.to_dict(),
+            "sequence": {
+                "path": str(self.sequence.path),
+                "format": self.sequence_format,
+                "name": self.sequence.name,
+                "start": d.start,
+                "stride": d.stride,
+                "downscale": d.downscale,
+                "crop": d.crop,
+                "max_frames": d.max_frames,
+                "source_indices": self.source_ids[: len(self.poses)],
+            },
+            "extra": {
+                "holdout": [i for i in self.holdout if i < len(self.poses)],
+                "frame_stats": [vars(s).copy() for s in self.stats],
+                "track_losses": list(self.track_losses),
+                "gt_c2w": [None if g is None else g.copy() for g in self.gt_poses],
+                "scene_radius": self.scene_radius,
+                "ba_seconds": self.ba_seconds,
+                "elapsed_s": self.elapsed,
+                "initialised": self.initialised,
+                "backend": self.backend,
+                "semantics": self.cfg.semantics.source,
+                "prototypes": None
+                if self.semantics.prototypes is None
+                else self.semantics.prototypes.cpu(),
+                "rng": {"scheme": "numpy default_rng([seed, frame_index])", "seed": self.cfg.seed},
+                "keyframe_c2w": [kf.c2w.detach().cpu() for kf in self.keyframes],
+            },
+        }
+
+    def save_checkpoint(self, run_dir: Path) -> Path:
+        from sgtool.run_folder import save_checkpoint
+
+        return save_checkpoint(Path(run_dir), self.checkpoint_state())
+
+    def load_checkpoint(self, ck: dict[str, Any]) -> None:
+        """Restore the state saved by :meth:`checkpoint_state` (keyframe images are reloaded
+        from the sequence)."""
+        try:
+            ex = ck["extra"]
+            self.gmap = GaussianMap.from_state_dict(ck["map"]).to(self.device)
+            if self.classifier is not None and ck.get("classifier") is not None:
+                self.classifier.load_state_dict(ck["classifier"])
+            c2w = np.asarray(ck["c2w"], dtype=np.float64).reshape(-1, 4, 4)
+            self.poses = [p.copy() for p in c2w]
+            self.timestamps = [float(t) for t in ck["timestamps"]]
+            self.gt_poses = [None if g is None else np.asarray(g) for g in ex["gt_c2w"]]
+            self.stats = [FrameStats(**s) for s in ex["frame_stats"]]
+            self.track_losses = [float(x) for x in ex["track_losses"]]
+            self.scene_radius = float(ex["scene_radius"])
+            self.ba_seconds = float(ex["ba_seconds"])
+            self.elapsed = float(ex["elapsed_s"])
+            self.initialised = bool(ex["initialised"])
+            self.next_frame = int(ck["next_frame"])
+            kf_c2w = ex.get("keyframe_c2w")
+            self.keyframes = []
+            for j, idx in enumerate(ck["keyframes"]):
+                kf = self._keyframe_of(self.load_frame(int(idx)), self.poses[int(idx)])
+                if kf_c2w is not None:
+                    kf.c2w = kf_c2w[j].to(self.device).float().clone()
+                self.keyframes.append(kf)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RunFolderError(
+                f"checkpoint cannot be resumed ({exc}); start a fresh run"
+            ) from exc
+        if len(self.poses) != self.next_frame:
+            raise RunFolderError(
+                "checkpoint is inconsistent (poses vs next_frame); start a fresh run"
+            )
+
+    # results ----------------------------------------------------------------------------
+    def estimated_c2w(self) -> np.ndarray:
+        return np.stack(self.poses) if self.poses else np.zeros((0, 4, 4))
+
+    def gt_c2w(self) -> np.ndarray | None:
+        """[T, 4, 4] ground truth when every processed frame has it, else None."""
+        if not self.gt_poses or any(g is None for g in self.gt_poses):
+            return None
+        return np.stack(self.gt_poses)
+
+    def feature_target_of(self, labels: torch.Tensor) -> torch.Tensor:
+        return feature_targets(labels, self.semantics.prototypes)

@@ -1,0 +1,149 @@
+"""The SLAM loop on a tiny analytic box scene: tracking bound, bad frames, resume equality."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sgtool.config import load_config
+from sgtool.run_folder import load_checkpoint_dict, load_run
+from sgtool.slam.pipeline import SlamPipeline
+
+_spec = importlib.util.spec_from_file_location(
+    "box_scene", Path(__file__).with_name("box_scene.py")
+)
+box_scene = importlib.util.module_from_spec(_spec)
+sys.modules["box_scene"] = box_scene
+_spec.loader.exec_module(box_scene)
+
+TINY = [
+    "device=cpu",
+    "render.backend=reference",
+    "data.downscale=1.0",
+    "tracking.iterations=10",
+    "mapping.iterations=3",
+    "mapping.first_iterations=8",
+    "keyframes.every=2",
+    "checkpoint.every=0",
+]
+
+
+@pytest.fixture
+def one_thread():
+    """The reference backend's backward accumulates in a thread-dependent order; bitwise
+    equality (resume) is promised per thread count, so pin one thread here."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _pipeline(n=5, extra=(), **kw) -> SlamPipeline:
+    seq = box_scene.BoxSequence(n=n, width=32, height=24, **kw)
+    return SlamPipeline(load_config(None, TINY + list(extra)), seq)
+
+
+@pytest.mark.slow
+def test_tracks_tiny_box_and_writes_checkpoint(tmp_path):
+    p = _pipeline(n=4)
+    p.run(tmp_path)
+    assert len(p.poses) == 4 and p.next_frame == 4
+    err = [np.linalg.norm(p.poses[i][:3, 3] - p.gt_poses[i][:3, 3]) for i in range(4)]
+    assert err[0] == 0.0  # anchored at ground truth
+    assert max(err) < 0.03  # 1 cm/frame motion, 32x24 pixels: within 3 cm
+    run = load_run(tmp_path)
+    assert run.c2w.shape == (4, 4, 4) and run.next_frame == 4
+    assert run.class_names == [f"wall{i}" for i in range(6)]
+    assert run.keyframes == [0, 2]
+    assert len(run.map) == len(p.gmap) > 0
+    np.testing.assert_array_equal(run.c2w, np.stack(p.poses))
+
+
+@pytest.mark.slow
+def test_bad_depth_frame_is_skipped_not_nan():
+    p = _pipeline(n=4, bad_frames=(2,))
+    p.run()
+    st = p.stats[2]
+    assert st.skipped and not st.mapped and "no valid depth" in st.warnings[0]
+    for v in p.gmap.params.values():
+        assert bool(torch.isfinite(v).all())
+    assert np.isfinite(np.stack(p.poses)).all()
+    # skipped frame got the constant-velocity guess from frames 0 and 1
+    np.testing.assert_allclose(p.poses[2], p.poses[1] @ np.linalg.inv(p.poses[0]) @ p.poses[1])
+
+
+@pytest.mark.slow
+def test_holdout_frames_are_never_mapped_or_keyframes(tmp_path):
+    p = _pipeline(n=5, extra=["eval.holdout_every=2", "keyframes.every=1"])
+    p.run(tmp_path)
+    assert p.holdout == [2, 4]
+    assert [kf.frame_index for kf in p.keyframes] == [0, 1, 3]
+    assert not p.stats[2].mapped and p.stats[3].mapped
+    assert load_checkpoint_dict(tmp_path)["extra"]["holdout"] == [2, 4]
+
+
+@pytest.mark.slow
+def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread):
+    ref = _pipeline(n=5)
+    ref.run()
+
+    p = _pipeline(n=5)
+    calls = {"n": 0}
+    orig = p.mapper.optimize
+
+    def flaky(*a, **k):  # Ctrl-C in the middle of mapping frame 3
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return orig(*a, **k)
+
+    monkeypatch.setattr(p.mapper, "optimize", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        p.run(tmp_path)
+    ck = load_checkpoint_dict(tmp_path)
+    assert ck["next_frame"] == 3 and np.asarray(ck["c2w"]).shape == (3, 4, 4)
+
+    q = _pipeline(n=5)
+    q.load_checkpoint(ck)
+    q.run(tmp_path)
+    np.testing.assert_array_equal(np.stack(q.poses), np.stack(ref.poses))
+    for k in ref.gmap.params:
+        assert torch.equal(q.gmap.params[k], ref.gmap.params[k])
+    assert torch.equal(q.classifier.weight, ref.classifier.weight)
+
+
+@pytest.mark.slow
+def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch):
+    """A fake BA that moves the last keyframe by 1 cm: keyframe poses are copied into the
+    trajectory and the later non-keyframe frames move with the last keyframe."""
+    import types
+
+    calls, pre = [], []
+
+    def fake_bundle_adjust(gmap, keyframes, camera, cfg, *, classifier, backend, device):
+        calls.append([kf.frame_index for kf in keyframes])
+        pre.extend(q.copy() for q in p.poses)
+        new = keyframes[-1].c2w.clone()
+        new[0, 3] += 0.01
+        keyframes[-1].set_c2w(new)
+        return {"seconds": 0.0}
+
+    fake = types.ModuleType("sgtool.slam.bundle_adjustment")
+    fake.bundle_adjust = fake_bundle_adjust
+    monkeypatch.setitem(sys.modules, "sgtool.slam.bundle_adjustment", fake)
+    p = _pipeline(n=4, extra=["ba.enabled=true", "ba.every=3", "keyframes.every=2"])
+    for i in range(3):
+        p.step(p.load_frame(i))
+    st = p.step(p.load_frame(3))  # BA runs at i = 3 with keyframes 0 and 2
+    assert calls == [[0, 2]] and p.ba_seconds > 0 and not st.keyframe
+    assert p.poses[2][0, 3] == pytest.approx(pre[2][0, 3] + 0.01, abs=1e-6)
+    np.testing.assert_allclose(p.poses[0], pre[0])
+    np.testing.assert_allclose(p.poses[2], p.keyframes[-1].c2w.double().numpy(), atol=1e-7)
+    # frame 3 (after the last keyframe) moved by the same correction
+    delta = p.poses[2] @ np.linalg.inv(pre[2])
+    np.testing.assert_allclose(p.poses[3], delta @ pre[3], atol=1e-6)
