@@ -1,4 +1,4 @@
-"""`sgtool demo`: synthesise a small room, run SLAM on it and print a summary table."""
+"""`sgtool demo`: synthesise a small room, run SLAM, export the map, compare it with the GT mesh."""
 
 from __future__ import annotations
 
@@ -19,7 +19,11 @@ def demo(
     frames: Annotated[int, typer.Option(help="Frames to synthesise and track.")] = 20,
     seed: Annotated[int, typer.Option(help="Seed of the synthetic room.")] = 7,
 ) -> None:
-    """Synthesise a room (`sgtool synth`), run `sgtool slam` on it, print the metrics."""
+    """Synthesise a room, run SLAM on it, export the map (PLY + mesh), compare with the GT mesh.
+
+    The same as running `sgtool synth`, `sgtool slam`, `sgtool export --format ply`,
+    `sgtool export --format mesh` and `sgtool compare --align trajectory` by hand.
+    """
     from sgtool.commands.slam import build_config, print_summary, run_slam
     from sgtool.errors import ConfigError
     from sgtool.render import resolve_backend
@@ -49,8 +53,24 @@ def demo(
 
         shutil.rmtree(run)
     run_dir, metrics = run_slam(scene, run, cfg)
-    print_summary(metrics, run_dir, title="sgtool demo")
-    console.print(f"total {time.perf_counter() - t0:.0f} s; run folder {run_dir}")
+    print_summary(metrics, run_dir, title="sgtool demo: SLAM")
+
+    from sgtool.cli import app as root_app
+
+    for fmt in ("ply", "mesh"):
+        root_app(["export", str(run_dir), "--format", fmt], standalone_mode=False)
+    # trajectory alignment: the mesh is compared in the frame ATE is computed in
+    root_app(
+        ["compare", str(run_dir), "--gt", str(scene / "mesh.ply"), "--align", "trajectory"],
+        standalone_mode=False,
+    )
+    console.print(
+        f"note: completion and recall cover the whole room, of which {frames} frames see a part"
+    )
+    console.print(
+        f"demo done in {time.perf_counter() - t0:.0f} s: scene {scene}, run folder {run_dir}, "
+        f"exports in {run_dir / 'export'}, comparison in {run_dir / 'compare' / 'compare.json'}"
+    )
 
 
 def register(app: typer.Typer) -> None:
