@@ -106,13 +106,17 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
 def load_checkpoint_dict(run_dir: Path) -> dict[str, Any]:
     path = Path(run_dir) / CHECKPOINT
     if not Path(run_dir).is_dir():
-        raise RunFolderError(f"{run_dir}: no such run folder; pass the --out folder of `sgtool slam`")
+        raise RunFolderError(
+            f"{run_dir}: no such run folder; pass the --out folder of `sgtool slam`"
+        )
     if not path.is_file():
         raise RunFolderError(f"{path}: missing; run `sgtool slam ... --out {run_dir}` first")
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise RunFolderError(f"{path}: unreadable checkpoint ({exc}); re-run `sgtool slam`") from exc
+        raise RunFolderError(
+            f"{path}: unreadable checkpoint ({exc}); re-run `sgtool slam`"
+        ) from exc
 
 
 def load_run(run_dir: str | Path) -> Run:
@@ -152,7 +156,9 @@ def newest_run(runs_root: Path = Path("runs")) -> Path:
     """The most recently modified run folder (with a checkpoint) under ``runs_root``."""
     cands = [p for p in Path(runs_root).glob("*") if (p / CHECKPOINT).is_file()]
     if not cands:
-        raise RunFolderError(f"no run folders with a checkpoint under {runs_root}/; pass RUN explicitly")
+        raise RunFolderError(
+            f"no run folders with a checkpoint under {runs_root}/; pass RUN explicitly"
+        )
     return max(cands, key=lambda p: (p / CHECKPOINT).stat().st_mtime)
 
 
@@ -163,8 +169,8 @@ def write_tum_trajectory(path: Path, timestamps: list[float], c2w: np.ndarray) -
     c2w = np.asarray(c2w, dtype=np.float64)
     q = matrix_to_quaternion(torch.from_numpy(c2w[:, :3, :3])).numpy()  # w x y z
     lines = [
-        f"{t:.6f} {p[0, 3]:.9f} {p[1, 3]:.9f} {p[2, 3]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f} {qq[0]:.9f}"
-        for t, p, qq in zip(timestamps, c2w, q)
+        f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*p[:3, 3], qq[1], qq[2], qq[3], qq[0]))
+        for t, p, qq in zip(timestamps, c2w, q, strict=True)
     ]
     atomic_write_text(path, "\n".join(lines) + "\n")
 

@@ -32,7 +32,9 @@ class GaussianMap:
         n = params["means"].shape[0]
         for k in PARAM_NAMES:
             if params[k].shape[0] != n:
-                raise ValueError(f"GaussianMap parameter {k} has {params[k].shape[0]} rows, not {n}")
+                raise ValueError(
+                    f"GaussianMap parameter {k} has {params[k].shape[0]} rows, not {n}"
+                )
         self.params = {k: params[k] for k in PARAM_NAMES}
 
     # construction -------------------------------------------------------------------------
@@ -131,7 +133,9 @@ class GaussianMap:
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Tensor]) -> GaussianMap:
-        return cls({k: state[k].float() if state[k].is_floating_point() else state[k] for k in PARAM_NAMES})
+        return cls(
+            {k: state[k].float() if state[k].is_floating_point() else state[k] for k in PARAM_NAMES}
+        )
 
     def save(self, path: str | Path) -> None:
         torch.save(self.state_dict(), path)
