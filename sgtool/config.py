@@ -68,6 +68,8 @@ class TrackingConfig:
     min_pixels: int = 100  # fewer usable pixels -> fall back to silhouette > 0.5
     normalize_depth: bool = True  # compare depth / silhouette (removes the 1 - Sil shrink)
     constant_velocity: bool = True  # initialise with the previous relative motion
+    no_velocity_passes: int = 1  # frame 1 (no motion estimate yet): tracking passes, each
+    # restarting at the previous pass's pose with a freshly selected pixel set
     max_jump_m: float = 0.3  # pose farther than this from the initial guess = failure
     max_jump_deg: float = 20.0  # rotation farther than this from the guess = failure
     explode_factor: float = 20.0  # loss above this x the running median = failure
@@ -349,6 +351,7 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.data.max_frames >= 0, "data.max_frames must be >= 0 (0 = all)"),
         (cfg.render.backend in BACKENDS, f"render.backend must be one of {', '.join(BACKENDS)}"),
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
+        (cfg.tracking.no_velocity_passes >= 1, "tracking.no_velocity_passes must be >= 1"),
         (cfg.mapping.every >= 1, "mapping.every must be >= 1"),
         (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
         (cfg.keyframes.every >= 1, "keyframes.every must be >= 1"),

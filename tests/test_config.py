@@ -62,6 +62,8 @@ def test_bad_values_and_recipes(tmp_path):
         load_config("synthetc")
     with pytest.raises(ConfigError, match="render.backend must be one of"):
         load_config(None, ["render.backend=fast"])
+    with pytest.raises(ConfigError, match="tracking.no_velocity_passes must be >= 1"):
+        load_config(None, ["tracking.no_velocity_passes=0"])
     bad = tmp_path / "bad.toml"
     bad.write_text("[mapping]\nitterations = 3\n")
     with pytest.raises(ConfigError, match=r"bad\.toml.*mapping\.itterations.*mapping\.iterations"):

@@ -209,6 +209,15 @@ class SlamPipeline:
             res = self.tracker.track(
                 self.gmap, frame.rgb, frame.depth, torch.from_numpy(guess), reference_loss=ref
             )
+            passes = self.cfg.tracking.no_velocity_passes if len(self.poses) < 2 else 1
+            for _ in range(passes - 1):  # the static guess may be far: re-pick the pixels
+                if res.failed:
+                    break
+                again = self.tracker.track(self.gmap, frame.rgb, frame.depth, res.c2w, ref)
+                if again.failed:
+                    break
+                again.initial_loss = res.initial_loss
+                res = again
             st.track_loss, st.track_initial_loss = res.loss, res.initial_loss
             if res.failed:
                 msg = (
@@ -291,17 +300,17 @@ class SlamPipeline:
         """Call ``bundle_adjust`` (given the whole SlamConfig; it reads ``.ba``, ``.mapping``
         and ``.render``) and keep the trajectory consistent.
 
-        Keyframe poses after BA are copied into ``self.poses``. Non-keyframe frames after the
-        last keyframe are moved with that keyframe's correction ``new_k @ old_k^-1``, so the next
-        constant-velocity guess uses the corrected motion relative to the last keyframe.
+        Keyframe poses after BA are copied into ``self.poses``. Every non-keyframe frame is moved
+        with the correction ``new_k @ old_k^-1`` of the newest keyframe before it (its pose
+        relative to that keyframe is kept), so the trajectory stays consistent with the adjusted
+        keyframes and the next constant-velocity guess uses the corrected motion.
         """
         try:
             from sgtool.slam.bundle_adjustment import bundle_adjust
         except ImportError as exc:
             log.warning("bundle adjustment is enabled but unavailable (%s); skipped", exc)
             return
-        last = self.keyframes[-1]
-        old_last = last.c2w.detach().double().cpu().numpy()
+        old_kf = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in self.keyframes}
         t0 = time.perf_counter()
         bundle_adjust(
             self.gmap, self.keyframes, self.camera, self.cfg, classifier=self.classifier,
@@ -310,12 +319,13 @@ class SlamPipeline:
         self.ba_seconds += time.perf_counter() - t0
         for k, v in self.gmap.params.items():
             self.gmap.params[k] = v.detach()
-        for kf in self.keyframes:
-            self.poses[kf.frame_index] = kf.c2w.detach().double().cpu().numpy()
-        delta = self.poses[last.frame_index] @ np.linalg.inv(old_last)
-        kf_ids = {kf.frame_index for kf in self.keyframes}
-        for j in range(last.frame_index + 1, len(self.poses)):
-            if j not in kf_ids:
+        new_kf = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in self.keyframes}
+        delta = np.eye(4)
+        for j in range(min(old_kf), len(self.poses)):
+            if j in new_kf:
+                self.poses[j] = new_kf[j]
+                delta = new_kf[j] @ np.linalg.inv(old_kf[j])
+            else:
                 self.poses[j] = delta @ self.poses[j]
 
     def run(
