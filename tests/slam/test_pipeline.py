@@ -119,8 +119,8 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_
 
 @pytest.mark.slow
 def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch):
-    """A fake BA that moves the last keyframe by 1 cm: keyframe poses are copied into the
-    trajectory and the later non-keyframe frames move with the last keyframe."""
+    """A fake BA that moves the last keyframe by 1 cm and the first by 2 cm: keyframe poses are
+    copied into the trajectory and every non-keyframe frame moves with the keyframe before it."""
     import types
 
     calls, pre = [], []
@@ -131,6 +131,9 @@ def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch):
         new = keyframes[-1].c2w.clone()
         new[0, 3] += 0.01
         keyframes[-1].set_c2w(new)
+        first = keyframes[0].c2w.clone()
+        first[1, 3] += 0.02
+        keyframes[0].set_c2w(first)
         return {"seconds": 0.0}
 
     fake = types.ModuleType("sgtool.slam.bundle_adjustment")
@@ -142,7 +145,11 @@ def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch):
     st = p.step(p.load_frame(3))  # BA runs at i = 3 with keyframes 0 and 2
     assert calls == [[0, 2]] and p.ba_seconds > 0 and not st.keyframe
     assert p.poses[2][0, 3] == pytest.approx(pre[2][0, 3] + 0.01, abs=1e-6)
-    np.testing.assert_allclose(p.poses[0], pre[0])
+    assert p.poses[0][1, 3] == pytest.approx(pre[0][1, 3] + 0.02, abs=1e-6)
+    # frame 1 (between keyframes 0 and 2) moved by keyframe 0's correction
+    delta0 = p.poses[0] @ np.linalg.inv(pre[0])
+    np.testing.assert_allclose(p.poses[1], delta0 @ pre[1], atol=1e-6)
+    assert not np.allclose(p.poses[1], pre[1])
     np.testing.assert_allclose(p.poses[2], p.keyframes[-1].c2w.double().numpy(), atol=1e-7)
     # frame 3 (after the last keyframe) moved by the same correction
     delta = p.poses[2] @ np.linalg.inv(pre[2])
