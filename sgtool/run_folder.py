@@ -25,6 +25,7 @@ The checkpoint is a dict (torch.save) with these keys:
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -199,6 +200,21 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     c2w[:, :3, :3] = quaternion_to_matrix(q).numpy()
     c2w[:, :3, 3] = a[:, 1:4]
     return a[:, 0], c2w
+
+
+def json_safe(v: Any) -> Any:
+    """Recursively make ``v`` strict JSON: NaN/inf -> None, numpy scalars/arrays -> Python."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {str(k): json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [json_safe(x) for x in v]
+    if isinstance(v, np.generic):
+        return json_safe(v.item())
+    if isinstance(v, np.ndarray):
+        return json_safe(v.tolist())
+    return v
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -47,7 +47,7 @@ from sgtool.eval.views import (
     open_run_sequence,
     render_view,
 )
-from sgtool.run_folder import Run, load_run
+from sgtool.run_folder import Run, json_safe, load_run
 
 log = logging.getLogger(__name__)
 
@@ -355,20 +355,6 @@ def evaluate_run(
     return EvalResult(metrics, per_frame, samples, names, palette, traj, warnings)
 
 
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, np.generic):
-        return _json_safe(v.item())
-    if isinstance(v, np.ndarray):
-        return _json_safe(v.tolist())
-    return v
-
-
 def write_metrics(run_dir: str | Path, result: EvalResult) -> Path:
     """Merge ``result.metrics`` into RUN/metrics.json (existing keys kept; atomic write)."""
     import json
@@ -385,6 +371,6 @@ def write_metrics(run_dir: str | Path, result: EvalResult) -> Path:
             raise RunFolderError(
                 f"{path}: not valid JSON ({exc}); delete it and re-run `sgtool eval`"
             ) from exc
-    old.update(_json_safe(result.metrics))
+    old.update(json_safe(result.metrics))
     write_json(path, old)
     return path

@@ -323,7 +323,7 @@ def write_comparison(
     from pathlib import Path
 
     from sgtool.export.meshio import write_mesh_ply
-    from sgtool.run_folder import write_json
+    from sgtool.run_folder import json_safe, write_json
 
     out_dir = Path(out_dir)
     metrics, arrays = compare_meshes(pred, gt, samples=samples, threshold=threshold, seed=seed)
@@ -337,16 +337,5 @@ def write_comparison(
         "completion": str(comp_path),
         "legend": heatmap_legend(threshold),
     }
-    write_json(out_dir / "compare.json", _json_safe(metrics))
+    write_json(out_dir / "compare.json", json_safe(metrics))
     return metrics
-
-
-def _json_safe(obj):
-    """NaN -> None recursively (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return None if obj != obj else obj
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    return obj

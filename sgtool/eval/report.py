@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from sgtool.eval.protocol import EvalResult, _json_safe
+from sgtool.eval.protocol import EvalResult
 from sgtool.eval.views import colorize_labels
-from sgtool.run_folder import atomic_write_bytes, atomic_write_text
+from sgtool.run_folder import atomic_write_bytes, atomic_write_text, json_safe
 
 
 def _plt():
@@ -217,7 +217,7 @@ def write_report(run_dir: str | Path, result: EvalResult) -> Path:
         "grid.png": plot_grid(result, out / "grid.png"),
     }
     atomic_write_text(
-        out / "per_frame.json", json.dumps(_json_safe(result.per_frame), indent=1) + "\n"
+        out / "per_frame.json", json.dumps(json_safe(result.per_frame), indent=1) + "\n"
     )
     m = result.metrics
     lines = [f"# sgtool eval report: {Path(run_dir).name}", ""]

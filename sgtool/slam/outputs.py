@@ -3,27 +3,14 @@
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sgtool.run_folder import atomic_write_text, write_json, write_tum_trajectory
+from sgtool.run_folder import atomic_write_text, json_safe, write_json, write_tum_trajectory
 
 log = logging.getLogger(__name__)
-
-
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, np.generic):
-        return _json_safe(v.item())
-    return v
 
 
 def write_config(run_dir: Path, pipeline) -> None:
@@ -47,7 +34,7 @@ def write_outputs(run_dir: Path, pipeline, metrics: dict[str, Any]) -> dict[str,
     run_dir = Path(run_dir)
     write_config(run_dir, pipeline)
     write_trajectories(run_dir, pipeline)
-    public = _json_safe({k: v for k, v in metrics.items() if not k.startswith("_")})
+    public = json_safe({k: v for k, v in metrics.items() if not k.startswith("_")})
     write_json(run_dir / "metrics.json", public)
     try:
         from sgtool.slam.plots import write_plots
