@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -98,3 +100,10 @@ def c2w_to_w2c(c2w: Tensor) -> Tensor:
     bottom = torch.zeros(c2w.shape[:-2] + (1, 4), dtype=c2w.dtype, device=c2w.device)
     bottom[..., 0, 3] = 1
     return torch.cat([top, bottom], dim=-2)
+
+
+def rotation_angle_deg(a: Tensor, b: Tensor) -> float:
+    """Angle (degrees) of the relative rotation between two [4, 4] poses."""
+    r = a[:3, :3].T.double() @ b[:3, :3].double()
+    c = ((torch.trace(r) - 1) / 2).clamp(-1.0, 1.0)
+    return math.degrees(float(torch.arccos(c)))

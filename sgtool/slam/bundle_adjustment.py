@@ -43,7 +43,11 @@ from torch import Tensor
 from sgtool.config import BAConfig, MappingConfig
 from sgtool.errors import ConfigError
 from sgtool.geometry.camera import Camera
-from sgtool.geometry.se3 import c2w_to_w2c, pose_from_quaternion_translation
+from sgtool.geometry.se3 import (
+    c2w_to_w2c,
+    pose_from_quaternion_translation,
+    rotation_angle_deg,
+)
 from sgtool.geometry.warp import backproject, warp_to
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import render
@@ -351,10 +355,9 @@ def bundle_adjust(
             new = c2w0[k] @ _delta_pose(best_q[k], best_t[k])
             kf = window[k]
             dt = (new[:3, 3] - c2w0[k][:3, 3]).norm()
-            cos = ((new[:3, :3].T @ c2w0[k][:3, :3]).diagonal().sum() - 1) / 2
             stats["max_pose_change_cm"] = max(stats["max_pose_change_cm"], float(dt) * 100)
             stats["max_pose_change_deg"] = max(
-                stats["max_pose_change_deg"], math.degrees(math.acos(float(cos.clamp(-1, 1))))
+                stats["max_pose_change_deg"], rotation_angle_deg(new, c2w0[k])
             )
             kf.c2w.copy_(new.to(device=kf.c2w.device, dtype=kf.c2w.dtype))
         if best_map is not None:

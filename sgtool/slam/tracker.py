@@ -18,7 +18,11 @@ from torch import Tensor
 
 from sgtool.config import TrackingConfig
 from sgtool.geometry.camera import Camera
-from sgtool.geometry.se3 import matrix_to_quaternion, pose_from_quaternion_translation
+from sgtool.geometry.se3 import (
+    matrix_to_quaternion,
+    pose_from_quaternion_translation,
+    rotation_angle_deg,
+)
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import render
 from sgtool.slam.losses import tracking_loss
@@ -32,13 +36,6 @@ class TrackResult:
     iterations: int
     failed: bool = False
     reason: str = ""
-
-
-def rotation_angle_deg(a: Tensor, b: Tensor) -> float:
-    """Angle (degrees) of the relative rotation between two [4, 4] poses."""
-    r = a[:3, :3].T.double() @ b[:3, :3].double()
-    c = ((torch.trace(r) - 1) / 2).clamp(-1.0, 1.0)
-    return math.degrees(float(torch.arccos(c)))
 
 
 class Tracker:

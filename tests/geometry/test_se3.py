@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from sgtool.geometry.se3 import (
@@ -46,3 +47,14 @@ def test_inverse_and_gradient_of_pose():
     assert torch.autograd.gradcheck(
         lambda q, t: c2w_to_w2c(pose_from_quaternion_translation(q, t)), (q, t)
     )
+
+
+def test_rotation_angle_between_poses():
+    from sgtool.geometry.se3 import rotation_angle_deg
+
+    q = torch.tensor([math.cos(math.radians(10)), 0.0, math.sin(math.radians(10)), 0.0])
+    a = pose_from_quaternion_translation(q, torch.zeros(3))
+    b = torch.eye(4)
+    assert rotation_angle_deg(a, b) == pytest.approx(20.0, abs=1e-4)
+    assert rotation_angle_deg(b, a) == pytest.approx(20.0, abs=1e-4)
+    assert rotation_angle_deg(a, a) == pytest.approx(0.0, abs=1e-4)
