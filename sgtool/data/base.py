@@ -41,6 +41,28 @@ class FrameFiles:
     labels: Path | None = None
 
 
+def numbered_entries(
+    ids: list[int],
+    rgbs: dict[int, Path],
+    depths: dict[int, Path],
+    poses: list[np.ndarray],
+    labels: dict[int, Path],
+    fps: float = 30.0,
+) -> list[FrameFiles]:
+    """Entries of formats whose files are numbered: frame k has pose line k (if present)."""
+    return [
+        FrameFiles(
+            rgb=rgbs[k],
+            depth=depths[k],
+            timestamp=k / fps,
+            source_index=k,
+            c2w=poses[k] if k < len(poses) else None,
+            labels=labels.get(k),
+        )
+        for k in ids
+    ]
+
+
 def check_selection(start: int, stop: int | None, stride: int, downscale: float, crop: int) -> None:
     """Validate frame-range and image options (ConfigError with the fix)."""
     if start < 0:

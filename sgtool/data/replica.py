@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from sgtool.data.base import FileSequence, FrameFiles, check_counts
+from sgtool.data.base import FileSequence, check_counts, numbered_entries
 from sgtool.data.io import read_classes, read_json, read_matrix_lines
 from sgtool.errors import DataError
 from sgtool.geometry.camera import Camera
@@ -148,17 +148,7 @@ def open_replica(path: Path, **options) -> ReplicaSequence:
         label_ignore = ignore or DEFAULT_LABEL_IGNORE
     if labels and set(labels) != set(ids):
         warnings.append(f"{results} has label images for {len(labels)} of {len(ids)} frames")
-    entries = [
-        FrameFiles(
-            rgb=rgbs[k],
-            depth=depths[k],
-            timestamp=k / 30.0,
-            source_index=k,
-            c2w=poses[k] if k < len(poses) else None,
-            labels=labels.get(k),
-        )
-        for k in ids
-    ]
+    entries = numbered_entries(ids, rgbs, depths, poses, labels)
     seq = ReplicaSequence(
         scene, camera, entries, scale, label_ignore=label_ignore, name=scene.name, **options
     )

@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from sgtool.data.base import FileSequence, FrameFiles, check_counts
+from sgtool.data.base import FileSequence, check_counts, numbered_entries
 from sgtool.data.io import read_classes, read_depth, read_matrix_lines
 from sgtool.errors import DataError
 from sgtool.geometry.camera import Camera
@@ -86,17 +86,7 @@ def open_replica_semnerf(path: Path, **options) -> ReplicaSemNerfSequence:
         warnings.append("no traj_w_c.txt; the sequence has no ground-truth poses")
     elif len(poses) < ids[-1] + 1:
         warnings.append(f"{traj} has {len(poses)} poses for frames up to {ids[-1]}")
-    entries = [
-        FrameFiles(
-            rgb=rgbs[i],
-            depth=depths[i],
-            timestamp=i / 30.0,
-            source_index=i,
-            c2w=poses[i] if i < len(poses) else None,
-            labels=labels.get(i),
-        )
-        for i in ids
-    ]
+    entries = numbered_entries(ids, rgbs, depths, poses, labels)
     seq = ReplicaSemNerfSequence(path, camera, entries, scale, label_ignore=LABEL_IGNORE, **options)
     if (path / "classes.json").is_file():
         seq.classes, _ = read_classes(path / "classes.json")
