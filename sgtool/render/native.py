@@ -1,11 +1,14 @@
 """Native CPU backend: a multithreaded C++ tile rasterizer with forward and backward.
 
-The projection stays in torch (:func:`sgtool.render.projection.project_gaussians`, so autograd
-carries gradients to means, radii and the pose); the C++ kernel in ``render/native/rasterize.cpp``
-composites the depth-sorted screen-space Gaussians (rgb, features and depth as one channel
-matrix, plus the silhouette) and its backward returns gradients for centres, sigmas,
-opacities and channels. The math contract is :mod:`sgtool.render.types`, identical to
-:func:`sgtool.render.dense.render_dense`.
+torch computes the camera-frame centres ``w2c @ means`` (one matrix product, so autograd
+carries gradients on to the means and the pose, and the values are bitwise those of
+:func:`sgtool.render.projection.project_gaussians`); the C++ kernel in
+``render/native/rasterize.cpp`` does the rest in one call: projection, culling, depth sort,
+tile binning and compositing of rgb, features and depth (one channel matrix) plus the
+silhouette. Its backward returns gradients for the camera-frame centres, radii, opacities and
+channels; what it needs is kept in C between the two calls (a handle owned by the autograd
+graph), so the backward neither re-sorts nor re-bins. The math contract is
+:mod:`sgtool.render.types`, identical to :func:`sgtool.render.dense.render_dense`.
 
 The kernel is plain C++ with a C ABI, loaded with :mod:`ctypes`: building needs only a C++
 compiler (no Python or torch headers). It is compiled once, on first use or by
@@ -36,7 +39,6 @@ from torch.autograd.function import once_differentiable
 
 from sgtool.errors import ConfigError
 from sgtool.geometry.camera import Camera
-from sgtool.render.projection import project_gaussians
 from sgtool.render.types import RenderOutput
 
 __all__ = ["build", "is_available", "library_path", "render_native"]
@@ -45,7 +47,7 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).resolve().parent / "native" / "rasterize.cpp"
 #: C ABI version the Python side expects (sg_abi_version() in rasterize.cpp)
-ABI_VERSION = 4
+ABI_VERSION = 6
 #: compiler flags; no FMA contraction, so the AVX2 and scalar paths give bitwise equal results
 BASE_FLAGS = (
     "-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off"
@@ -146,8 +148,11 @@ def _bind(path: Path) -> ctypes.CDLL:
         fwd.argtypes = [i64, i64, i64, i64] + [ptr] * 13 + [i64]
         fwd.restype = ctypes.c_int
         bwd = getattr(lib, f"sg_backward_{suffix}")
-        bwd.argtypes = [i64, i64, i64, i64] + [ptr] * 7 + [i64] + [ptr] * 10 + [i64]
+        bwd.argtypes = [ptr] * 10 + [i64]
         bwd.restype = ctypes.c_int
+        release = getattr(lib, f"sg_release_{suffix}")
+        release.argtypes = [ptr]
+        release.restype = None
     return lib
 
 
@@ -198,56 +203,79 @@ def _check(rc: int, what: str) -> None:
         raise RuntimeError(f"native renderer: {what} failed (code {rc})")
 
 
-class _Composite(torch.autograd.Function):
-    """Cull-sort-pack + tile compositing of projected Gaussians -> (image [H, W, 3+F+1], sil)."""
+class _Frame:
+    """Owns the kernel's per-render state (packed Gaussians, tile bins, final transmittance and
+    last contributor per pixel) between a forward and its backward; freed with the graph."""
+
+    def __init__(self, lib: ctypes.CDLL, handle: int, suffix: str) -> None:
+        self.handle = handle
+        self._release = getattr(lib, f"sg_release_{suffix}")
+
+    def __del__(self) -> None:
+        if self.handle:
+            self._release(self.handle)
+            self.handle = 0
+
+
+class _Render(torch.autograd.Function):
+    """Project (camera-frame centres -> pixels), cull, sort, bin and composite ->
+    (rgb, features, depth, silhouette, radii_px, visible); differentiable in p_cam, radii, rgb,
+    opacity and features."""
 
     @staticmethod
-    def forward(ctx, uv, sigma, depth, opacity, rgb, features, visible, height, width):  # type: ignore[override]
+    def forward(ctx, p_cam, radii, rgb, opacity, features, camera, near):  # type: ignore[override]
         lib = _library()
         if lib is None:
             raise RuntimeError(f"native renderer unavailable: {_state['error']}")
-        uv, sigma, depth, opacity, rgb, features = (
-            t.contiguous() for t in (uv, sigma, depth, opacity, rgb, features)
+        p_cam, radii, rgb, opacity, features = (
+            t.contiguous() for t in (p_cam, radii, rgb, opacity, features)
         )
-        visible = visible.to(torch.uint8).contiguous()
         n, f = features.shape
-        out = uv.new_empty((height, width, 3 + f + 1))
-        sil = uv.new_empty((height, width))
-        tfinal = uv.new_empty((height, width))
-        last = torch.empty((height, width), dtype=torch.int32)
-        order = torch.empty((n,), dtype=torch.int32)
-        m = ctypes.c_int64(0)
-        fn = lib.sg_forward_f64 if uv.dtype == torch.float64 else lib.sg_forward_f32
-        rc = fn(
-            n, f, height, width,
-            _ptr(uv), _ptr(sigma), _ptr(depth), _ptr(opacity), _ptr(rgb), _ptr(features),
-            _ptr(visible), _ptr(out), _ptr(sil), _ptr(tfinal), _ptr(last), _ptr(order),
-            ctypes.addressof(m), torch.get_num_threads(),
+        h, w = camera.height, camera.width
+        dtype = p_cam.dtype
+        intrinsics = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy, near], dtype=dtype)
+        out_rgb = p_cam.new_empty((h, w, 3))
+        out_feat = p_cam.new_empty((h, w, f))
+        out_depth = p_cam.new_empty((h, w))
+        out_sil = p_cam.new_empty((h, w))
+        radii_px = p_cam.new_empty((n,))
+        visible = torch.empty((n,), dtype=torch.bool)
+        suffix = "f64" if dtype == torch.float64 else "f32"
+        keep = any(ctx.needs_input_grad[:5])
+        handle = ctypes.c_void_p(0)
+        rc = getattr(lib, f"sg_forward_{suffix}")(
+            n, f, h, w,
+            _ptr(p_cam), _ptr(radii), _ptr(rgb), _ptr(opacity), _ptr(features), _ptr(intrinsics),
+            _ptr(out_rgb), _ptr(out_feat), _ptr(out_depth), _ptr(out_sil), _ptr(radii_px),
+            _ptr(visible), ctypes.byref(handle) if keep else None, torch.get_num_threads(),
         )  # fmt: skip
         _check(rc, "forward")
-        ctx.save_for_backward(uv, sigma, depth, opacity, rgb, features, order, tfinal, last)
-        ctx.size = (height, width, m.value)
-        return out, sil
+        ctx.frame = _Frame(lib, handle.value or 0, suffix) if keep else None
+        ctx.shapes = (dtype, n, f)
+        ctx.mark_non_differentiable(radii_px, visible)
+        return out_rgb, out_feat, out_depth, out_sil, radii_px, visible
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, g_out, g_sil):  # type: ignore[override]
-        uv, sigma, depth, opacity, rgb, features, order, tfinal, last = ctx.saved_tensors
-        height, width, m = ctx.size
-        n, f = features.shape
-        g_out = g_out.to(uv.dtype).contiguous()
-        g_sil = g_sil.to(uv.dtype).contiguous()
-        grads = [torch.empty_like(t) for t in (uv, sigma, depth, opacity, rgb, features)]
+    def backward(ctx, g_rgb, g_feat, g_depth, g_sil, _g_radii_px, _g_visible):  # type: ignore[override]
+        dtype, n, f = ctx.shapes
+        g_rgb, g_feat, g_depth, g_sil = (
+            g.to(dtype).contiguous() for g in (g_rgb, g_feat, g_depth, g_sil)
+        )
+        g_pcam = torch.empty((n, 3), dtype=dtype)
+        g_radii = torch.empty((n,), dtype=dtype)
+        g_rgb_in = torch.empty((n, 3), dtype=dtype)
+        g_opacity = torch.empty((n,), dtype=dtype)
+        g_feat_in = torch.empty((n, f), dtype=dtype)
         lib = _library()
-        fn = lib.sg_backward_f64 if uv.dtype == torch.float64 else lib.sg_backward_f32
+        fn = lib.sg_backward_f64 if dtype == torch.float64 else lib.sg_backward_f32
         rc = fn(
-            n, f, height, width,
-            _ptr(uv), _ptr(sigma), _ptr(depth), _ptr(opacity), _ptr(rgb), _ptr(features),
-            _ptr(order), m, _ptr(tfinal), _ptr(last), _ptr(g_out), _ptr(g_sil),
-            *(_ptr(g) for g in grads), torch.get_num_threads(),
+            ctx.frame.handle, _ptr(g_rgb), _ptr(g_feat), _ptr(g_depth), _ptr(g_sil),
+            _ptr(g_pcam), _ptr(g_radii), _ptr(g_rgb_in), _ptr(g_opacity), _ptr(g_feat_in),
+            torch.get_num_threads(),
         )  # fmt: skip
         _check(rc, "backward")
-        return (*grads, None, None, None)
+        return g_pcam, g_radii, g_rgb_in, g_opacity, g_feat_in, None, None
 
 
 def render_native(
@@ -280,21 +308,22 @@ def render_native(
     means, radii, rgb, opacity, features, w2c = (
         t.to(work) for t in (means, radii, rgb, opacity, features, w2c)
     )
-    H, W = camera.height, camera.width  # noqa: N806
-    F = features.shape[1]  # noqa: N806
-    proj = project_gaussians(means, radii, camera, w2c, near)
-    img, sil = _Composite.apply(
-        proj.uv, proj.sigma, proj.depth, opacity, rgb, features, proj.visible, H, W
-    )  # img: [H, W, 3 + F + 1] = rgb, features, depth
+    # the one matrix product stays in torch: bitwise the p_cam of projection.py (the oracle's)
+    p_cam = means @ w2c[:3, :3].T + w2c[:3, 3]
+    out_rgb, out_feat, out_depth, sil, radii_px, visible = _Render.apply(
+        p_cam, radii, rgb, opacity, features, camera, float(near)
+    )
     if work != dtype:
-        img, sil = img.to(dtype), sil.to(dtype)
+        out_rgb, out_feat, out_depth, sil, radii_px = (
+            t.to(dtype) for t in (out_rgb, out_feat, out_depth, sil, radii_px)
+        )
     return RenderOutput(
-        rgb=img[..., :3],
-        depth=img[..., 3 + F],
+        rgb=out_rgb,
+        depth=out_depth,
         silhouette=sil,
-        features=img[..., 3 : 3 + F],
-        radii_px=proj.radii_px,
-        visible=proj.visible,
+        features=out_feat,
+        radii_px=radii_px,
+        visible=visible,
     )
 
 

@@ -96,6 +96,24 @@ def test_native_matches_dense_float32(width, height, n, seed):
     _assert_match(scene, "dense", value_atol=2e-6, grad_rel_atol=2e-5)
 
 
+@pytest.mark.parametrize("features", [1, 13, 25, 33, 45])
+def test_every_channel_width_float32(features):
+    # C = 3 + F + 1 padded to 8, 24, 32, 40, 56 floats: the unrolled AVX2 channel loops (up to
+    # 40) and the generic loop beyond
+    scene = random_test_scene(400, 45, 33, features, seed=20 + features)
+    _assert_match(scene, "dense", value_atol=2e-6, grad_rel_atol=2e-5)
+
+
+def test_no_grad_render_keeps_nothing_and_matches():
+    scene = random_test_scene(300, 37, 23, 4, seed=9)
+    with torch.no_grad():
+        out = render(*scene.inputs(), backend="native")
+    ref = render(*scene.inputs(), backend="dense")
+    assert not out.rgb.requires_grad
+    for k in OUTPUTS:
+        torch.testing.assert_close(getattr(out, k), getattr(ref, k), rtol=1e-4, atol=2e-6)
+
+
 def test_heavy_overlap_thousand_gaussians_in_one_tile():
     # 1,000 Gaussians centred inside one 16x16 tile, low opacity so many composite per pixel
     scene = random_test_scene(

@@ -6,10 +6,12 @@
 // std::thread; AVX2 row loops when compiled with -mavx2 (the same alphas, transmittances and
 // images as the scalar path, bit for bit; gradient sums are only reordered).
 //
-// Inputs are the projected Gaussians as sgtool/render/projection.py returns them (unsorted):
-// centres uv and sigmas in pixels, camera depths, opacities, rgb, features and a visibility
-// mask. One call culls the invisible ones, sorts the rest front to back (ascending depth, ties
-// by index) and packs them with their channels chan = [rgb, features, depth] (C = 3 + F + 1).
+// Input: the Gaussians' camera-frame centres (torch computes w2c @ means, one matrix product,
+// so the values are bitwise those of sgtool/render/projection.py), radii, colours, opacities
+// and features. One forward call projects them (the formulas of projection.py, operation for
+// operation), culls the invisible ones, sorts the rest front to back (ascending depth, ties by
+// index: a stable radix sort) and packs them with their channels chan = [rgb, features, depth]
+// (C = 3 + F + 1, rows zero-padded to CP, a multiple of 8, 64-byte aligned).
 // The math contract is sgtool/render/types.py (same as render/dense.py):
 //   power = 0.5 * (((x - u) / su)^2 + ((y - v) / sv)^2), skipped when power > POWER_MAX;
 //   alpha = min(ALPHA_MAX, opacity * exp(-power)), skipped when alpha < ALPHA_MIN;
@@ -18,20 +20,25 @@
 // exp(-power) is evaluated as exp(-dx^2 / 2) * exp(-dy^2 / 2) (about 2 ulp from exp(-power)).
 //
 // Forward: Gaussians are binned into 16x16 tiles by their 3-sigma pixel boxes (a counting sort
-// that keeps depth order inside every tile); tiles are composited in parallel, each tile
-// Gaussian-major (for every Gaussian of the tile list only the still-live pixels of its box are
-// visited, tracked with one bit mask per tile row), which gives every pixel exactly the
-// front-to-back order of the contract. It saves the final transmittance and the last
-// contributing list position of every pixel.
+// that keeps depth order inside every tile, counted and filled in parallel); tiles are
+// composited in parallel, each tile Gaussian-major (for every Gaussian of the tile list only
+// the still-live pixels of its box are visited, tracked with one bit mask per tile row), which
+// gives every pixel exactly the front-to-back order of the contract.
+// When gradients are wanted the forward returns a Frame handle that keeps what the backward
+// needs: the packed Gaussians, the tile bins, and every pixel's final transmittance and last
+// contributing list position (the backward neither re-projects, re-sorts nor re-bins).
 // Backward: every tile replays its list back to front from the saved final transmittance
 // (T_i = T_{i+1} / (1 - alpha_i), suffix sums accumulated exactly). Each (tile, Gaussian) pair
 // writes its own gradient row, and the rows are summed per Gaussian in a fixed order, so the
-// result is bitwise reproducible for any thread count and schedule.
+// result is bitwise reproducible for any thread count and schedule. The projection's chain
+// rule then gives gradients for the camera-frame centres and radii (torch carries them on to
+// the means and the pose).
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <new>
 #include <vector>
 
@@ -54,6 +61,39 @@ constexpr double EXT = 3.0;       // sqrt(2 * POWER_MAX): the 3-sigma box
 constexpr double BOX_EPS = 1e-3;  // pixels of slack so rounding never drops a covered pixel
 constexpr int NGEO = 5;           // per-Gaussian geometric grads: u, v, su, sv, opacity
 
+// 64-byte aligned storage: channel rows (CP floats, a multiple of 8) then never straddle a
+// cache line with one 32-byte load or store.
+constexpr std::align_val_t ALIGN{64};
+
+template <typename T>
+struct Aligned {
+  using value_type = T;
+  Aligned() = default;
+  template <typename U>
+  Aligned(const Aligned<U>&) {}
+  T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), ALIGN)); }
+  void deallocate(T* p, size_t) { ::operator delete(p, ALIGN); }
+  template <typename U>
+  bool operator==(const Aligned<U>&) const { return true; }
+  template <typename U>
+  bool operator!=(const Aligned<U>&) const { return false; }
+};
+
+template <typename T>
+using avector = std::vector<T, Aligned<T>>;
+
+struct AlignedDelete {
+  template <typename T>
+  void operator()(T* p) const { ::operator delete[](p, ALIGN); }
+};
+
+// n uninitialised Ts, 64-byte aligned; null when out of memory
+template <typename T>
+std::unique_ptr<T[], AlignedDelete> aligned_buffer(size_t n) {
+  return std::unique_ptr<T[], AlignedDelete>(
+      static_cast<T*>(::operator new[](std::max<size_t>(n, 1) * sizeof(T), ALIGN, std::nothrow)));
+}
+
 struct Box {
   int x0, x1, y0, y1;  // inclusive pixel range, empty when x0 > x1
 };
@@ -73,54 +113,6 @@ Box pixel_box(const T* uv, const T* sigma, int64_t i, int W, int H) {
   y1 = std::min(y1, double(H - 1));
   if (!(x0 <= x1) || !(y0 <= y1)) return {1, 0, 1, 0};
   return {int(x0), int(x1), int(y0), int(y1)};
-}
-
-struct Bins {
-  int ntx = 0, nty = 0;
-  std::vector<Box> box;        // [M] pixel box of every Gaussian
-  std::vector<int64_t> start;  // [tiles + 1] offsets of every tile's list in gauss
-  std::vector<int32_t> gauss;  // [pairs] Gaussian index; depth order inside each tile
-  // (backward only) the pairs of Gaussian i are pair_of[first[i] .. first[i + 1])
-  std::vector<int64_t> first, pair_of;
-};
-
-template <typename T>
-void bin_gaussians(Bins& b, int64_t M, const T* uv, const T* sigma, int W, int H,
-                   bool with_pairs) {
-  b.ntx = (W + TILE - 1) / TILE;
-  b.nty = (H + TILE - 1) / TILE;
-  const int64_t n_tiles = int64_t(b.ntx) * b.nty;
-  b.box.resize(M);
-  b.start.assign(n_tiles + 1, 0);
-  if (with_pairs) b.first.assign(M + 1, 0);
-  for (int64_t i = 0; i < M; ++i) {
-    const Box bx = pixel_box(uv, sigma, i, W, H);
-    b.box[i] = bx;
-    if (bx.x0 > bx.x1) continue;
-    for (int ty = bx.y0 / TILE; ty <= bx.y1 / TILE; ++ty)
-      for (int tx = bx.x0 / TILE; tx <= bx.x1 / TILE; ++tx) ++b.start[int64_t(ty) * b.ntx + tx + 1];
-    if (with_pairs)
-      b.first[i + 1] = int64_t(bx.y1 / TILE - bx.y0 / TILE + 1) * (bx.x1 / TILE - bx.x0 / TILE + 1);
-  }
-  for (int64_t t = 0; t < n_tiles; ++t) b.start[t + 1] += b.start[t];
-  b.gauss.resize(b.start[n_tiles]);
-  if (with_pairs) {
-    for (int64_t i = 0; i < M; ++i) b.first[i + 1] += b.first[i];
-    b.pair_of.resize(b.start[n_tiles]);
-  }
-  std::vector<int64_t> fill(b.start.begin(), b.start.end() - 1);
-  for (int64_t i = 0; i < M; ++i) {  // ascending i keeps every tile list in depth order
-    const Box& bx = b.box[i];
-    if (bx.x0 > bx.x1) continue;
-    int64_t n = 0;
-    for (int ty = bx.y0 / TILE; ty <= bx.y1 / TILE; ++ty) {
-      for (int tx = bx.x0 / TILE; tx <= bx.x1 / TILE; ++tx) {
-        const int64_t q = fill[int64_t(ty) * b.ntx + tx]++;
-        b.gauss[q] = int32_t(i);
-        if (with_pairs) b.pair_of[b.first[i] + n++] = q;
-      }
-    }
-  }
 }
 
 int clamp_threads(int64_t n) { return int(std::max<int64_t>(1, std::min<int64_t>(n, 256))); }
@@ -277,7 +269,7 @@ inline int lowest_bit(uint32_t bits) { return __builtin_ctz(bits); }
 // order (no FMA), so they give bitwise identical alphas and transmittances.
 template <typename T>
 inline void row_forward(const Footprint<T>& fp, int r, T o, uint32_t live, T* tr, T* w,
-                        uint32_t* hit, uint32_t* stop) {
+                        int32_t* last, int32_t jl, uint32_t* hit, uint32_t* stop) {
   const T pmax = T(POWER_MAX), amin = T(ALPHA_MIN), amax = T(ALPHA_MAX), tmin = T(T_MIN);
   const T ay = fp.ay[r], ey = fp.ey[r];
   uint32_t h = 0, s = 0;
@@ -295,6 +287,7 @@ inline void row_forward(const Footprint<T>& fp, int r, T o, uint32_t live, T* tr
     }
     w[b] = alpha * tr[b];
     tr[b] = t_next;
+    last[b] = jl;
     h |= uint32_t(1) << b;
   }
   *hit = h;
@@ -337,7 +330,9 @@ inline __m256 lane_mask(uint32_t bits, int shift) {
 
 template <>
 inline void row_forward<float>(const Footprint<float>& fp, int r, float o, uint32_t live,
-                               float* tr, float* w, uint32_t* hit, uint32_t* stop) {
+                               float* tr, float* w, int32_t* last, int32_t jl, uint32_t* hit,
+                               uint32_t* stop) {
+  const __m256 vjl = _mm256_castsi256_ps(_mm256_set1_epi32(jl));
   const __m256 half = _mm256_set1_ps(0.5f), one = _mm256_set1_ps(1.0f);
   const __m256 pmax = _mm256_set1_ps(float(POWER_MAX)), amin = _mm256_set1_ps(float(ALPHA_MIN));
   const __m256 amax = _mm256_set1_ps(float(ALPHA_MAX)), tmin = _mm256_set1_ps(float(T_MIN));
@@ -358,6 +353,8 @@ inline void row_forward<float>(const Footprint<float>& fp, int r, float o, uint3
     const __m256 go = _mm256_andnot_ps(low, ok);
     _mm256_storeu_ps(w + q, _mm256_mul_ps(alpha, t));
     _mm256_storeu_ps(tr + q, _mm256_blendv_ps(t, t_next, go));
+    float* lq = reinterpret_cast<float*>(last + q);  // int32 lanes moved as raw bits
+    _mm256_storeu_ps(lq, _mm256_blendv_ps(_mm256_loadu_ps(lq), vjl, go));
     h |= uint32_t(_mm256_movemask_ps(go)) << q;
     s |= uint32_t(_mm256_movemask_ps(low)) << q;
   }
@@ -507,6 +504,124 @@ inline void axpy(const T* b, T* acc, T w, int64_t CP) {
     for (int q = 0; q < 8; ++q) acc[c + q] += w * b[c + q];
 }
 
+// The channel work of one Gaussian on one tile row, for the pixels b with bit b of `hit`
+// (pixel-major buffers with stride CP; buf points at the row's pixel 0):
+// forward: buf[b] += w[b] * cg.
+template <typename T>
+inline void row_accumulate(const T* cg, uint32_t hit, const T* w, T* buf, int64_t CP) {
+  for (; hit; hit &= hit - 1) {
+    const int b = lowest_bit(hit);
+    axpy(cg, buf + b * CP, w[b], CP);
+  }
+}
+
+// backward: dots[b] = cg . g[b] and gacc += w[b] * g[b] for the pixels of `ok`.
+template <typename T>
+inline void row_dots(const T* cg, uint32_t ok, const T* w, const T* g, T* gacc, int64_t CP,
+                     T* dots) {
+  for (; ok; ok &= ok - 1) {
+    const int b = lowest_bit(ok);
+    dots[b] = dot_and_axpy(cg, g + b * CP, gacc, w[b], CP);
+  }
+}
+
+#if defined(__AVX2__)
+// the 8 horizontal sums of v[0..7], each as ((x0 + x1) + (x2 + x3)) + ((x4 + x5) + (x6 + x7)),
+// the order of dot_and_axpy's final sum
+inline __m256 hsum8x8(const __m256* v) {
+  const __m256 b0 = _mm256_hadd_ps(_mm256_hadd_ps(v[0], v[1]), _mm256_hadd_ps(v[2], v[3]));
+  const __m256 b1 = _mm256_hadd_ps(_mm256_hadd_ps(v[4], v[5]), _mm256_hadd_ps(v[6], v[7]));
+  return _mm256_add_ps(_mm256_permute2f128_ps(b0, b1, 0x20), _mm256_permute2f128_ps(b0, b1, 0x31));
+}
+
+// a * b + c, fused when the CPU has FMA (the channel sums: images and gradients then differ
+// from the scalar path by rounding; alphas and transmittances never use it)
+inline __m256 madd(__m256 a, __m256 b, __m256 c) {
+#if defined(__FMA__)
+  return _mm256_fmadd_ps(a, b, c);
+#else
+  return _mm256_add_ps(c, _mm256_mul_ps(a, b));
+#endif
+}
+
+// NCH = CP / 8 chunks held in registers
+template <int NCH>
+inline void row_accumulate_avx(const float* cg, uint32_t hit, const float* w, float* buf) {
+  __m256 a[NCH];
+  for (int c = 0; c < NCH; ++c) a[c] = _mm256_loadu_ps(cg + 8 * c);
+  for (; hit; hit &= hit - 1) {
+    const int b = lowest_bit(hit);
+    const __m256 vw = _mm256_set1_ps(w[b]);
+    float* pk = buf + b * (8 * NCH);
+    for (int c = 0; c < NCH; ++c)
+      _mm256_storeu_ps(pk + 8 * c,
+                       madd(vw, a[c], _mm256_loadu_ps(pk + 8 * c)));
+  }
+}
+
+template <int NCH>
+inline void row_dots_avx(const float* cg, uint32_t ok, const float* w, const float* g,
+                         float* gacc, float* dots) {
+  __m256 a[NCH], acc[NCH], part[TILE];
+  for (int c = 0; c < NCH; ++c) {
+    a[c] = _mm256_loadu_ps(cg + 8 * c);
+    acc[c] = _mm256_loadu_ps(gacc + 8 * c);
+  }
+  for (int h = 0; h < TILE; h += 8)
+    if ((ok >> h) & 0xffu)
+      for (int q = 0; q < 8; ++q) part[h + q] = _mm256_setzero_ps();
+  for (uint32_t bits = ok; bits; bits &= bits - 1) {
+    const int b = lowest_bit(bits);
+    const __m256 vw = _mm256_set1_ps(w[b]);
+    const float* gk = g + b * (8 * NCH);
+    __m256 p = _mm256_setzero_ps();
+    for (int c = 0; c < NCH; ++c) {
+      const __m256 gv = _mm256_loadu_ps(gk + 8 * c);
+      p = madd(a[c], gv, p);
+      acc[c] = madd(vw, gv, acc[c]);
+    }
+    part[b] = p;
+  }
+  for (int c = 0; c < NCH; ++c) _mm256_storeu_ps(gacc + 8 * c, acc[c]);
+  for (int h = 0; h < TILE; h += 8)
+    if ((ok >> h) & 0xffu) _mm256_storeu_ps(dots + h, hsum8x8(part + h));
+}
+
+template <>
+inline void row_accumulate<float>(const float* cg, uint32_t hit, const float* w, float* buf,
+                                  int64_t CP) {
+  switch (CP) {
+    case 8: return row_accumulate_avx<1>(cg, hit, w, buf);
+    case 16: return row_accumulate_avx<2>(cg, hit, w, buf);
+    case 24: return row_accumulate_avx<3>(cg, hit, w, buf);
+    case 32: return row_accumulate_avx<4>(cg, hit, w, buf);
+    case 40: return row_accumulate_avx<5>(cg, hit, w, buf);
+    default:
+      for (; hit; hit &= hit - 1) {
+        const int b = lowest_bit(hit);
+        axpy(cg, buf + b * CP, w[b], CP);
+      }
+  }
+}
+
+template <>
+inline void row_dots<float>(const float* cg, uint32_t ok, const float* w, const float* g,
+                            float* gacc, int64_t CP, float* dots) {
+  switch (CP) {
+    case 8: return row_dots_avx<1>(cg, ok, w, g, gacc, dots);
+    case 16: return row_dots_avx<2>(cg, ok, w, g, gacc, dots);
+    case 24: return row_dots_avx<3>(cg, ok, w, g, gacc, dots);
+    case 32: return row_dots_avx<4>(cg, ok, w, g, gacc, dots);
+    case 40: return row_dots_avx<5>(cg, ok, w, g, gacc, dots);
+    default:
+      for (; ok; ok &= ok - 1) {
+        const int b = lowest_bit(ok);
+        dots[b] = dot_and_axpy(cg, g + b * CP, gacc, w[b], CP);
+      }
+  }
+}
+#endif
+
 struct TileRect {
   int tx0, ty0, tx1, ty1, tw, th;
   TileRect(int64_t tile, int ntx, int W, int H) {
@@ -519,13 +634,307 @@ struct TileRect {
   }
 };
 
+
+// ---------------------------------------------------------------------------------------------
+// Tile bins
+
+struct Bins {
+  int ntx = 0, nty = 0;
+  std::vector<Box> box;        // [M] pixel box of every Gaussian
+  std::vector<int64_t> start;  // [tiles + 1] offsets of every tile's list in gauss
+  std::vector<int32_t> gauss;  // [pairs] Gaussian index; depth order inside each tile
+  // (with_pairs) Gaussian-major pair numbering: Gaussian i's pairs are first[i] ..
+  // first[i + 1] - 1 (in tile order), and row_of[q] is the number of tile-list entry q
+  std::vector<int64_t> first, row_of;
+};
+
+inline int64_t tiles_of(const Box& bx) {
+  return bx.x0 > bx.x1 ? 0
+                       : int64_t(bx.y1 / TILE - bx.y0 / TILE + 1) * (bx.x1 / TILE - bx.x0 / TILE + 1);
+}
+
+// A counting sort of (tile, Gaussian) pairs by tile that keeps ascending Gaussian order inside
+// every tile. The Gaussians are cut into contiguous chunks that are counted and filled in
+// parallel; chunk k's entries of a tile go after those of chunks < k, so the result is the same
+// as a serial pass for any chunking.
 template <typename T>
-int forward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigma, const T* opac,
-                 const T* chan, T* out, T* out_sil, T* out_tfinal, int32_t* out_last,
-                 int64_t nthreads) {
-  const int64_t CP = padded(C);  // stride of chan and of the per-pixel accumulators
+void bin_gaussians(Bins& b, int64_t M, const T* uv, const T* sigma, int W, int H,
+                   bool with_pairs, int nthreads) {
+  b.ntx = (W + TILE - 1) / TILE;
+  b.nty = (H + TILE - 1) / TILE;
+  const int64_t n_tiles = int64_t(b.ntx) * b.nty;
+  b.box.resize(M);
+  const int64_t n_chunks = std::max<int64_t>(1, std::min<int64_t>(4 * nthreads, (M + 1023) / 1024));
+  const int64_t per = (M + n_chunks - 1) / n_chunks;
+  std::vector<int64_t> count(size_t(n_chunks * n_tiles), 0);  // then: write offsets
+  std::vector<int64_t> npairs(size_t(n_chunks), 0);
+  const int nt = clamp_threads(std::min<int64_t>(nthreads, n_chunks));
+  Counter c1, c2;
+  parallel_region(nt, [&] {
+    for (int64_t k; (k = c1.take()) < n_chunks;) {
+      int64_t* cnt = count.data() + k * n_tiles;
+      int64_t pairs = 0;
+      for (int64_t i = k * per; i < std::min(M, (k + 1) * per); ++i) {
+        const Box bx = pixel_box(uv, sigma, i, W, H);
+        b.box[i] = bx;
+        if (bx.x0 > bx.x1) continue;
+        for (int ty = bx.y0 / TILE; ty <= bx.y1 / TILE; ++ty)
+          for (int tx = bx.x0 / TILE; tx <= bx.x1 / TILE; ++tx) ++cnt[int64_t(ty) * b.ntx + tx];
+        pairs += tiles_of(bx);
+      }
+      npairs[k] = pairs;
+    }
+  });
+  b.start.assign(n_tiles + 1, 0);
+  for (int64_t t = 0; t < n_tiles; ++t) {
+    int64_t pos = b.start[t];
+    for (int64_t k = 0; k < n_chunks; ++k) {
+      const int64_t c = count[k * n_tiles + t];
+      count[k * n_tiles + t] = pos;
+      pos += c;
+    }
+    b.start[t + 1] = pos;
+  }
+  b.gauss.resize(b.start[n_tiles]);
+  if (with_pairs) {
+    b.first.resize(M + 1);
+    b.row_of.resize(b.start[n_tiles]);
+    b.first[0] = 0;
+  }
+  parallel_region(nt, [&] {
+    for (int64_t k; (k = c2.take()) < n_chunks;) {
+      int64_t* fill = count.data() + k * n_tiles;
+      int64_t pair = 0;  // this chunk's first pair number
+      if (with_pairs)
+        for (int64_t q = 0; q < k; ++q) pair += npairs[q];
+      for (int64_t i = k * per; i < std::min(M, (k + 1) * per); ++i) {
+        const Box& bx = b.box[i];
+        if (with_pairs) b.first[i] = pair;
+        if (bx.x0 > bx.x1) continue;
+        for (int ty = bx.y0 / TILE; ty <= bx.y1 / TILE; ++ty) {
+          for (int tx = bx.x0 / TILE; tx <= bx.x1 / TILE; ++tx) {
+            const int64_t q = fill[int64_t(ty) * b.ntx + tx]++;
+            b.gauss[q] = int32_t(i);
+            if (with_pairs) b.row_of[q] = pair++;
+          }
+        }
+      }
+    }
+  });
+  if (with_pairs) b.first[M] = b.start[n_tiles];
+}
+
+// A tile list visits its Gaussians in depth order, scattered over the packed arrays (every
+// Gaussian is in a few tiles only), so their data is fetched this many entries ahead.
+constexpr int64_t PREFETCH = 6;
+
+template <typename T>
+inline void prefetch_gaussian(const Bins& bins, const T* uv, const T* sigma, const T* opac,
+                              const T* chan, int64_t CP, int64_t j) {
+  const int64_t g = bins.gauss[j];
+  __builtin_prefetch(&bins.box[g]);
+  __builtin_prefetch(uv + 2 * g);
+  __builtin_prefetch(sigma + 2 * g);
+  __builtin_prefetch(opac + g);
+  const T* c = chan + g * CP;
+  for (int64_t q = 0; q < CP; q += 64 / int64_t(sizeof(T))) __builtin_prefetch(c + q);
+  __builtin_prefetch(c + CP - 1);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Depth sort and packing
+
+// Order-preserving unsigned keys: a < b (as numbers, -0 == +0) iff key(a) < key(b). NaN never
+// reaches here (a NaN depth is not visible).
+inline uint64_t depth_key(float d) {
+  if (d == 0.0f) d = 0.0f;
+  uint32_t u;
+  std::memcpy(&u, &d, sizeof(u));
+  return (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+}
+inline uint64_t depth_key(double d) {
+  if (d == 0.0) d = 0.0;
+  uint64_t u;
+  std::memcpy(&u, &d, sizeof(u));
+  return (u >> 63) ? ~u : (u | (uint64_t(1) << 63));
+}
+
+// Visible Gaussians in ascending depth, ties by index (= a stable argsort of depth): an LSD
+// radix sort on 11-bit digits, which is stable, so equal depths keep ascending index order.
+template <typename T>
+void sort_visible(int64_t N, const T* depth, const uint8_t* visible, std::vector<int32_t>& order) {
+  constexpr int BITS = 11, RADIX = 1 << BITS;
+  constexpr int KEY_BITS = sizeof(T) == 4 ? 32 : 64;
+  std::vector<int32_t> idx;
+  std::vector<uint64_t> key;
+  for (int64_t i = 0; i < N; ++i) {
+    if (visible[i]) {
+      idx.push_back(int32_t(i));
+      key.push_back(depth_key(depth[i]));
+    }
+  }
+  const size_t M = idx.size();
+  std::vector<int32_t> idx2(M);
+  std::vector<uint64_t> key2(M);
+  std::vector<int64_t> hist(RADIX);
+  for (int shift = 0; shift < KEY_BITS; shift += BITS) {
+    std::fill(hist.begin(), hist.end(), 0);
+    for (size_t m = 0; m < M; ++m) ++hist[(key[m] >> shift) & (RADIX - 1)];
+    if (M == 0 || hist[(key[0] >> shift) & (RADIX - 1)] == int64_t(M)) continue;  // one digit
+    int64_t pos = 0;
+    for (int d = 0; d < RADIX; ++d) {
+      const int64_t c = hist[d];
+      hist[d] = pos;
+      pos += c;
+    }
+    for (size_t m = 0; m < M; ++m) {
+      const int64_t q = hist[(key[m] >> shift) & (RADIX - 1)]++;
+      key2[q] = key[m];
+      idx2[q] = idx[m];
+    }
+    key.swap(key2);
+    idx.swap(idx2);
+  }
+  order.swap(idx);
+}
+
+// The render's inputs: N Gaussians (camera-frame centres pcam [N, 3] metres = w2c applied to
+// the means, computed by torch so that it is bitwise the projection.py value; radii [N] metres,
+// rgb [N, 3], opacity [N], features [N, F]) and the pinhole intrinsics and near plane.
+template <typename T>
+struct Scene {
+  int64_t N, F, C;  // C = 3 + F + 1 channels: rgb, features, depth
+  const T *pcam, *radii, *rgb, *opac, *feat;
+  T fx, fy, cx, cy, near;
+};
+
+// Per-Gaussian projection, unsorted (as sgtool/render/projection.py, operation for operation).
+template <typename T>
+struct Projection {
+  std::vector<T> uv, sigma, depth;  // [N, 2] pixels, [N, 2] pixels, [N] metres
+};
+
+// p = pcam; z_safe = z if z >= near else 1; u = fx x / z_safe + cx, v likewise;
+// su = fx r / z_safe, sv = fy r / z_safe; visible = z >= near, r > 0 and the 3-sigma box
+// overlaps the image; radii_px = 3 max(su, sv) where visible, else 0.
+template <typename T>
+void project(const Scene<T>& sc, int H, int W, Projection<T>& pr, T* radii_px, uint8_t* visible,
+             int nthreads) {
+  const int64_t N = sc.N;
+  pr.uv.resize(2 * N);
+  pr.sigma.resize(2 * N);
+  pr.depth.resize(N);
+  constexpr int64_t CHUNK = 4096;
+  const int64_t n_chunks = (N + CHUNK - 1) / CHUNK;
+  const T ext = T(EXT), lo = T(-0.5), wmax = T(W - 0.5), hmax = T(H - 0.5);
+  Counter chunks;
+  parallel_region(clamp_threads(std::min<int64_t>(nthreads, n_chunks)), [&] {
+    for (int64_t ch; (ch = chunks.take()) < n_chunks;) {
+      for (int64_t i = ch * CHUNK; i < std::min(N, (ch + 1) * CHUNK); ++i) {
+        const T x = sc.pcam[3 * i], y = sc.pcam[3 * i + 1], z = sc.pcam[3 * i + 2];
+        const bool in_front = z >= sc.near;
+        const T zs = in_front ? z : T(1);
+        const T r = sc.radii[i];
+        const T u = sc.fx * x / zs + sc.cx, v = sc.fy * y / zs + sc.cy;
+        const T su = sc.fx * r / zs, sv = sc.fy * r / zs;
+        const bool overlaps = (u + ext * su >= lo) && (u - ext * su <= wmax) &&
+                              (v + ext * sv >= lo) && (v - ext * sv <= hmax);
+        const bool vis = in_front && overlaps && r > T(0);
+        pr.uv[2 * i] = u;
+        pr.uv[2 * i + 1] = v;
+        pr.sigma[2 * i] = su;
+        pr.sigma[2 * i + 1] = sv;
+        pr.depth[i] = z;
+        visible[i] = vis ? 1 : 0;
+        radii_px[i] = vis ? ext * std::max(su, sv) : T(0);
+      }
+    }
+  });
+}
+
+// Everything one render keeps for its backward. M visible Gaussians in depth order.
+template <typename T>
+struct Frame {
+  int64_t N = 0, F = 0, C = 0, CP = 0, M = 0;
+  int H = 0, W = 0;
+  std::vector<int32_t> order;            // [M] packed position -> input index
+  std::vector<int32_t> rank;             // [N] input index -> packed position, -1 if culled
+  std::vector<T> uv, sigma, opac;        // [M, 2], [M, 2], [M] packed
+  avector<T> chan;                       // [M, CP] packed channels
+  // (backward only) camera-frame centres [M, 3] and radii [M], packed
+  std::vector<T> pcam, radius;
+  T fx, fy;
   Bins bins;
-  bin_gaussians(bins, M, uv, sigma, W, H, false);
+  std::vector<T> tfinal;       // [H, W] final transmittance
+  std::vector<int32_t> last;   // [H, W] list position of the last contribution, -1 if none
+};
+
+template <typename T>
+void pack(const Scene<T>& sc, const Projection<T>& pr, Frame<T>& fr, bool keep, int nthreads) {
+  const int64_t M = fr.M, CP = fr.CP, F = sc.F;
+  if (keep) {
+    fr.pcam.resize(3 * M);
+    fr.radius.resize(M);
+  }
+  fr.uv.resize(2 * M);
+  fr.sigma.resize(2 * M);
+  fr.opac.resize(M);
+  fr.chan.resize(M * CP);
+  // scatter (reads in input order, writes at the packed position): sequential reads, and
+  // stores do not stall on cache misses as gathered loads would
+  const int64_t N = sc.N;
+  constexpr int64_t CHUNK = 2048;
+  const int64_t n_chunks = (N + CHUNK - 1) / CHUNK;
+  Counter chunks;
+  parallel_region(clamp_threads(std::min<int64_t>(nthreads, n_chunks)), [&] {
+    for (int64_t ch; (ch = chunks.take()) < n_chunks;) {
+      for (int64_t i = ch * CHUNK; i < std::min(N, (ch + 1) * CHUNK); ++i) {
+        const int64_t m = fr.rank[i];
+        if (m < 0) continue;
+        fr.uv[2 * m] = pr.uv[2 * i];
+        fr.uv[2 * m + 1] = pr.uv[2 * i + 1];
+        fr.sigma[2 * m] = pr.sigma[2 * i];
+        fr.sigma[2 * m + 1] = pr.sigma[2 * i + 1];
+        fr.opac[m] = sc.opac[i];
+        T* c = fr.chan.data() + m * CP;
+        c[0] = sc.rgb[3 * i];
+        c[1] = sc.rgb[3 * i + 1];
+        c[2] = sc.rgb[3 * i + 2];
+        for (int64_t f = 0; f < F; ++f) c[3 + f] = sc.feat[i * F + f];
+        c[3 + F] = pr.depth[i];
+        c[4 + F] = T(1);  // the silhouette: sum_i alpha_i T_i * 1
+        for (int64_t q = 5 + F; q < CP; ++q) c[q] = T(0);
+        if (keep) {
+          std::copy(sc.pcam + 3 * i, sc.pcam + 3 * i + 3, fr.pcam.data() + 3 * m);
+          fr.radius[m] = sc.radii[i];
+        }
+      }
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Forward
+
+// Output images, all [H, W] row-major; rgb [H, W, 3], feat [H, W, F].
+template <typename T>
+struct Images {
+  T *rgb, *feat, *depth, *sil;
+};
+
+template <typename T>
+int forward_tiles(Frame<T>& fr, const Images<T>& img, bool keep, int nthreads) {
+  const int64_t CP = fr.CP, F = fr.F;
+  const int H = fr.H, W = fr.W;
+  const Bins& bins = fr.bins;
+  const T* uv = fr.uv.data();
+  const T* sigma = fr.sigma.data();
+  const T* opac = fr.opac.data();
+  const T* chan = fr.chan.data();
+  if (keep) {
+    fr.tfinal.resize(size_t(H) * W);
+    fr.last.resize(size_t(H) * W);
+  }
   const int64_t n_tiles = int64_t(bins.ntx) * bins.nty;
   const int nt = clamp_threads(std::min<int64_t>(nthreads, std::max<int64_t>(n_tiles, 1)));
   std::atomic<bool> failed{false};
@@ -533,12 +942,12 @@ int forward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigma
 
   parallel_region(nt, [&] {
     // per-tile pixel state, local index k = row * TILE + column
-    std::vector<T> acc, tr, sil;
+    avector<T> acc;
+    std::vector<T> tr;
     std::vector<int32_t> last;
     try {
       acc.resize(TILE_PIX * CP);
       tr.resize(TILE_PIX);
-      sil.resize(TILE_PIX);
       last.resize(TILE_PIX);
     } catch (...) {
       failed = true;
@@ -551,12 +960,12 @@ int forward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigma
       const TileRect rect(tile, bins.ntx, W, H);
       std::fill(acc.begin(), acc.end(), T(0));
       std::fill(tr.begin(), tr.end(), T(1));
-      std::fill(sil.begin(), sil.end(), T(0));
       std::fill(last.begin(), last.end(), -1);
       for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
       int nlive = rect.tw * rect.th;
       const int64_t s = bins.start[tile], e = bins.start[tile + 1];
       for (int64_t j = s; j < e && nlive > 0; ++j) {
+        if (j + PREFETCH < e) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j + PREFETCH);
         const int64_t g = bins.gauss[j];
         if (!fp.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(live_row))
           continue;
@@ -568,30 +977,30 @@ int forward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigma
           const uint32_t live = fp.cols & live_row[r];
           if (!live || !(T(0.5) * fp.ay[r] <= T(POWER_MAX))) continue;  // power >= ay / 2
           uint32_t hit, stop;
-          row_forward<T>(fp, r, o, live, tr.data() + r * TILE, w, &hit, &stop);
+          row_forward<T>(fp, r, o, live, tr.data() + r * TILE, w, last.data() + r * TILE, jl, &hit,
+                         &stop);
           if (stop) {
             live_row[r] &= ~stop;
             nlive -= __builtin_popcount(stop);
           }
-          while (hit) {
-            const int b = lowest_bit(hit);
-            hit &= hit - 1;
-            const int k = r * TILE + b;
-            const T wk = w[b];
-            axpy(cg, acc.data() + int64_t(k) * CP, wk, CP);
-            sil[k] += wk;
-            last[k] = jl;
-          }
+          row_accumulate(cg, hit, w, acc.data() + int64_t(r) * TILE * CP, CP);
         }
       }
       for (int r = 0; r < rect.th; ++r) {
         for (int b = 0; b < rect.tw; ++b) {
           const int k = r * TILE + b;
           const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
-          std::memcpy(out + p * C, acc.data() + int64_t(k) * CP, sizeof(T) * C);
-          out_sil[p] = sil[k];
-          out_tfinal[p] = tr[k];
-          out_last[p] = last[k];
+          const T* a = acc.data() + int64_t(k) * CP;
+          img.rgb[3 * p] = a[0];
+          img.rgb[3 * p + 1] = a[1];
+          img.rgb[3 * p + 2] = a[2];
+          for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[3 + f];
+          img.depth[p] = a[3 + F];
+          img.sil[p] = a[4 + F];
+          if (keep) {
+            fr.tfinal[p] = tr[k];
+            fr.last[p] = last[k];
+          }
         }
       }
     }
@@ -600,36 +1009,71 @@ int forward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigma
 }
 
 template <typename T>
-int backward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigma, const T* opac,
-                  const T* chan, const T* tfinal, const int32_t* last, const T* g_out,
-                  const T* g_sil, T* g_uv, T* g_sigma, T* g_opac, T* g_chan, int64_t nthreads) {
-  const int64_t CP = padded(C);  // stride of chan, g_chan and the padded output gradient
-  Bins bins;
-  bin_gaussians(bins, M, uv, sigma, W, H, true);
+int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* radii_px,
+                   uint8_t* visible, Frame<T>* keep, int nthreads) {
+  Projection<T> pr;
+  project(sc, H, W, pr, radii_px, visible, nthreads);
+  Frame<T> local;
+  Frame<T>& fr = keep ? *keep : local;
+  fr.N = sc.N;
+  fr.F = sc.F;
+  fr.C = sc.C;
+  fr.CP = padded(sc.C + 1);  // + the ones channel
+  fr.H = H;
+  fr.W = W;
+  fr.fx = sc.fx;
+  fr.fy = sc.fy;
+  sort_visible(sc.N, pr.depth.data(), visible, fr.order);
+  fr.M = int64_t(fr.order.size());
+  fr.rank.assign(size_t(sc.N), -1);
+  for (int64_t m = 0; m < fr.M; ++m) fr.rank[fr.order[m]] = int32_t(m);
+  pack(sc, pr, fr, keep != nullptr, nthreads);
+  bin_gaussians(fr.bins, fr.M, fr.uv.data(), fr.sigma.data(), W, H, keep != nullptr, nthreads);
+  return forward_tiles(fr, img, keep != nullptr, nthreads);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Backward
+
+// Gradients with respect to the inputs, unsorted like them: pcam [N, 3], radii [N], rgb [N, 3],
+// opacity [N], feat [N, F].
+template <typename T>
+struct InputGrads {
+  T *pcam, *radii, *rgb, *opac, *feat;
+};
+
+template <typename T>
+int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const InputGrads<T>& g,
+                    int nthreads) {
+  const int64_t M = fr.M, N = fr.N, F = fr.F, CP = fr.CP;
+  const int H = fr.H, W = fr.W;
+  const Bins& bins = fr.bins;
+  const T* uv = fr.uv.data();
+  const T* sigma = fr.sigma.data();
+  const T* opac = fr.opac.data();
+  const T* chan = fr.chan.data();
+  const T* tfinal = fr.tfinal.data();
+  const int32_t* last = fr.last.data();
   const int64_t n_tiles = int64_t(bins.ntx) * bins.nty;
-  const T amax = T(ALPHA_MAX);
   const int64_t stride = CP + 8;  // pair row: [chan grads (CP) | u, v, su, sv, opacity, pad]
   const int nt = clamp_threads(std::min<int64_t>(nthreads, std::max<int64_t>(n_tiles, 1)));
-  // one gradient row [u, v, su, sv, opacity, chan...] per (tile, Gaussian) pair: the tiles can
+  // one gradient row [chan..., u, v, su, sv, opacity] per (tile, Gaussian) pair: the tiles can
   // be scheduled dynamically and the rows are summed per Gaussian in a fixed order afterwards
-  std::vector<T> rows, gpad;
-  try {
-    rows.resize(size_t(bins.gauss.size()) * size_t(stride));
-    gpad.assign(size_t(H) * size_t(W) * size_t(CP), T(0));
-  } catch (...) {
-    return 2;
-  }
-  for (int64_t p = 0; p < int64_t(H) * W; ++p)
-    std::memcpy(gpad.data() + p * CP, g_out + p * C, sizeof(T) * C);
+  auto rows = aligned_buffer<T>(bins.gauss.size() * stride);
+  if (!rows) return 2;
   std::atomic<bool> failed{false};
   Counter tiles, chunks;
 
   parallel_region(nt, [&] {
     std::vector<T> tr, suffix;
+    avector<T> gl;     // the tile's output gradients, [256, CP] zero-padded
+    avector<T> local;  // the current pair's gradient row
     std::vector<std::pair<int32_t, int>> order;  // (last, k) of the pixels that got anything
     try {
       tr.resize(TILE_PIX);
       suffix.resize(TILE_PIX);
+      gl.assign(TILE_PIX * CP, T(0));
+      local.assign(stride, T(0));
       order.reserve(TILE_PIX);
     } catch (...) {
       failed = true;
@@ -653,31 +1097,45 @@ int backward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigm
           tr[k] = tfinal[p];
           suffix[k] = T(0);
           if (last[p] >= 0) order.emplace_back(last[p], k);
+          T* gk = gl.data() + int64_t(k) * CP;  // [rgb, features, depth, silhouette, 0...]
+          gk[0] = g_img.rgb[3 * p];
+          gk[1] = g_img.rgb[3 * p + 1];
+          gk[2] = g_img.rgb[3 * p + 2];
+          for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
+          gk[3 + F] = g_img.depth[p];
+          gk[4 + F] = g_img.sil[p];
         }
       }
       std::sort(order.begin(), order.end(), [](const auto& a, const auto& b) {
         return a.first > b.first || (a.first == b.first && a.second < b.second);
       });
       const int64_t jmax = order.empty() ? s - 1 : s + order[0].first;
-      if (e > jmax + 1)  // pairs behind every pixel's last contribution get nothing
-        std::fill(rows.begin() + (jmax + 1) * stride, rows.begin() + e * stride, T(0));
+      for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
+        T* row = rows.get() + bins.row_of[j] * stride;
+        std::fill(row, row + stride, T(0));
+      }
       std::fill(act_row, act_row + TILE, 0u);
       size_t next = 0;
       for (int64_t j = jmax; j >= s; --j) {
+        if (j - PREFETCH >= s) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j - PREFETCH);
         const int32_t jl = int32_t(j - s);
         for (; next < order.size() && order[next].first >= jl; ++next) {
           const int k = order[next].second;
           act_row[k / TILE] |= uint32_t(1) << (k % TILE);
         }
-        T* row = rows.data() + j * stride;
-        std::fill(row, row + stride, T(0));
-        const int64_t g = bins.gauss[j];
-        if (!fp.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(act_row))
+        // accumulate in a local (cache-resident) row, then store it once at its Gaussian-major
+        // place: a row read-modified-written in place would miss the cache on every pair
+        T* const dst = rows.get() + bins.row_of[j] * stride;
+        const int64_t gi = bins.gauss[j];
+        if (!fp.clip(bins.box[gi], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(act_row)) {
+          std::fill(dst, dst + stride, T(0));
           continue;
-        const T su = sigma[2 * g], sv = sigma[2 * g + 1], o = opac[g];
-        fp.offsets(rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], su, sv);
-        const T* cg = chan + g * CP;
-        T* gacc = row;
+        }
+        T* const row = local.data();
+        std::fill(row, row + stride, T(0));
+        const T su = sigma[2 * gi], sv = sigma[2 * gi + 1], o = opac[gi];
+        fp.offsets(rect.tx0, rect.ty0, uv[2 * gi], uv[2 * gi + 1], su, sv);
+        const T* cg = chan + gi * CP;
         GeoGrad<T> geo;
         T cd[TILE] = {};
         for (int r = fp.ra; r <= fp.rb; ++r) {
@@ -685,146 +1143,68 @@ int backward_impl(int64_t M, int64_t C, int H, int W, const T* uv, const T* sigm
           if (!live || !(T(0.5) * fp.ay[r] <= T(POWER_MAX))) continue;
           T* trow = tr.data() + r * TILE;
           const uint32_t ok = row_backward<T>(fp, r, o, live, trow, om, w, ex, raw);
-          const int64_t prow = int64_t(rect.ty0 + r) * W + rect.tx0;
-          for (uint32_t bits = ok; bits; bits &= bits - 1) {
-            const int b = lowest_bit(bits);
-            const int64_t p = prow + b;
-            cd[b] = g_sil[p] + dot_and_axpy(cg, gpad.data() + p * CP, gacc, w[b], CP);
-          }
+          row_dots(cg, ok, w, gl.data() + int64_t(r) * TILE * CP, row, CP, cd);
           geo.add_row(ok, fp.dx, fp.dy[r], trow, suffix.data() + r * TILE, cd, om, w, ex, raw);
         }
         geo.store(row + CP, su, sv);
+        std::copy(row, row + stride, dst);
       }
     }
   });
   if (failed) return 2;
 
-  // sum every Gaussian's pair rows in its fixed tile order (deterministic for any schedule)
+  // Sum every Gaussian's pair rows (contiguous, in tile order: deterministic for any
+  // schedule), apply the projection's chain rule and write at the Gaussian's input index;
+  // culled Gaussians get zeros.
   constexpr int64_t CHUNK = 2048;
-  const int64_t n_chunks = (M + CHUNK - 1) / CHUNK;
-  parallel_region(clamp_threads(std::min<int64_t>(nt, n_chunks)), [&] {
-    for (int64_t ch; (ch = chunks.take()) < n_chunks;) {
-      for (int64_t g = ch * CHUNK; g < std::min(M, (ch + 1) * CHUNK); ++g) {
-      T geo[NGEO] = {0, 0, 0, 0, 0};
-      T* gc = g_chan + g * CP;
-      for (int64_t c = 0; c < CP; ++c) gc[c] = 0;
-      for (int64_t q = bins.first[g]; q < bins.first[g + 1]; ++q) {
-        const T* r = rows.data() + bins.pair_of[q] * stride;
-        for (int i = 0; i < NGEO; ++i) geo[i] += r[CP + i];
-        for (int64_t c = 0; c < CP; ++c) gc[c] += r[c];
+  const int64_t n_chunks = (M + CHUNK - 1) / CHUNK, n_zero = (N + CHUNK - 1) / CHUNK;
+  const T fx = fr.fx, fy = fr.fy;
+  parallel_region(clamp_threads(std::min<int64_t>(nt, n_chunks + n_zero)), [&] {
+    std::vector<T> gc(static_cast<size_t>(CP));
+    for (int64_t ch; (ch = chunks.take()) < n_chunks + n_zero;) {
+      if (ch >= n_chunks) {
+        const int64_t z0 = (ch - n_chunks) * CHUNK;
+        for (int64_t i = z0; i < std::min(N, z0 + CHUNK); ++i) {
+          if (fr.rank[i] >= 0) continue;
+          for (int k = 0; k < 3; ++k) g.pcam[3 * i + k] = g.rgb[3 * i + k] = T(0);
+          g.radii[i] = g.opac[i] = T(0);
+          for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = T(0);
+        }
+        continue;
       }
-      g_uv[2 * g] = geo[0];
-      g_uv[2 * g + 1] = geo[1];
-      g_sigma[2 * g] = geo[2];
-      g_sigma[2 * g + 1] = geo[3];
-      g_opac[g] = geo[4];
+      for (int64_t m = ch * CHUNK; m < std::min(M, (ch + 1) * CHUNK); ++m) {
+        const int64_t i = fr.order[m];
+        T geo[NGEO] = {0, 0, 0, 0, 0};
+        std::fill(gc.begin(), gc.end(), T(0));
+        for (int64_t q = bins.first[m]; q < bins.first[m + 1]; ++q) {
+          const T* r = rows.get() + q * stride;
+          for (int k = 0; k < NGEO; ++k) geo[k] += r[CP + k];
+          for (int64_t c = 0; c < CP; ++c) gc[c] += r[c];
+        }
+        g.rgb[3 * i] = gc[0];
+        g.rgb[3 * i + 1] = gc[1];
+        g.rgb[3 * i + 2] = gc[2];
+        for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = gc[3 + f];
+        g.opac[i] = geo[4];
+        // u = fx x / z + cx, v = fy y / z + cy, su = fx r / z, sv = fy r / z, depth = z
+        const T x = fr.pcam[3 * m], y = fr.pcam[3 * m + 1], z = fr.pcam[3 * m + 2];
+        const T r = fr.radius[m];
+        const T gu = geo[0], gv = geo[1], gsu = geo[2], gsv = geo[3];
+        const T gs = gsu * fx + gsv * fy;
+        const T gx = gu * fx / z, gy = gv * fy / z;
+        const T gz = gc[3 + F] - (gu * fx * x + gv * fy * y + gs * r) / (z * z);
+        g.radii[i] = gs / z;
+        g.pcam[3 * i] = gx;
+        g.pcam[3 * i + 1] = gy;
+        g.pcam[3 * i + 2] = gz;
       }
     }
   });
   return 0;
 }
 
-// Unsorted per-Gaussian inputs (N of them, as projected) and their depth-sorted packed copy.
-template <typename T>
-struct Scene {
-  int64_t N, F, C;  // C = 3 + F + 1 channels: rgb, features, depth
-  const T *uv, *sigma, *depth, *opac, *rgb, *feat;
-};
-
-template <typename T>
-struct Packed {
-  std::vector<T> uv, sigma, opac, chan;  // [M, 2], [M, 2], [M], [M, C]
-};
-
-// Visible Gaussians in ascending depth, ties by index (= a stable argsort of depth).
-template <typename T>
-void sort_visible(const Scene<T>& sc, const uint8_t* visible, std::vector<int32_t>& order) {
-  order.clear();
-  for (int64_t i = 0; i < sc.N; ++i)
-    if (visible[i]) order.push_back(int32_t(i));
-  const T* d = sc.depth;
-  std::sort(order.begin(), order.end(),
-            [d](int32_t a, int32_t b) { return d[a] < d[b] || (d[a] == d[b] && a < b); });
-}
-
-template <typename T>
-void pack(const Scene<T>& sc, const int32_t* order, int64_t M, Packed<T>& pk) {
-  const int64_t CP = padded(sc.C), F = sc.F;
-  pk.uv.resize(2 * M);
-  pk.sigma.resize(2 * M);
-  pk.opac.resize(M);
-  pk.chan.assign(M * CP, T(0));
-  for (int64_t m = 0; m < M; ++m) {
-    const int64_t i = order[m];
-    pk.uv[2 * m] = sc.uv[2 * i];
-    pk.uv[2 * m + 1] = sc.uv[2 * i + 1];
-    pk.sigma[2 * m] = sc.sigma[2 * i];
-    pk.sigma[2 * m + 1] = sc.sigma[2 * i + 1];
-    pk.opac[m] = sc.opac[i];
-    T* c = pk.chan.data() + m * CP;
-    c[0] = sc.rgb[3 * i];
-    c[1] = sc.rgb[3 * i + 1];
-    c[2] = sc.rgb[3 * i + 2];
-    for (int64_t f = 0; f < F; ++f) c[3 + f] = sc.feat[i * F + f];
-    c[3 + F] = sc.depth[i];
-  }
-}
-
-template <typename T>
-int render_forward(const Scene<T>& sc, const uint8_t* visible, int H, int W, T* out, T* out_sil,
-                   T* out_tfinal, int32_t* out_last, int32_t* out_order, int64_t* out_m,
-                   int64_t nthreads) {
-  std::vector<int32_t> order;
-  sort_visible(sc, visible, order);
-  const int64_t M = int64_t(order.size());
-  std::copy(order.begin(), order.end(), out_order);
-  *out_m = M;
-  Packed<T> pk;
-  pack(sc, order.data(), M, pk);
-  return forward_impl<T>(M, sc.C, H, W, pk.uv.data(), pk.sigma.data(), pk.opac.data(),
-                         pk.chan.data(), out, out_sil, out_tfinal, out_last, nthreads);
-}
-
-template <typename T>
-int render_backward(const Scene<T>& sc, const int32_t* order, int64_t M, int H, int W,
-                    const T* tfinal, const int32_t* last, const T* g_out, const T* g_sil, T* g_uv,
-                    T* g_sigma, T* g_depth, T* g_opac, T* g_rgb, T* g_feat, int64_t nthreads) {
-  const int64_t N = sc.N, F = sc.F, CP = padded(sc.C);
-  Packed<T> pk, gr;
-  pack(sc, order, M, pk);
-  gr.uv.resize(2 * M);
-  gr.sigma.resize(2 * M);
-  gr.opac.resize(M);
-  gr.chan.resize(M * CP);
-  const int rc = backward_impl<T>(M, sc.C, H, W, pk.uv.data(), pk.sigma.data(), pk.opac.data(),
-                                  pk.chan.data(), tfinal, last, g_out, g_sil, gr.uv.data(),
-                                  gr.sigma.data(), gr.opac.data(), gr.chan.data(), nthreads);
-  if (rc != 0) return rc;
-  std::fill(g_uv, g_uv + 2 * N, T(0));
-  std::fill(g_sigma, g_sigma + 2 * N, T(0));
-  std::fill(g_depth, g_depth + N, T(0));
-  std::fill(g_opac, g_opac + N, T(0));
-  std::fill(g_rgb, g_rgb + 3 * N, T(0));
-  std::fill(g_feat, g_feat + F * N, T(0));
-  for (int64_t m = 0; m < M; ++m) {  // order is a set of distinct indices: no write conflicts
-    const int64_t i = order[m];
-    g_uv[2 * i] = gr.uv[2 * m];
-    g_uv[2 * i + 1] = gr.uv[2 * m + 1];
-    g_sigma[2 * i] = gr.sigma[2 * m];
-    g_sigma[2 * i + 1] = gr.sigma[2 * m + 1];
-    g_opac[i] = gr.opac[m];
-    const T* c = gr.chan.data() + m * CP;
-    g_rgb[3 * i] = c[0];
-    g_rgb[3 * i + 1] = c[1];
-    g_rgb[3 * i + 2] = c[2];
-    for (int64_t f = 0; f < F; ++f) g_feat[i * F + f] = c[3 + f];
-    g_depth[i] = c[3 + F];
-  }
-  return 0;
-}
-
-template <typename F>
-int guarded(F&& f) {
+template <typename Fn>
+int guarded(Fn&& f) {
   try {
     return f();
   } catch (const std::bad_alloc&) {
@@ -834,12 +1214,14 @@ int guarded(F&& f) {
   }
 }
 
+int to_threads(int64_t n) { return clamp_threads(n); }
+
 }  // namespace
 
 extern "C" {
 
 // Version of this C ABI; sgtool/render/native.py refuses a library with another one.
-int sg_abi_version() { return 4; }
+int sg_abi_version() { return 6; }
 
 // 1 when compiled with OpenMP (else std::thread is used).
 int sg_has_openmp() {
@@ -850,38 +1232,48 @@ int sg_has_openmp() {
 #endif
 }
 
-// Inputs, all row-major and unsorted (N Gaussians as projected, F features):
-//   uv [N, 2], sigma [N, 2] pixels, depth [N] metres, opacity [N], rgb [N, 3], feat [N, F],
-//   visible [N] uint8. The image has C = 3 + F + 1 channels (rgb, features, depth).
-// Forward writes out [H, W, C], sil [H, W], tfinal [H, W], last [H, W] (list position of each
-// pixel's last contribution, -1 if none), order [N] (first *m entries: the visible Gaussians
-// front to back) and *m. Backward takes order / m / tfinal / last back plus the output grads
-// g_out [H, W, C], g_sil [H, W] and writes the input grads (zero for invisible Gaussians).
+// Forward. Inputs, all row-major (N Gaussians, F features): pcam [N, 3] camera-frame centres
+//   (metres), radii [N] metres, rgb [N, 3], opacity [N], feat [N, F], and intrinsics
+//   [fx, fy, cx, cy, near].
+// Writes out_rgb [H, W, 3], out_feat [H, W, F], out_depth [H, W], out_sil [H, W], and per
+// Gaussian out_radii_px [N] (3-sigma pixel radius, 0 where culled) and out_visible [N] uint8.
+// When `frame` is not null, *frame receives a handle for sg_backward_* (free it with
+// sg_release_*); when it is null nothing is kept.
+// Backward: the handle plus the output gradients g_rgb [H, W, 3], g_feat [H, W, F],
+// g_depth [H, W], g_sil [H, W]; writes the input gradients for pcam, radii, rgb, opacity and
+// feat (zero for culled Gaussians). It does not free the handle (a graph kept with
+// retain_graph may run it again).
 // Return codes: 0 ok, 1 unexpected error, 2 out of memory.
 #define SG_DEFINE(SUFFIX, T)                                                                     \
-  int sg_forward_##SUFFIX(int64_t N, int64_t F, int64_t H, int64_t W, const T* uv,              \
-                          const T* sigma, const T* depth, const T* opac, const T* rgb,          \
-                          const T* feat, const uint8_t* visible, T* out, T* out_sil,            \
-                          T* out_tfinal, int32_t* out_last, int32_t* out_order, int64_t* out_m, \
+  int sg_forward_##SUFFIX(int64_t N, int64_t F, int64_t H, int64_t W, const T* pcam,            \
+                          const T* radii, const T* rgb, const T* opac, const T* feat,           \
+                          const T* intrinsics, T* out_rgb, T* out_feat, T* out_depth,           \
+                          T* out_sil, T* out_radii_px, uint8_t* out_visible, void** frame,      \
                           int64_t nthreads) {                                                   \
+    if (frame) *frame = nullptr;                                                                \
     return guarded([&] {                                                                        \
-      const Scene<T> sc{N, F, 3 + F + 1, uv, sigma, depth, opac, rgb, feat};                    \
-      return render_forward<T>(sc, visible, int(H), int(W), out, out_sil, out_tfinal, out_last, \
-                               out_order, out_m, nthreads);                                     \
+      const Scene<T> sc{N, F, 3 + F + 1, pcam, radii, rgb, opac, feat, intrinsics[0],           \
+                        intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4]};            \
+      const Images<T> img{out_rgb, out_feat, out_depth, out_sil};                               \
+      std::unique_ptr<Frame<T>> keep(frame ? new Frame<T>() : nullptr);                         \
+      const int rc = render_forward<T>(sc, int(H), int(W), img, out_radii_px, out_visible,      \
+                                       keep.get(), to_threads(nthreads));                       \
+      if (rc == 0 && frame) *frame = keep.release();                                            \
+      return rc;                                                                                \
     });                                                                                         \
   }                                                                                             \
-  int sg_backward_##SUFFIX(int64_t N, int64_t F, int64_t H, int64_t W, const T* uv,             \
-                           const T* sigma, const T* depth, const T* opac, const T* rgb,         \
-                           const T* feat, const int32_t* order, int64_t m, const T* tfinal,     \
-                           const int32_t* last, const T* g_out, const T* g_sil, T* g_uv,        \
-                           T* g_sigma, T* g_depth, T* g_opac, T* g_rgb, T* g_feat,              \
-                           int64_t nthreads) {                                                  \
+  int sg_backward_##SUFFIX(void* frame, const T* g_rgb, const T* g_feat, const T* g_depth,      \
+                           const T* g_sil, T* gi_pcam, T* gi_radii, T* gi_rgb, T* gi_opac,      \
+                           T* gi_feat, int64_t nthreads) {                                      \
+    if (!frame) return 1;                                                                       \
     return guarded([&] {                                                                        \
-      const Scene<T> sc{N, F, 3 + F + 1, uv, sigma, depth, opac, rgb, feat};                    \
-      return render_backward<T>(sc, order, m, int(H), int(W), tfinal, last, g_out, g_sil, g_uv, \
-                                g_sigma, g_depth, g_opac, g_rgb, g_feat, nthreads);             \
+      const Images<const T> g_img{g_rgb, g_feat, g_depth, g_sil};                               \
+      const InputGrads<T> g{gi_pcam, gi_radii, gi_rgb, gi_opac, gi_feat};                       \
+      return render_backward<T>(*static_cast<const Frame<T>*>(frame), g_img, g,                 \
+                                to_threads(nthreads));                                          \
     });                                                                                         \
-  }
+  }                                                                                             \
+  void sg_release_##SUFFIX(void* frame) { delete static_cast<Frame<T>*>(frame); }
 
 SG_DEFINE(f32, float)
 SG_DEFINE(f64, double)
