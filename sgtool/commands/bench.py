@@ -36,7 +36,13 @@ def bench_render_cmd(
     height: Annotated[int, typer.Option("--height", help="Image height in pixels.")] = 120,
     gaussians: Annotated[int, typer.Option("--gaussians", help="Number of Gaussians.")] = 20_000,
     features: Annotated[int, typer.Option("--features", help="Feature channels F.")] = 16,
-    repeats: Annotated[int, typer.Option("--repeats", help="Timed runs (median).")] = 5,
+    repeats: Annotated[int, typer.Option("--repeats", help="Timed runs at least (median).")] = 5,
+    min_seconds: Annotated[
+        float,
+        typer.Option(
+            "--min-seconds", help="Repeat until the timed runs add up to this (at most 1000 runs)."
+        ),
+    ] = 1.0,
     seed: Annotated[int, typer.Option("--seed", help="Scene seed.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
 ) -> None:
@@ -57,6 +63,7 @@ def bench_render_cmd(
         ("--gaussians", gaussians, 0),
         ("--features", features, 0),
         ("--repeats", repeats, 1),
+        ("--min-seconds", min_seconds, 0),
     ):
         if value < low:
             raise ConfigError(f"{name} must be at least {low}, got {value}")
@@ -78,16 +85,20 @@ def bench_render_cmd(
     rows = []
     for name in names:
         scene = make_bench_scene(width, height, gaussians, features, seed=seed, device=device)
-        row = bench_render(name, scene, repeats=repeats)
-        rows.append(row)
+        rows.append(bench_render(name, scene, repeats=repeats, min_seconds=min_seconds))
+    reference = next((r for r in rows if r["backend"] == "reference"), None)
+    for r in rows:  # speed relative to the reference measured in this same run
+        if reference is not None and r is not reference and r["total_ms"] > 0:
+            r["speedup_vs_reference"] = round(reference["total_ms"] / r["total_ms"], 1)
         if as_json:
-            print(json.dumps(row), flush=True)
+            print(json.dumps(r), flush=True)
     if not as_json:
         from rich.table import Table
 
         table = Table(title=f"render {width}x{height}, {gaussians} Gaussians, F={features}")
-        for col in ("backend", "device", "forward ms", "backward ms", "total ms", "peak MB"):
-            table.add_column(col, justify="right" if "ms" in col or "MB" in col else "left")
+        cols = ("backend", "device", "forward ms", "backward ms", "total ms", "peak MB", "runs")
+        for col in (*cols, "x reference") if reference is not None else cols:
+            table.add_column(col, justify="left" if col in ("backend", "device") else "right")
         for r in rows:
             table.add_row(
                 r["backend"],
@@ -96,6 +107,12 @@ def bench_render_cmd(
                 f"{r['backward_ms']:.1f}",
                 f"{r['total_ms']:.1f}",
                 f"{r['peak_mb']:.1f}",
+                str(r["repeats"]),
+                *(
+                    [f"{r['speedup_vs_reference']:.1f}" if "speedup_vs_reference" in r else "1.0"]
+                    if reference is not None
+                    else []
+                ),
             )
         console.print(table)
         console.print(f"torch threads: {torch.get_num_threads()}")

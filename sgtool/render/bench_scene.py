@@ -214,11 +214,15 @@ def bench_render(
     backend: str,
     scene: BenchScene,
     repeats: int = 5,
+    min_seconds: float = 0.0,
+    max_repeats: int = 1000,
 ) -> dict:
     """Time forward and backward of ``render`` on ``scene`` and measure the memory it adds.
 
-    One warm-up run, then ``repeats`` timed runs (medians reported). The backward pass is
-    driven by fixed random upstream gradients on rgb, depth, silhouette and features.
+    One warm-up run, then timed runs (medians reported): at least ``repeats``, and more until
+    they add up to ``min_seconds`` (at most ``max_repeats``), so fast backends get enough runs
+    for a stable median on a noisy machine. The backward pass is driven by fixed random
+    upstream gradients on rgb, depth, silhouette and features.
 
     Memory (``peak_mb``), measured on one extra run after the timed ones:
       * CPU: garbage is collected and glibc's free heap returned to the OS (``malloc_trim``),
@@ -268,6 +272,8 @@ def bench_render(
 
     once()  # warm-up: lazy imports, native kernel load, allocator
     times = [once() for _ in range(max(1, repeats))]
+    while len(times) < max_repeats and sum(t[0] + t[1] for t in times) < min_seconds:
+        times.append(once())
     fwd = statistics.median(t[0] for t in times)
     bwd = statistics.median(t[1] for t in times)
     cpu = statistics.median(t[2] for t in times)
@@ -302,6 +308,6 @@ def bench_render(
         "total_ms": round(1e3 * (fwd + bwd), 2),
         "cpu_ms": round(1e3 * cpu, 2),
         "peak_mb": round(peak_mb, 1),
-        "repeats": max(1, repeats),
+        "repeats": len(times),
         "threads": torch.get_num_threads(),
     }

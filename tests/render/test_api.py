@@ -126,6 +126,23 @@ def test_bench_render_cli_prints_one_json_line_per_backend():
         assert (r["width"], r["height"], r["gaussians"], r["channels"]) == (24, 16, 200, 9)
         assert r["forward_ms"] > 0 and r["backward_ms"] > 0 and r["peak_mb"] >= 0
         assert r["total_ms"] == pytest.approx(r["forward_ms"] + r["backward_ms"], abs=0.02)
+    ref, dense = rows
+    assert "speedup_vs_reference" not in ref
+    assert dense["speedup_vs_reference"] == pytest.approx(
+        ref["total_ms"] / dense["total_ms"], rel=0.01, abs=0.06
+    )
+
+
+def test_bench_render_repeats_until_min_seconds():
+    args = ["bench", "render", "--backend", "reference", "--width", "16", "--height", "16",
+            "--gaussians", "50", "--features", "2", "--repeats", "2", "--min-seconds", "0.3",
+            "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    row = json.loads(result.output.strip().splitlines()[0])
+    # each run takes well under 0.15 s on this tiny scene, so more than 2 are needed
+    assert row["repeats"] > 2
+    assert row["repeats"] * row["total_ms"] >= 0.3e3 * 0.5  # medians: allow spread
 
 
 def test_bench_render_cli_rejects_bad_options():

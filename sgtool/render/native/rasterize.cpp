@@ -45,6 +45,7 @@
 #include <atomic>
 #include <system_error>
 #include <thread>
+#include <utility>
 #if defined(__AVX2__)
 #include <immintrin.h>
 #endif
@@ -73,6 +74,15 @@ struct Aligned {
   Aligned(const Aligned<U>&) {}
   T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), ALIGN)); }
   void deallocate(T* p, size_t) { ::operator delete(p, ALIGN); }
+  // resize() default-initialises (no zero fill: every user writes before it reads)
+  template <typename U>
+  void construct(U* p) noexcept {
+    ::new (static_cast<void*>(p)) U;
+  }
+  template <typename U, typename... Args>
+  void construct(U* p, Args&&... args) {
+    ::new (static_cast<void*>(p)) U(std::forward<Args>(args)...);
+  }
   template <typename U>
   bool operator==(const Aligned<U>&) const { return true; }
   template <typename U>
@@ -140,11 +150,6 @@ void parallel_region(int nt, Region&& region) {
   for (auto& th : pool) th.join();
 #endif
 }
-
-struct Counter {  // hands out 0, 1, 2, ... to whichever thread asks first
-  std::atomic<int64_t> next{0};
-  int64_t take() { return next.fetch_add(1, std::memory_order_relaxed); }
-};
 
 // exp(x) for x <= 0: float is branch-free (Cephes' polynomial, about 1 ulp) so that the loops
 // over a footprint's columns and rows vectorise; double uses the C library.
@@ -636,6 +641,32 @@ struct TileRect {
 
 
 // ---------------------------------------------------------------------------------------------
+// One parallel region per call
+//
+// A forward is several dependent steps (project, sort, pack, bin, composite). Each step is a
+// Phase: its chunks are handed to whichever thread asks, and a thread that runs out of chunks
+// waits until every chunk of the phase is *done* (not until every thread arrives), then goes
+// on to the next phase. So the threads are woken once per call, and a thread that the OS has
+// not scheduled yet (a busy machine) delays nobody: the others do its share.
+
+struct Phase {
+  std::atomic<int64_t> next{0}, done{0};
+
+  // body(k) for the chunks k in [0, n) this thread gets, then wait for all of them
+  template <typename Body>
+  void run(int64_t n, Body&& body) {
+    for (int64_t k; (k = next.fetch_add(1, std::memory_order_relaxed)) < n;) {
+      body(k);
+      done.fetch_add(1, std::memory_order_release);
+    }
+    while (done.load(std::memory_order_acquire) < n) std::this_thread::yield();
+  }
+};
+
+// chunks of `size` items covering [0, n)
+inline int64_t n_chunks(int64_t n, int64_t size) { return (n + size - 1) / size; }
+
+// ---------------------------------------------------------------------------------------------
 // Tile bins
 
 struct Bins {
@@ -654,27 +685,38 @@ inline int64_t tiles_of(const Box& bx) {
 }
 
 // A counting sort of (tile, Gaussian) pairs by tile that keeps ascending Gaussian order inside
-// every tile. The Gaussians are cut into contiguous chunks that are counted and filled in
-// parallel; chunk k's entries of a tile go after those of chunks < k, so the result is the same
-// as a serial pass for any chunking.
-template <typename T>
-void bin_gaussians(Bins& b, int64_t M, const T* uv, const T* sigma, int W, int H,
-                   bool with_pairs, int nthreads) {
-  b.ntx = (W + TILE - 1) / TILE;
-  b.nty = (H + TILE - 1) / TILE;
-  const int64_t n_tiles = int64_t(b.ntx) * b.nty;
-  b.box.resize(M);
-  const int64_t n_chunks = std::max<int64_t>(1, std::min<int64_t>(4 * nthreads, (M + 1023) / 1024));
-  const int64_t per = (M + n_chunks - 1) / n_chunks;
-  std::vector<int64_t> count(size_t(n_chunks * n_tiles), 0);  // then: write offsets
-  std::vector<int64_t> npairs(size_t(n_chunks), 0);
-  const int nt = clamp_threads(std::min<int64_t>(nthreads, n_chunks));
-  Counter c1, c2;
-  parallel_region(nt, [&] {
-    for (int64_t k; (k = c1.take()) < n_chunks;) {
+// every tile, in three phases: count per chunk of Gaussians, prefix sums (one thread), fill per
+// chunk. Chunk k's entries of a tile go after those of chunks < k, so the result does not
+// depend on the chunking or on which thread ran what.
+struct Binner {
+  static constexpr int64_t CHUNK = 2048;
+  int64_t M = 0, n_tiles = 0, chunks = 0;
+  bool with_pairs = false;
+  std::vector<int64_t> count;   // [chunks, tiles] counts, then write offsets
+  std::vector<int64_t> npairs;  // [chunks]
+  Phase counted, summed, filled;
+
+  void init(Bins& b, int64_t m, int W, int H, bool pairs) {
+    M = m;
+    with_pairs = pairs;
+    b.ntx = (W + TILE - 1) / TILE;
+    b.nty = (H + TILE - 1) / TILE;
+    n_tiles = int64_t(b.ntx) * b.nty;
+    chunks = std::max<int64_t>(1, n_chunks(M, CHUNK));
+    b.box.resize(M);
+    count.assign(size_t(chunks * n_tiles), 0);
+    npairs.assign(size_t(chunks), 0);
+    b.start.assign(n_tiles + 1, 0);
+    if (with_pairs) b.first.resize(M + 1);
+  }
+
+  // every thread of the region calls this; false when an allocation failed
+  template <typename T>
+  void run(Bins& b, const T* uv, const T* sigma, int W, int H, std::atomic<bool>& failed) {
+    counted.run(chunks, [&](int64_t k) {
       int64_t* cnt = count.data() + k * n_tiles;
       int64_t pairs = 0;
-      for (int64_t i = k * per; i < std::min(M, (k + 1) * per); ++i) {
+      for (int64_t i = k * CHUNK; i < std::min(M, (k + 1) * CHUNK); ++i) {
         const Box bx = pixel_box(uv, sigma, i, W, H);
         b.box[i] = bx;
         if (bx.x0 > bx.x1) continue;
@@ -683,31 +725,36 @@ void bin_gaussians(Bins& b, int64_t M, const T* uv, const T* sigma, int W, int H
         pairs += tiles_of(bx);
       }
       npairs[k] = pairs;
-    }
-  });
-  b.start.assign(n_tiles + 1, 0);
-  for (int64_t t = 0; t < n_tiles; ++t) {
-    int64_t pos = b.start[t];
-    for (int64_t k = 0; k < n_chunks; ++k) {
-      const int64_t c = count[k * n_tiles + t];
-      count[k * n_tiles + t] = pos;
-      pos += c;
-    }
-    b.start[t + 1] = pos;
-  }
-  b.gauss.resize(b.start[n_tiles]);
-  if (with_pairs) {
-    b.first.resize(M + 1);
-    b.row_of.resize(b.start[n_tiles]);
-    b.first[0] = 0;
-  }
-  parallel_region(nt, [&] {
-    for (int64_t k; (k = c2.take()) < n_chunks;) {
+    });
+    summed.run(1, [&](int64_t) {
+      for (int64_t t = 0; t < n_tiles; ++t) {
+        int64_t pos = b.start[t];
+        for (int64_t k = 0; k < chunks; ++k) {
+          const int64_t c = count[k * n_tiles + t];
+          count[k * n_tiles + t] = pos;
+          pos += c;
+        }
+        b.start[t + 1] = pos;
+      }
+      int64_t pair = 0;  // npairs becomes every chunk's first pair number
+      for (int64_t k = 0; k < chunks; ++k) {
+        const int64_t c = npairs[k];
+        npairs[k] = pair;
+        pair += c;
+      }
+      if (with_pairs) b.first[M] = b.start[n_tiles];
+      try {
+        b.gauss.resize(b.start[n_tiles]);
+        if (with_pairs) b.row_of.resize(b.start[n_tiles]);
+      } catch (...) {
+        failed = true;
+      }
+    });
+    if (failed) return;
+    filled.run(chunks, [&](int64_t k) {
       int64_t* fill = count.data() + k * n_tiles;
-      int64_t pair = 0;  // this chunk's first pair number
-      if (with_pairs)
-        for (int64_t q = 0; q < k; ++q) pair += npairs[q];
-      for (int64_t i = k * per; i < std::min(M, (k + 1) * per); ++i) {
+      int64_t pair = npairs[k];
+      for (int64_t i = k * CHUNK; i < std::min(M, (k + 1) * CHUNK); ++i) {
         const Box& bx = b.box[i];
         if (with_pairs) b.first[i] = pair;
         if (bx.x0 > bx.x1) continue;
@@ -719,10 +766,9 @@ void bin_gaussians(Bins& b, int64_t M, const T* uv, const T* sigma, int W, int H
           }
         }
       }
-    }
-  });
-  if (with_pairs) b.first[M] = b.start[n_tiles];
-}
+    });
+  }
+};
 
 // A tile list visits its Gaussians in depth order, scattered over the packed arrays (every
 // Gaussian is in a few tiles only), so their data is fetched this many entries ahead.
@@ -742,7 +788,7 @@ inline void prefetch_gaussian(const Bins& bins, const T* uv, const T* sigma, con
 }
 
 // ---------------------------------------------------------------------------------------------
-// Depth sort and packing
+// Projection, depth sort and packing
 
 // Order-preserving unsigned keys: a < b (as numbers, -0 == +0) iff key(a) < key(b). NaN never
 // reaches here (a NaN depth is not visible).
@@ -814,42 +860,31 @@ struct Projection {
   std::vector<T> uv, sigma, depth;  // [N, 2] pixels, [N, 2] pixels, [N] metres
 };
 
-// p = pcam; z_safe = z if z >= near else 1; u = fx x / z_safe + cx, v likewise;
-// su = fx r / z_safe, sv = fy r / z_safe; visible = z >= near, r > 0 and the 3-sigma box
-// overlaps the image; radii_px = 3 max(su, sv) where visible, else 0.
+// Gaussians [i0, i1): p = pcam; z_safe = z if z >= near else 1; u = fx x / z_safe + cx, v
+// likewise; su = fx r / z_safe, sv = fy r / z_safe; visible = z >= near, r > 0 and the 3-sigma
+// box overlaps the image; radii_px = 3 max(su, sv) where visible, else 0.
 template <typename T>
-void project(const Scene<T>& sc, int H, int W, Projection<T>& pr, T* radii_px, uint8_t* visible,
-             int nthreads) {
-  const int64_t N = sc.N;
-  pr.uv.resize(2 * N);
-  pr.sigma.resize(2 * N);
-  pr.depth.resize(N);
-  constexpr int64_t CHUNK = 4096;
-  const int64_t n_chunks = (N + CHUNK - 1) / CHUNK;
+void project(const Scene<T>& sc, int H, int W, int64_t i0, int64_t i1, Projection<T>& pr,
+             T* radii_px, uint8_t* visible) {
   const T ext = T(EXT), lo = T(-0.5), wmax = T(W - 0.5), hmax = T(H - 0.5);
-  Counter chunks;
-  parallel_region(clamp_threads(std::min<int64_t>(nthreads, n_chunks)), [&] {
-    for (int64_t ch; (ch = chunks.take()) < n_chunks;) {
-      for (int64_t i = ch * CHUNK; i < std::min(N, (ch + 1) * CHUNK); ++i) {
-        const T x = sc.pcam[3 * i], y = sc.pcam[3 * i + 1], z = sc.pcam[3 * i + 2];
-        const bool in_front = z >= sc.near;
-        const T zs = in_front ? z : T(1);
-        const T r = sc.radii[i];
-        const T u = sc.fx * x / zs + sc.cx, v = sc.fy * y / zs + sc.cy;
-        const T su = sc.fx * r / zs, sv = sc.fy * r / zs;
-        const bool overlaps = (u + ext * su >= lo) && (u - ext * su <= wmax) &&
-                              (v + ext * sv >= lo) && (v - ext * sv <= hmax);
-        const bool vis = in_front && overlaps && r > T(0);
-        pr.uv[2 * i] = u;
-        pr.uv[2 * i + 1] = v;
-        pr.sigma[2 * i] = su;
-        pr.sigma[2 * i + 1] = sv;
-        pr.depth[i] = z;
-        visible[i] = vis ? 1 : 0;
-        radii_px[i] = vis ? ext * std::max(su, sv) : T(0);
-      }
-    }
-  });
+  for (int64_t i = i0; i < i1; ++i) {
+    const T x = sc.pcam[3 * i], y = sc.pcam[3 * i + 1], z = sc.pcam[3 * i + 2];
+    const bool in_front = z >= sc.near;
+    const T zs = in_front ? z : T(1);
+    const T r = sc.radii[i];
+    const T u = sc.fx * x / zs + sc.cx, v = sc.fy * y / zs + sc.cy;
+    const T su = sc.fx * r / zs, sv = sc.fy * r / zs;
+    const bool overlaps = (u + ext * su >= lo) && (u - ext * su <= wmax) &&
+                          (v + ext * sv >= lo) && (v - ext * sv <= hmax);
+    const bool vis = in_front && overlaps && r > T(0);
+    pr.uv[2 * i] = u;
+    pr.uv[2 * i + 1] = v;
+    pr.sigma[2 * i] = su;
+    pr.sigma[2 * i + 1] = sv;
+    pr.depth[i] = z;
+    visible[i] = vis ? 1 : 0;
+    radii_px[i] = vis ? ext * std::max(su, sv) : T(0);
+  }
 }
 
 // Everything one render keeps for its backward. M visible Gaussians in depth order.
@@ -869,48 +904,33 @@ struct Frame {
   std::vector<int32_t> last;   // [H, W] list position of the last contribution, -1 if none
 };
 
+// Gaussians [i0, i1) written at their packed positions (a scatter: the reads are sequential,
+// and stores do not stall on cache misses as gathered loads would).
 template <typename T>
-void pack(const Scene<T>& sc, const Projection<T>& pr, Frame<T>& fr, bool keep, int nthreads) {
-  const int64_t M = fr.M, CP = fr.CP, F = sc.F;
-  if (keep) {
-    fr.pcam.resize(3 * M);
-    fr.radius.resize(M);
-  }
-  fr.uv.resize(2 * M);
-  fr.sigma.resize(2 * M);
-  fr.opac.resize(M);
-  fr.chan.resize(M * CP);
-  // scatter (reads in input order, writes at the packed position): sequential reads, and
-  // stores do not stall on cache misses as gathered loads would
-  const int64_t N = sc.N;
-  constexpr int64_t CHUNK = 2048;
-  const int64_t n_chunks = (N + CHUNK - 1) / CHUNK;
-  Counter chunks;
-  parallel_region(clamp_threads(std::min<int64_t>(nthreads, n_chunks)), [&] {
-    for (int64_t ch; (ch = chunks.take()) < n_chunks;) {
-      for (int64_t i = ch * CHUNK; i < std::min(N, (ch + 1) * CHUNK); ++i) {
-        const int64_t m = fr.rank[i];
-        if (m < 0) continue;
-        fr.uv[2 * m] = pr.uv[2 * i];
-        fr.uv[2 * m + 1] = pr.uv[2 * i + 1];
-        fr.sigma[2 * m] = pr.sigma[2 * i];
-        fr.sigma[2 * m + 1] = pr.sigma[2 * i + 1];
-        fr.opac[m] = sc.opac[i];
-        T* c = fr.chan.data() + m * CP;
-        c[0] = sc.rgb[3 * i];
-        c[1] = sc.rgb[3 * i + 1];
-        c[2] = sc.rgb[3 * i + 2];
-        for (int64_t f = 0; f < F; ++f) c[3 + f] = sc.feat[i * F + f];
-        c[3 + F] = pr.depth[i];
-        c[4 + F] = T(1);  // the silhouette: sum_i alpha_i T_i * 1
-        for (int64_t q = 5 + F; q < CP; ++q) c[q] = T(0);
-        if (keep) {
-          std::copy(sc.pcam + 3 * i, sc.pcam + 3 * i + 3, fr.pcam.data() + 3 * m);
-          fr.radius[m] = sc.radii[i];
-        }
-      }
+void pack(const Scene<T>& sc, const Projection<T>& pr, Frame<T>& fr, bool keep, int64_t i0,
+          int64_t i1) {
+  const int64_t CP = fr.CP, F = sc.F;
+  for (int64_t i = i0; i < i1; ++i) {
+    const int64_t m = fr.rank[i];
+    if (m < 0) continue;
+    fr.uv[2 * m] = pr.uv[2 * i];
+    fr.uv[2 * m + 1] = pr.uv[2 * i + 1];
+    fr.sigma[2 * m] = pr.sigma[2 * i];
+    fr.sigma[2 * m + 1] = pr.sigma[2 * i + 1];
+    fr.opac[m] = sc.opac[i];
+    T* c = fr.chan.data() + m * CP;
+    c[0] = sc.rgb[3 * i];
+    c[1] = sc.rgb[3 * i + 1];
+    c[2] = sc.rgb[3 * i + 2];
+    for (int64_t f = 0; f < F; ++f) c[3 + f] = sc.feat[i * F + f];
+    c[3 + F] = pr.depth[i];
+    c[4 + F] = T(1);  // the silhouette: sum_i alpha_i T_i * 1
+    for (int64_t q = 5 + F; q < CP; ++q) c[q] = T(0);
+    if (keep) {
+      std::copy(sc.pcam + 3 * i, sc.pcam + 3 * i + 3, fr.pcam.data() + 3 * m);
+      fr.radius[m] = sc.radii[i];
     }
-  });
+  }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -922,100 +942,85 @@ struct Images {
   T *rgb, *feat, *depth, *sil;
 };
 
+// Per-thread pixel state of the tile being composited, local index k = row * TILE + column.
 template <typename T>
-int forward_tiles(Frame<T>& fr, const Images<T>& img, bool keep, int nthreads) {
+struct ForwardScratch {
+  avector<T> acc;  // [256, CP] accumulated channels
+  std::vector<T> tr;
+  std::vector<int32_t> last;
+  explicit ForwardScratch(int64_t CP) : acc(TILE_PIX * CP), tr(TILE_PIX), last(TILE_PIX) {}
+};
+
+template <typename T>
+void composite_tile(const Frame<T>& fr, int64_t tile, ForwardScratch<T>& ws, const Images<T>& img,
+                    T* tfinal, int32_t* last_out) {
   const int64_t CP = fr.CP, F = fr.F;
-  const int H = fr.H, W = fr.W;
+  const int W = fr.W;
   const Bins& bins = fr.bins;
   const T* uv = fr.uv.data();
   const T* sigma = fr.sigma.data();
   const T* opac = fr.opac.data();
   const T* chan = fr.chan.data();
-  if (keep) {
-    fr.tfinal.resize(size_t(H) * W);
-    fr.last.resize(size_t(H) * W);
+  const TileRect rect(tile, bins.ntx, W, fr.H);
+  T* acc = ws.acc.data();
+  T* tr = ws.tr.data();
+  int32_t* last = ws.last.data();
+  std::fill(ws.acc.begin(), ws.acc.end(), T(0));
+  std::fill(ws.tr.begin(), ws.tr.end(), T(1));
+  std::fill(ws.last.begin(), ws.last.end(), -1);
+  Footprint<T> fp;
+  T w[TILE];
+  uint32_t live_row[TILE];  // bit b of row r: pixel still compositing
+  for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
+  int nlive = rect.tw * rect.th;
+  const int64_t s = bins.start[tile], e = bins.start[tile + 1];
+  for (int64_t j = s; j < e && nlive > 0; ++j) {
+    if (j + PREFETCH < e) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j + PREFETCH);
+    const int64_t g = bins.gauss[j];
+    if (!fp.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(live_row))
+      continue;
+    fp.offsets(rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g], sigma[2 * g + 1]);
+    const T o = opac[g];
+    const T* cg = chan + g * CP;
+    const int32_t jl = int32_t(j - s);
+    for (int r = fp.ra; r <= fp.rb; ++r) {
+      const uint32_t live = fp.cols & live_row[r];
+      if (!live || !(T(0.5) * fp.ay[r] <= T(POWER_MAX))) continue;  // power >= ay / 2
+      uint32_t hit, stop;
+      row_forward<T>(fp, r, o, live, tr + r * TILE, w, last + r * TILE, jl, &hit, &stop);
+      if (stop) {
+        live_row[r] &= ~stop;
+        nlive -= __builtin_popcount(stop);
+      }
+      row_accumulate(cg, hit, w, acc + int64_t(r) * TILE * CP, CP);
+    }
   }
-  const int64_t n_tiles = int64_t(bins.ntx) * bins.nty;
-  const int nt = clamp_threads(std::min<int64_t>(nthreads, std::max<int64_t>(n_tiles, 1)));
-  std::atomic<bool> failed{false};
-  Counter tiles;
-
-  parallel_region(nt, [&] {
-    // per-tile pixel state, local index k = row * TILE + column
-    avector<T> acc;
-    std::vector<T> tr;
-    std::vector<int32_t> last;
-    try {
-      acc.resize(TILE_PIX * CP);
-      tr.resize(TILE_PIX);
-      last.resize(TILE_PIX);
-    } catch (...) {
-      failed = true;
-      return;
-    }
-    Footprint<T> fp;
-    T w[TILE];
-    uint32_t live_row[TILE];  // bit b of row r: pixel still compositing
-    for (int64_t tile; (tile = tiles.take()) < n_tiles;) {
-      const TileRect rect(tile, bins.ntx, W, H);
-      std::fill(acc.begin(), acc.end(), T(0));
-      std::fill(tr.begin(), tr.end(), T(1));
-      std::fill(last.begin(), last.end(), -1);
-      for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
-      int nlive = rect.tw * rect.th;
-      const int64_t s = bins.start[tile], e = bins.start[tile + 1];
-      for (int64_t j = s; j < e && nlive > 0; ++j) {
-        if (j + PREFETCH < e) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j + PREFETCH);
-        const int64_t g = bins.gauss[j];
-        if (!fp.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(live_row))
-          continue;
-        fp.offsets(rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g], sigma[2 * g + 1]);
-        const T o = opac[g];
-        const T* cg = chan + g * CP;
-        const int32_t jl = int32_t(j - s);
-        for (int r = fp.ra; r <= fp.rb; ++r) {
-          const uint32_t live = fp.cols & live_row[r];
-          if (!live || !(T(0.5) * fp.ay[r] <= T(POWER_MAX))) continue;  // power >= ay / 2
-          uint32_t hit, stop;
-          row_forward<T>(fp, r, o, live, tr.data() + r * TILE, w, last.data() + r * TILE, jl, &hit,
-                         &stop);
-          if (stop) {
-            live_row[r] &= ~stop;
-            nlive -= __builtin_popcount(stop);
-          }
-          row_accumulate(cg, hit, w, acc.data() + int64_t(r) * TILE * CP, CP);
-        }
-      }
-      for (int r = 0; r < rect.th; ++r) {
-        for (int b = 0; b < rect.tw; ++b) {
-          const int k = r * TILE + b;
-          const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
-          const T* a = acc.data() + int64_t(k) * CP;
-          img.rgb[3 * p] = a[0];
-          img.rgb[3 * p + 1] = a[1];
-          img.rgb[3 * p + 2] = a[2];
-          for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[3 + f];
-          img.depth[p] = a[3 + F];
-          img.sil[p] = a[4 + F];
-          if (keep) {
-            fr.tfinal[p] = tr[k];
-            fr.last[p] = last[k];
-          }
-        }
+  for (int r = 0; r < rect.th; ++r) {
+    for (int b = 0; b < rect.tw; ++b) {
+      const int k = r * TILE + b;
+      const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
+      const T* a = acc + int64_t(k) * CP;
+      img.rgb[3 * p] = a[0];
+      img.rgb[3 * p + 1] = a[1];
+      img.rgb[3 * p + 2] = a[2];
+      for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[3 + f];
+      img.depth[p] = a[3 + F];
+      img.sil[p] = a[4 + F];
+      if (tfinal) {
+        tfinal[p] = tr[k];
+        last_out[p] = last[k];
       }
     }
-  });
-  return failed ? 2 : 0;
+  }
 }
 
 template <typename T>
 int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* radii_px,
                    uint8_t* visible, Frame<T>* keep, int nthreads) {
-  Projection<T> pr;
-  project(sc, H, W, pr, radii_px, visible, nthreads);
+  const int64_t N = sc.N;
   Frame<T> local;
   Frame<T>& fr = keep ? *keep : local;
-  fr.N = sc.N;
+  fr.N = N;
   fr.F = sc.F;
   fr.C = sc.C;
   fr.CP = padded(sc.C + 1);  // + the ones channel
@@ -1023,13 +1028,63 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
   fr.W = W;
   fr.fx = sc.fx;
   fr.fy = sc.fy;
-  sort_visible(sc.N, pr.depth.data(), visible, fr.order);
-  fr.M = int64_t(fr.order.size());
-  fr.rank.assign(size_t(sc.N), -1);
-  for (int64_t m = 0; m < fr.M; ++m) fr.rank[fr.order[m]] = int32_t(m);
-  pack(sc, pr, fr, keep != nullptr, nthreads);
-  bin_gaussians(fr.bins, fr.M, fr.uv.data(), fr.sigma.data(), W, H, keep != nullptr, nthreads);
-  return forward_tiles(fr, img, keep != nullptr, nthreads);
+  // everything sized by N (an upper bound of M) is allocated before the threads start
+  Projection<T> pr;
+  pr.uv.resize(2 * N);
+  pr.sigma.resize(2 * N);
+  pr.depth.resize(N);
+  fr.rank.assign(size_t(N), -1);
+  fr.uv.resize(2 * N);
+  fr.sigma.resize(2 * N);
+  fr.opac.resize(N);
+  fr.chan.resize(N * fr.CP);
+  if (keep) {
+    fr.pcam.resize(3 * N);
+    fr.radius.resize(N);
+    fr.tfinal.resize(size_t(H) * W);
+    fr.last.resize(size_t(H) * W);
+  }
+  const int64_t n_tiles = int64_t((W + TILE - 1) / TILE) * ((H + TILE - 1) / TILE);
+  constexpr int64_t CHUNK = 4096;
+  const int nt = clamp_threads(
+      std::min<int64_t>(nthreads, std::max<int64_t>(n_tiles, n_chunks(N, CHUNK))));
+  std::atomic<bool> failed{false};
+  Phase projected, sorted, packed, composited;
+  Binner binner;
+
+  parallel_region(nt, [&] {
+    projected.run(n_chunks(N, CHUNK), [&](int64_t k) {
+      project(sc, H, W, k * CHUNK, std::min(N, (k + 1) * CHUNK), pr, radii_px, visible);
+    });
+    sorted.run(1, [&](int64_t) {
+      try {
+        sort_visible(N, pr.depth.data(), visible, fr.order);
+        fr.M = int64_t(fr.order.size());
+        for (int64_t m = 0; m < fr.M; ++m) fr.rank[fr.order[m]] = int32_t(m);
+        binner.init(fr.bins, fr.M, W, H, keep != nullptr);
+      } catch (...) {
+        failed = true;
+      }
+    });
+    if (failed) return;
+    packed.run(n_chunks(N, CHUNK), [&](int64_t k) {
+      pack(sc, pr, fr, keep != nullptr, k * CHUNK, std::min(N, (k + 1) * CHUNK));
+    });
+    binner.run(fr.bins, fr.uv.data(), fr.sigma.data(), W, H, failed);
+    if (failed) return;
+    std::unique_ptr<ForwardScratch<T>> ws;
+    try {
+      ws.reset(new ForwardScratch<T>(fr.CP));
+    } catch (...) {
+      failed = true;  // this thread composites nothing; the others (if any) still finish
+      return;
+    }
+    composited.run(n_tiles, [&](int64_t tile) {
+      composite_tile(fr, tile, *ws, img, keep ? fr.tfinal.data() : nullptr,
+                     keep ? fr.last.data() : nullptr);
+    });
+  });
+  return failed ? 2 : 0;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1042,165 +1097,187 @@ struct InputGrads {
   T *pcam, *radii, *rgb, *opac, *feat;
 };
 
+// Per-thread state of the tile being replayed.
 template <typename T>
-int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const InputGrads<T>& g,
-                    int nthreads) {
-  const int64_t M = fr.M, N = fr.N, F = fr.F, CP = fr.CP;
-  const int H = fr.H, W = fr.W;
+struct BackwardScratch {
+  std::vector<T> tr, suffix;
+  avector<T> gl;     // the tile's output gradients, [256, CP] zero-padded
+  avector<T> local;  // the current pair's gradient row
+  std::vector<std::pair<int32_t, int>> order;  // (last, k) of the pixels that got anything
+  BackwardScratch(int64_t CP, int64_t stride)
+      : tr(TILE_PIX), suffix(TILE_PIX), gl(TILE_PIX * CP, 0), local(stride, 0) {
+    order.reserve(TILE_PIX);
+  }
+};
+
+// One tile back to front: every (tile, Gaussian) pair's gradient row [chan (CP) | u, v, su,
+// sv, opacity, pad] goes to rows at the pair's Gaussian-major number.
+template <typename T>
+void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
+                 const Images<const T>& g_img, T* rows, int64_t stride) {
+  const int64_t F = fr.F, CP = fr.CP;
+  const int W = fr.W;
   const Bins& bins = fr.bins;
   const T* uv = fr.uv.data();
   const T* sigma = fr.sigma.data();
   const T* opac = fr.opac.data();
   const T* chan = fr.chan.data();
-  const T* tfinal = fr.tfinal.data();
-  const int32_t* last = fr.last.data();
-  const int64_t n_tiles = int64_t(bins.ntx) * bins.nty;
-  const int64_t stride = CP + 8;  // pair row: [chan grads (CP) | u, v, su, sv, opacity, pad]
+  const TileRect rect(tile, bins.ntx, W, fr.H);
+  const int64_t s = bins.start[tile], e = bins.start[tile + 1];
+  T* tr = ws.tr.data();
+  T* gl = ws.gl.data();
+  auto& order = ws.order;
+  order.clear();
+  for (int r = 0; r < rect.th; ++r) {
+    for (int b = 0; b < rect.tw; ++b) {
+      const int k = r * TILE + b;
+      const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
+      tr[k] = fr.tfinal[p];
+      ws.suffix[k] = T(0);
+      if (fr.last[p] >= 0) order.emplace_back(fr.last[p], k);
+      T* gk = gl + int64_t(k) * CP;  // [rgb, features, depth, silhouette, 0...]
+      gk[0] = g_img.rgb[3 * p];
+      gk[1] = g_img.rgb[3 * p + 1];
+      gk[2] = g_img.rgb[3 * p + 2];
+      for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
+      gk[3 + F] = g_img.depth[p];
+      gk[4 + F] = g_img.sil[p];
+    }
+  }
+  std::sort(order.begin(), order.end(), [](const auto& a, const auto& b) {
+    return a.first > b.first || (a.first == b.first && a.second < b.second);
+  });
+  const int64_t jmax = order.empty() ? s - 1 : s + order[0].first;
+  for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
+    T* row = rows + bins.row_of[j] * stride;
+    std::fill(row, row + stride, T(0));
+  }
+  Footprint<T> fp;
+  T om[TILE], w[TILE], ex[TILE], raw[TILE];
+  std::fill(om, om + TILE, T(1));
+  std::fill(w, w + TILE, T(0));
+  std::fill(ex, ex + TILE, T(0));
+  std::fill(raw, raw + TILE, T(0));
+  uint32_t act_row[TILE] = {};  // bit b of row r: the current list position <= that pixel's last
+  size_t next = 0;
+  for (int64_t j = jmax; j >= s; --j) {
+    if (j - PREFETCH >= s) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j - PREFETCH);
+    const int32_t jl = int32_t(j - s);
+    for (; next < order.size() && order[next].first >= jl; ++next) {
+      const int k = order[next].second;
+      act_row[k / TILE] |= uint32_t(1) << (k % TILE);
+    }
+    // accumulate in a local (cache-resident) row, then store it once at its Gaussian-major
+    // place: a row read-modified-written in place would miss the cache on every pair
+    T* const dst = rows + bins.row_of[j] * stride;
+    const int64_t gi = bins.gauss[j];
+    if (!fp.clip(bins.box[gi], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(act_row)) {
+      std::fill(dst, dst + stride, T(0));
+      continue;
+    }
+    T* const row = ws.local.data();
+    std::fill(row, row + stride, T(0));
+    const T su = sigma[2 * gi], sv = sigma[2 * gi + 1], o = opac[gi];
+    fp.offsets(rect.tx0, rect.ty0, uv[2 * gi], uv[2 * gi + 1], su, sv);
+    const T* cg = chan + gi * CP;
+    GeoGrad<T> geo;
+    T cd[TILE] = {};
+    for (int r = fp.ra; r <= fp.rb; ++r) {
+      const uint32_t live = fp.cols & act_row[r];
+      if (!live || !(T(0.5) * fp.ay[r] <= T(POWER_MAX))) continue;
+      T* trow = tr + r * TILE;
+      const uint32_t ok = row_backward<T>(fp, r, o, live, trow, om, w, ex, raw);
+      row_dots(cg, ok, w, gl + int64_t(r) * TILE * CP, row, CP, cd);
+      geo.add_row(ok, fp.dx, fp.dy[r], trow, ws.suffix.data() + r * TILE, cd, om, w, ex, raw);
+    }
+    geo.store(row + CP, su, sv);
+    std::copy(row, row + stride, dst);
+  }
+}
+
+// Packed Gaussians [m0, m1): sum their pair rows (contiguous, in tile order: deterministic for
+// any schedule), apply the projection's chain rule and write at the input index.
+template <typename T>
+void gather_gradients(const Frame<T>& fr, const T* rows, int64_t stride, int64_t m0, int64_t m1,
+                      T* gc, const InputGrads<T>& g) {
+  const int64_t F = fr.F, CP = fr.CP;
+  const T fx = fr.fx, fy = fr.fy;
+  for (int64_t m = m0; m < m1; ++m) {
+    const int64_t i = fr.order[m];
+    T geo[NGEO] = {0, 0, 0, 0, 0};
+    std::fill(gc, gc + CP, T(0));
+    for (int64_t q = fr.bins.first[m]; q < fr.bins.first[m + 1]; ++q) {
+      const T* r = rows + q * stride;
+      for (int k = 0; k < NGEO; ++k) geo[k] += r[CP + k];
+      for (int64_t c = 0; c < CP; ++c) gc[c] += r[c];
+    }
+    g.rgb[3 * i] = gc[0];
+    g.rgb[3 * i + 1] = gc[1];
+    g.rgb[3 * i + 2] = gc[2];
+    for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = gc[3 + f];
+    g.opac[i] = geo[4];
+    // u = fx x / z + cx, v = fy y / z + cy, su = fx r / z, sv = fy r / z, depth = z
+    const T x = fr.pcam[3 * m], y = fr.pcam[3 * m + 1], z = fr.pcam[3 * m + 2];
+    const T r = fr.radius[m];
+    const T gu = geo[0], gv = geo[1], gsu = geo[2], gsv = geo[3];
+    const T gs = gsu * fx + gsv * fy;
+    const T gx = gu * fx / z, gy = gv * fy / z;
+    const T gz = gc[3 + F] - (gu * fx * x + gv * fy * y + gs * r) / (z * z);
+    g.radii[i] = gs / z;
+    g.pcam[3 * i] = gx;
+    g.pcam[3 * i + 1] = gy;
+    g.pcam[3 * i + 2] = gz;
+  }
+}
+
+// Culled Gaussians among inputs [i0, i1) get zero gradients.
+template <typename T>
+void zero_culled(const Frame<T>& fr, int64_t i0, int64_t i1, const InputGrads<T>& g) {
+  const int64_t F = fr.F;
+  for (int64_t i = i0; i < i1; ++i) {
+    if (fr.rank[i] >= 0) continue;
+    for (int k = 0; k < 3; ++k) g.pcam[3 * i + k] = g.rgb[3 * i + k] = T(0);
+    g.radii[i] = g.opac[i] = T(0);
+    for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = T(0);
+  }
+}
+
+template <typename T>
+int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const InputGrads<T>& g,
+                    int nthreads) {
+  const int64_t M = fr.M, N = fr.N;
+  const int64_t n_tiles = int64_t(fr.bins.ntx) * fr.bins.nty;
+  const int64_t stride = fr.CP + 8;  // pair row: [chan grads (CP) | u, v, su, sv, opacity, pad]
+  constexpr int64_t CHUNK = 2048;
   const int nt = clamp_threads(std::min<int64_t>(nthreads, std::max<int64_t>(n_tiles, 1)));
-  // one gradient row [chan..., u, v, su, sv, opacity] per (tile, Gaussian) pair: the tiles can
-  // be scheduled dynamically and the rows are summed per Gaussian in a fixed order afterwards
-  auto rows = aligned_buffer<T>(bins.gauss.size() * stride);
+  // one gradient row per (tile, Gaussian) pair: the tiles can be scheduled dynamically and the
+  // rows are summed per Gaussian in a fixed order afterwards
+  auto rows = aligned_buffer<T>(fr.bins.gauss.size() * stride);
   if (!rows) return 2;
   std::atomic<bool> failed{false};
-  Counter tiles, chunks;
+  Phase replayed, gathered;
+  const int64_t n_gather = n_chunks(M, CHUNK), n_zero = n_chunks(N, CHUNK);
 
   parallel_region(nt, [&] {
-    std::vector<T> tr, suffix;
-    avector<T> gl;     // the tile's output gradients, [256, CP] zero-padded
-    avector<T> local;  // the current pair's gradient row
-    std::vector<std::pair<int32_t, int>> order;  // (last, k) of the pixels that got anything
+    std::unique_ptr<BackwardScratch<T>> ws;
+    std::vector<T> gc;
     try {
-      tr.resize(TILE_PIX);
-      suffix.resize(TILE_PIX);
-      gl.assign(TILE_PIX * CP, T(0));
-      local.assign(stride, T(0));
-      order.reserve(TILE_PIX);
+      ws.reset(new BackwardScratch<T>(fr.CP, stride));
+      gc.resize(fr.CP);
     } catch (...) {
-      failed = true;
+      failed = true;  // this thread takes no chunks; the others (if any) still finish
       return;
     }
-    Footprint<T> fp;
-    T om[TILE], w[TILE], ex[TILE], raw[TILE];
-    std::fill(om, om + TILE, T(1));
-    std::fill(w, w + TILE, T(0));
-    std::fill(ex, ex + TILE, T(0));
-    std::fill(raw, raw + TILE, T(0));
-    uint32_t act_row[TILE];  // bit b of row r: the current list position is <= that pixel's last
-    for (int64_t tile; (tile = tiles.take()) < n_tiles;) {
-      const TileRect rect(tile, bins.ntx, W, H);
-      const int64_t s = bins.start[tile], e = bins.start[tile + 1];
-      order.clear();
-      for (int r = 0; r < rect.th; ++r) {
-        for (int b = 0; b < rect.tw; ++b) {
-          const int k = r * TILE + b;
-          const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
-          tr[k] = tfinal[p];
-          suffix[k] = T(0);
-          if (last[p] >= 0) order.emplace_back(last[p], k);
-          T* gk = gl.data() + int64_t(k) * CP;  // [rgb, features, depth, silhouette, 0...]
-          gk[0] = g_img.rgb[3 * p];
-          gk[1] = g_img.rgb[3 * p + 1];
-          gk[2] = g_img.rgb[3 * p + 2];
-          for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
-          gk[3 + F] = g_img.depth[p];
-          gk[4 + F] = g_img.sil[p];
-        }
-      }
-      std::sort(order.begin(), order.end(), [](const auto& a, const auto& b) {
-        return a.first > b.first || (a.first == b.first && a.second < b.second);
-      });
-      const int64_t jmax = order.empty() ? s - 1 : s + order[0].first;
-      for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
-        T* row = rows.get() + bins.row_of[j] * stride;
-        std::fill(row, row + stride, T(0));
-      }
-      std::fill(act_row, act_row + TILE, 0u);
-      size_t next = 0;
-      for (int64_t j = jmax; j >= s; --j) {
-        if (j - PREFETCH >= s) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j - PREFETCH);
-        const int32_t jl = int32_t(j - s);
-        for (; next < order.size() && order[next].first >= jl; ++next) {
-          const int k = order[next].second;
-          act_row[k / TILE] |= uint32_t(1) << (k % TILE);
-        }
-        // accumulate in a local (cache-resident) row, then store it once at its Gaussian-major
-        // place: a row read-modified-written in place would miss the cache on every pair
-        T* const dst = rows.get() + bins.row_of[j] * stride;
-        const int64_t gi = bins.gauss[j];
-        if (!fp.clip(bins.box[gi], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(act_row)) {
-          std::fill(dst, dst + stride, T(0));
-          continue;
-        }
-        T* const row = local.data();
-        std::fill(row, row + stride, T(0));
-        const T su = sigma[2 * gi], sv = sigma[2 * gi + 1], o = opac[gi];
-        fp.offsets(rect.tx0, rect.ty0, uv[2 * gi], uv[2 * gi + 1], su, sv);
-        const T* cg = chan + gi * CP;
-        GeoGrad<T> geo;
-        T cd[TILE] = {};
-        for (int r = fp.ra; r <= fp.rb; ++r) {
-          const uint32_t live = fp.cols & act_row[r];
-          if (!live || !(T(0.5) * fp.ay[r] <= T(POWER_MAX))) continue;
-          T* trow = tr.data() + r * TILE;
-          const uint32_t ok = row_backward<T>(fp, r, o, live, trow, om, w, ex, raw);
-          row_dots(cg, ok, w, gl.data() + int64_t(r) * TILE * CP, row, CP, cd);
-          geo.add_row(ok, fp.dx, fp.dy[r], trow, suffix.data() + r * TILE, cd, om, w, ex, raw);
-        }
-        geo.store(row + CP, su, sv);
-        std::copy(row, row + stride, dst);
-      }
-    }
+    replayed.run(n_tiles, [&](int64_t tile) { replay_tile(fr, tile, *ws, g_img, rows.get(), stride); });
+    gathered.run(n_gather + n_zero, [&](int64_t k) {
+      if (k < n_gather)
+        gather_gradients(fr, rows.get(), stride, k * CHUNK, std::min(M, (k + 1) * CHUNK),
+                         gc.data(), g);
+      else
+        zero_culled(fr, (k - n_gather) * CHUNK, std::min(N, (k - n_gather + 1) * CHUNK), g);
+    });
   });
-  if (failed) return 2;
-
-  // Sum every Gaussian's pair rows (contiguous, in tile order: deterministic for any
-  // schedule), apply the projection's chain rule and write at the Gaussian's input index;
-  // culled Gaussians get zeros.
-  constexpr int64_t CHUNK = 2048;
-  const int64_t n_chunks = (M + CHUNK - 1) / CHUNK, n_zero = (N + CHUNK - 1) / CHUNK;
-  const T fx = fr.fx, fy = fr.fy;
-  parallel_region(clamp_threads(std::min<int64_t>(nt, n_chunks + n_zero)), [&] {
-    std::vector<T> gc(static_cast<size_t>(CP));
-    for (int64_t ch; (ch = chunks.take()) < n_chunks + n_zero;) {
-      if (ch >= n_chunks) {
-        const int64_t z0 = (ch - n_chunks) * CHUNK;
-        for (int64_t i = z0; i < std::min(N, z0 + CHUNK); ++i) {
-          if (fr.rank[i] >= 0) continue;
-          for (int k = 0; k < 3; ++k) g.pcam[3 * i + k] = g.rgb[3 * i + k] = T(0);
-          g.radii[i] = g.opac[i] = T(0);
-          for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = T(0);
-        }
-        continue;
-      }
-      for (int64_t m = ch * CHUNK; m < std::min(M, (ch + 1) * CHUNK); ++m) {
-        const int64_t i = fr.order[m];
-        T geo[NGEO] = {0, 0, 0, 0, 0};
-        std::fill(gc.begin(), gc.end(), T(0));
-        for (int64_t q = bins.first[m]; q < bins.first[m + 1]; ++q) {
-          const T* r = rows.get() + q * stride;
-          for (int k = 0; k < NGEO; ++k) geo[k] += r[CP + k];
-          for (int64_t c = 0; c < CP; ++c) gc[c] += r[c];
-        }
-        g.rgb[3 * i] = gc[0];
-        g.rgb[3 * i + 1] = gc[1];
-        g.rgb[3 * i + 2] = gc[2];
-        for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = gc[3 + f];
-        g.opac[i] = geo[4];
-        // u = fx x / z + cx, v = fy y / z + cy, su = fx r / z, sv = fy r / z, depth = z
-        const T x = fr.pcam[3 * m], y = fr.pcam[3 * m + 1], z = fr.pcam[3 * m + 2];
-        const T r = fr.radius[m];
-        const T gu = geo[0], gv = geo[1], gsu = geo[2], gsv = geo[3];
-        const T gs = gsu * fx + gsv * fy;
-        const T gx = gu * fx / z, gy = gv * fy / z;
-        const T gz = gc[3 + F] - (gu * fx * x + gv * fy * y + gs * r) / (z * z);
-        g.radii[i] = gs / z;
-        g.pcam[3 * i] = gx;
-        g.pcam[3 * i + 1] = gy;
-        g.pcam[3 * i + 2] = gz;
-      }
-    }
-  });
-  return 0;
+  return failed ? 2 : 0;
 }
 
 template <typename Fn>
