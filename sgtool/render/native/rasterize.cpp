@@ -647,7 +647,8 @@ struct TileRect {
 // Phase: its chunks are handed to whichever thread asks, and a thread that runs out of chunks
 // waits until every chunk of the phase is *done* (not until every thread arrives), then goes
 // on to the next phase. So the threads are woken once per call, and a thread that the OS has
-// not scheduled yet (a busy machine) delays nobody: the others do its share.
+// not scheduled yet (a busy machine) holds up no phase: the others do its share (only the end
+// of the call waits for it, once).
 
 struct Phase {
   std::atomic<int64_t> next{0}, done{0};
