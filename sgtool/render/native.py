@@ -104,6 +104,37 @@ def library_path() -> Path:
     return cache_dir() / f"native-{h.hexdigest()[:16]}" / _LIB_NAME
 
 
+#: cached builds of other sources or flags unused for this long are removed by build()
+STALE_DAYS = 30
+
+
+def prune_stale_builds(keep: Path, max_age_days: float = STALE_DAYS) -> list[Path]:
+    """Remove ``native-*`` cache folders (other than ``keep``'s) whose library was last
+    modified or loaded more than ``max_age_days`` ago; return the removed folders.
+
+    Other checkouts of sgtool share the cache, so only old folders go; a removed one is simply
+    rebuilt (seconds) if something still needs it.
+    """
+    import time
+
+    root = keep.parent.parent
+    cutoff = time.time() - max_age_days * 86400
+    removed = []
+    for folder in root.glob("native-*"):
+        if folder == keep.parent or not folder.is_dir():
+            continue
+        lib = folder / _LIB_NAME
+        try:
+            stamp = lib.stat() if lib.exists() else folder.stat()
+            last_used = max(stamp.st_mtime, stamp.st_atime)
+        except OSError:
+            continue
+        if last_used < cutoff:
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
 def build(force: bool = False) -> Path:
     """Compile the kernel into the cache (atomically) unless it is there; return its path.
 
@@ -131,6 +162,8 @@ def build(force: bool = False) -> Path:
             if not extra:
                 log.info("native renderer built without OpenMP (std::thread): %s", cxx)
             os.replace(tmp, target)  # atomic: concurrent builders never see half a library
+            for folder in prune_stale_builds(target):
+                log.info("removed a stale native build: %s", folder)
             return target
         errors.append(f"{' '.join(cmd)}:\n{message}")
         Path(tmp).unlink(missing_ok=True)

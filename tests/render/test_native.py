@@ -247,6 +247,24 @@ def test_build_cli_and_failed_build_warns_once(tmp_path, monkeypatch, caplog, ca
     assert native.main(["--build"]) == 1
 
 
+def test_build_prunes_only_stale_cache_folders(tmp_path, monkeypatch):
+    import os
+    import time
+
+    monkeypatch.setenv("SGTOOL_CACHE", str(tmp_path))
+    old = tmp_path / "native-0000000000000000"
+    recent = tmp_path / "native-1111111111111111"
+    for folder in (old, recent):
+        folder.mkdir()
+        (folder / "libsgtool_rasterize.so").write_bytes(b"x")
+    past = time.time() - (native.STALE_DAYS + 1) * 86400
+    os.utime(old / "libsgtool_rasterize.so", (past, past))
+    path = native.build()
+    assert path.is_file()
+    assert not old.exists()
+    assert recent.exists() and path.parent.exists()
+
+
 def test_gradients_against_finite_differences_float64():
     # an independent check of the kernel's backward, not through another backend
     cam = Camera(13, 11, 14.0, 15.0, 6.3, 4.8)
