@@ -1,12 +1,11 @@
 """Native CPU backend: a multithreaded C++ tile rasterizer with forward and backward.
 
-torch computes the camera-frame centres ``w2c @ means`` (one matrix product, so autograd
-carries gradients on to the means and the pose, and the values are bitwise those of
-:func:`sgtool.render.projection.project_gaussians`); the C++ kernel in
-``render/native/rasterize.cpp`` does the rest in one call: projection, culling, depth sort,
-tile binning and compositing of rgb, features and depth (one channel matrix) plus the
-silhouette. Its backward returns gradients for the camera-frame centres, radii, opacities and
-channels; what it needs is kept in C between the two calls (a handle owned by the autograd
+One C++ call (``render/native/rasterize.cpp``) does the whole render: the camera transform
+and projection (the formulas of :mod:`sgtool.render.projection`, operation for operation, so
+culling and pixel footprints are bitwise those of the oracles), culling, depth sort, tile
+binning and compositing of rgb, features and depth (one channel matrix) plus the silhouette.
+Its backward returns gradients for the means, radii, opacities, channels and the pose
+(``w2c``); what it needs is kept in C between the two calls (a handle owned by the autograd
 graph), so the backward neither re-sorts nor re-bins. The math contract is
 :mod:`sgtool.render.types`, identical to :func:`sgtool.render.dense.render_dense`.
 
@@ -47,7 +46,7 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).resolve().parent / "native" / "rasterize.cpp"
 #: C ABI version the Python side expects (sg_abi_version() in rasterize.cpp)
-ABI_VERSION = 6
+ABI_VERSION = 7
 #: compiler flags; no FMA contraction, so the AVX2 and scalar paths give bitwise equal results
 BASE_FLAGS = (
     "-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off"
@@ -178,10 +177,10 @@ def _bind(path: Path) -> ctypes.CDLL:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     for suffix in ("f32", "f64"):
         fwd = getattr(lib, f"sg_forward_{suffix}")
-        fwd.argtypes = [i64, i64, i64, i64] + [ptr] * 13 + [i64]
+        fwd.argtypes = [i64, i64, i64, i64] + [ptr] * 14 + [i64]
         fwd.restype = ctypes.c_int
         bwd = getattr(lib, f"sg_backward_{suffix}")
-        bwd.argtypes = [ptr] * 10 + [i64]
+        bwd.argtypes = [ptr] * 11 + [i64]
         bwd.restype = ctypes.c_int
         release = getattr(lib, f"sg_release_{suffix}")
         release.argtypes = [ptr]
@@ -251,36 +250,36 @@ class _Frame:
 
 
 class _Render(torch.autograd.Function):
-    """Project (camera-frame centres -> pixels), cull, sort, bin and composite ->
-    (rgb, features, depth, silhouette, radii_px, visible); differentiable in p_cam, radii, rgb,
-    opacity and features."""
+    """Transform, project, cull, sort, bin and composite -> (rgb, features, depth, silhouette,
+    radii_px, visible); differentiable in means, radii, rgb, opacity, features and w2c."""
 
     @staticmethod
-    def forward(ctx, p_cam, radii, rgb, opacity, features, camera, near):  # type: ignore[override]
+    def forward(ctx, means, radii, rgb, opacity, features, w2c, camera, near):  # type: ignore[override]
         lib = _library()
         if lib is None:
             raise RuntimeError(f"native renderer unavailable: {_state['error']}")
-        p_cam, radii, rgb, opacity, features = (
-            t.contiguous() for t in (p_cam, radii, rgb, opacity, features)
+        means, radii, rgb, opacity, features, w2c = (
+            t.contiguous() for t in (means, radii, rgb, opacity, features, w2c)
         )
         n, f = features.shape
         h, w = camera.height, camera.width
-        dtype = p_cam.dtype
+        dtype = means.dtype
         intrinsics = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy, near], dtype=dtype)
-        out_rgb = p_cam.new_empty((h, w, 3))
-        out_feat = p_cam.new_empty((h, w, f))
-        out_depth = p_cam.new_empty((h, w))
-        out_sil = p_cam.new_empty((h, w))
-        radii_px = p_cam.new_empty((n,))
+        out_rgb = means.new_empty((h, w, 3))
+        out_feat = means.new_empty((h, w, f))
+        out_depth = means.new_empty((h, w))
+        out_sil = means.new_empty((h, w))
+        radii_px = means.new_empty((n,))
         visible = torch.empty((n,), dtype=torch.bool)
         suffix = "f64" if dtype == torch.float64 else "f32"
-        keep = any(ctx.needs_input_grad[:5])
+        keep = any(ctx.needs_input_grad[:6])
         handle = ctypes.c_void_p(0)
         rc = getattr(lib, f"sg_forward_{suffix}")(
             n, f, h, w,
-            _ptr(p_cam), _ptr(radii), _ptr(rgb), _ptr(opacity), _ptr(features), _ptr(intrinsics),
-            _ptr(out_rgb), _ptr(out_feat), _ptr(out_depth), _ptr(out_sil), _ptr(radii_px),
-            _ptr(visible), ctypes.byref(handle) if keep else None, torch.get_num_threads(),
+            _ptr(means), _ptr(radii), _ptr(rgb), _ptr(opacity), _ptr(features), _ptr(w2c),
+            _ptr(intrinsics), _ptr(out_rgb), _ptr(out_feat), _ptr(out_depth), _ptr(out_sil),
+            _ptr(radii_px), _ptr(visible),
+            ctypes.byref(handle) if keep else None, torch.get_num_threads(),
         )  # fmt: skip
         _check(rc, "forward")
         ctx.frame = _Frame(lib, handle.value or 0, suffix) if keep else None
@@ -295,20 +294,21 @@ class _Render(torch.autograd.Function):
         g_rgb, g_feat, g_depth, g_sil = (
             g.to(dtype).contiguous() for g in (g_rgb, g_feat, g_depth, g_sil)
         )
-        g_pcam = torch.empty((n, 3), dtype=dtype)
+        g_means = torch.empty((n, 3), dtype=dtype)
         g_radii = torch.empty((n,), dtype=dtype)
         g_rgb_in = torch.empty((n, 3), dtype=dtype)
         g_opacity = torch.empty((n,), dtype=dtype)
         g_feat_in = torch.empty((n, f), dtype=dtype)
+        g_w2c = torch.empty((4, 4), dtype=dtype)
         lib = _library()
         fn = lib.sg_backward_f64 if dtype == torch.float64 else lib.sg_backward_f32
         rc = fn(
             ctx.frame.handle, _ptr(g_rgb), _ptr(g_feat), _ptr(g_depth), _ptr(g_sil),
-            _ptr(g_pcam), _ptr(g_radii), _ptr(g_rgb_in), _ptr(g_opacity), _ptr(g_feat_in),
-            torch.get_num_threads(),
+            _ptr(g_means), _ptr(g_radii), _ptr(g_rgb_in), _ptr(g_opacity), _ptr(g_feat_in),
+            _ptr(g_w2c), torch.get_num_threads(),
         )  # fmt: skip
         _check(rc, "backward")
-        return g_pcam, g_radii, g_rgb_in, g_opacity, g_feat_in, None, None
+        return g_means, g_radii, g_rgb_in, g_opacity, g_feat_in, g_w2c, None, None
 
 
 def render_native(
@@ -341,10 +341,8 @@ def render_native(
     means, radii, rgb, opacity, features, w2c = (
         t.to(work) for t in (means, radii, rgb, opacity, features, w2c)
     )
-    # the one matrix product stays in torch: bitwise the p_cam of projection.py (the oracle's)
-    p_cam = means @ w2c[:3, :3].T + w2c[:3, 3]
     out_rgb, out_feat, out_depth, sil, radii_px, visible = _Render.apply(
-        p_cam, radii, rgb, opacity, features, camera, float(near)
+        means, radii, rgb, opacity, features, w2c, camera, float(near)
     )
     if work != dtype:
         out_rgb, out_feat, out_depth, sil, radii_px = (

@@ -30,6 +30,18 @@ class Projected:
     visible: Tensor
 
 
+def camera_points(means: Tensor, w2c: Tensor) -> Tensor:
+    """[N, 3] camera-frame points ``R m + t`` of world points ``means`` [N, 3], w2c [4, 4].
+
+    Evaluated element by element in a fixed order, ``((R0 m0 + R1 m1) + R2 m2) + t`` per row
+    (no matrix product, whose summation order and fused multiply-adds depend on the BLAS), so
+    the native kernel reproduces it bit for bit.
+    """
+    m0, m1, m2 = means[:, 0], means[:, 1], means[:, 2]
+    rows = [((w2c[k, 0] * m0 + w2c[k, 1] * m1) + w2c[k, 2] * m2) + w2c[k, 3] for k in range(3)]
+    return torch.stack(rows, -1)
+
+
 def project_gaussians(
     means: Tensor,  # [N, 3] world, metres
     radii: Tensor,  # [N] metres
@@ -38,7 +50,7 @@ def project_gaussians(
     near: float = 0.01,
 ) -> Projected:
     """Project Gaussian centres and radii; differentiable in means, radii and w2c."""
-    p_cam = means @ w2c[:3, :3].T + w2c[:3, 3]
+    p_cam = camera_points(means, w2c)
     z = p_cam[:, 2]
     in_front = z >= near
     z_safe = torch.where(in_front, z, torch.ones_like(z))

@@ -845,15 +845,23 @@ void sort_visible(int64_t N, const T* depth, const uint8_t* visible, std::vector
   order.swap(idx);
 }
 
-// The render's inputs: N Gaussians (camera-frame centres pcam [N, 3] metres = w2c applied to
-// the means, computed by torch so that it is bitwise the projection.py value; radii [N] metres,
-// rgb [N, 3], opacity [N], features [N, F]) and the pinhole intrinsics and near plane.
+// The render's inputs: N Gaussians (world means [N, 3] metres, radii [N] metres, rgb [N, 3],
+// opacity [N], features [N, F]) and the camera (w2c rotation R row-major and translation t,
+// pinhole intrinsics, near plane).
 template <typename T>
 struct Scene {
   int64_t N, F, C;  // C = 3 + F + 1 channels: rgb, features, depth
-  const T *pcam, *radii, *rgb, *opac, *feat;
+  const T *means, *radii, *rgb, *opac, *feat;
+  T R[9], t[3];
   T fx, fy, cx, cy, near;
 };
+
+// camera-frame point of mean m, as projection.camera_points: ((R0 m0 + R1 m1) + R2 m2) + t
+template <typename T>
+inline void camera_point(const Scene<T>& sc, const T* m, T* p) {
+  for (int k = 0; k < 3; ++k)
+    p[k] = ((sc.R[3 * k] * m[0] + sc.R[3 * k + 1] * m[1]) + sc.R[3 * k + 2] * m[2]) + sc.t[k];
+}
 
 // Per-Gaussian projection, unsorted (as sgtool/render/projection.py, operation for operation).
 template <typename T>
@@ -861,7 +869,7 @@ struct Projection {
   std::vector<T> uv, sigma, depth;  // [N, 2] pixels, [N, 2] pixels, [N] metres
 };
 
-// Gaussians [i0, i1): p = pcam; z_safe = z if z >= near else 1; u = fx x / z_safe + cx, v
+// Gaussians [i0, i1): p = camera_point(mean); z_safe = z if z >= near else 1; u = fx x / z_safe + cx, v
 // likewise; su = fx r / z_safe, sv = fy r / z_safe; visible = z >= near, r > 0 and the 3-sigma
 // box overlaps the image; radii_px = 3 max(su, sv) where visible, else 0.
 template <typename T>
@@ -869,7 +877,9 @@ void project(const Scene<T>& sc, int H, int W, int64_t i0, int64_t i1, Projectio
              T* radii_px, uint8_t* visible) {
   const T ext = T(EXT), lo = T(-0.5), wmax = T(W - 0.5), hmax = T(H - 0.5);
   for (int64_t i = i0; i < i1; ++i) {
-    const T x = sc.pcam[3 * i], y = sc.pcam[3 * i + 1], z = sc.pcam[3 * i + 2];
+    T pc[3];
+    camera_point(sc, sc.means + 3 * i, pc);
+    const T x = pc[0], y = pc[1], z = pc[2];
     const bool in_front = z >= sc.near;
     const T zs = in_front ? z : T(1);
     const T r = sc.radii[i];
@@ -897,9 +907,9 @@ struct Frame {
   std::vector<int32_t> rank;             // [N] input index -> packed position, -1 if culled
   std::vector<T> uv, sigma, opac;        // [M, 2], [M, 2], [M] packed
   avector<T> chan;                       // [M, CP] packed channels
-  // (backward only) camera-frame centres [M, 3] and radii [M], packed
-  std::vector<T> pcam, radius;
-  T fx, fy;
+  // (backward only) camera-frame centres [M, 3], world means [M, 3] and radii [M], packed
+  std::vector<T> pcam, mean, radius;
+  T R[9], fx, fy;
   Bins bins;
   std::vector<T> tfinal;       // [H, W] final transmittance
   std::vector<int32_t> last;   // [H, W] list position of the last contribution, -1 if none
@@ -928,7 +938,8 @@ void pack(const Scene<T>& sc, const Projection<T>& pr, Frame<T>& fr, bool keep, 
     c[4 + F] = T(1);  // the silhouette: sum_i alpha_i T_i * 1
     for (int64_t q = 5 + F; q < CP; ++q) c[q] = T(0);
     if (keep) {
-      std::copy(sc.pcam + 3 * i, sc.pcam + 3 * i + 3, fr.pcam.data() + 3 * m);
+      camera_point(sc, sc.means + 3 * i, fr.pcam.data() + 3 * m);  // = project()'s values
+      std::copy(sc.means + 3 * i, sc.means + 3 * i + 3, fr.mean.data() + 3 * m);
       fr.radius[m] = sc.radii[i];
     }
   }
@@ -1029,6 +1040,7 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
   fr.W = W;
   fr.fx = sc.fx;
   fr.fy = sc.fy;
+  std::copy(sc.R, sc.R + 9, fr.R);
   // everything sized by N (an upper bound of M) is allocated before the threads start
   Projection<T> pr;
   pr.uv.resize(2 * N);
@@ -1041,6 +1053,7 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
   fr.chan.resize(N * fr.CP);
   if (keep) {
     fr.pcam.resize(3 * N);
+    fr.mean.resize(3 * N);
     fr.radius.resize(N);
     fr.tfinal.resize(size_t(H) * W);
     fr.last.resize(size_t(H) * W);
@@ -1091,11 +1104,11 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
 // ---------------------------------------------------------------------------------------------
 // Backward
 
-// Gradients with respect to the inputs, unsorted like them: pcam [N, 3], radii [N], rgb [N, 3],
-// opacity [N], feat [N, F].
+// Gradients with respect to the inputs, unsorted like them: means [N, 3], radii [N], rgb [N, 3],
+// opacity [N], feat [N, F]; and w2c [4, 4] (last row zero).
 template <typename T>
 struct InputGrads {
-  T *pcam, *radii, *rgb, *opac, *feat;
+  T *means, *radii, *rgb, *opac, *feat, *w2c;
 };
 
 // Per-thread state of the tile being replayed.
@@ -1197,10 +1210,11 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
 }
 
 // Packed Gaussians [m0, m1): sum their pair rows (contiguous, in tile order: deterministic for
-// any schedule), apply the projection's chain rule and write at the input index.
+// any schedule), apply the projection's chain rule and write at the input index; the pose
+// gradient of the chunk, sum of g_p [m, 1]^T, is accumulated in double into pose[12].
 template <typename T>
 void gather_gradients(const Frame<T>& fr, const T* rows, int64_t stride, int64_t m0, int64_t m1,
-                      T* gc, const InputGrads<T>& g) {
+                      T* gc, const InputGrads<T>& g, double* pose) {
   const int64_t F = fr.F, CP = fr.CP;
   const T fx = fr.fx, fy = fr.fy;
   for (int64_t m = m0; m < m1; ++m) {
@@ -1225,9 +1239,14 @@ void gather_gradients(const Frame<T>& fr, const T* rows, int64_t stride, int64_t
     const T gx = gu * fx / z, gy = gv * fy / z;
     const T gz = gc[3 + F] - (gu * fx * x + gv * fy * y + gs * r) / (z * z);
     g.radii[i] = gs / z;
-    g.pcam[3 * i] = gx;
-    g.pcam[3 * i + 1] = gy;
-    g.pcam[3 * i + 2] = gz;
+    const T gp[3] = {gx, gy, gz};
+    const T* R = fr.R;
+    for (int k = 0; k < 3; ++k) g.means[3 * i + k] = (R[k] * gx + R[3 + k] * gy) + R[6 + k] * gz;
+    const T* mean = fr.mean.data() + 3 * m;
+    for (int a = 0; a < 3; ++a) {
+      for (int b = 0; b < 3; ++b) pose[4 * a + b] += double(gp[a]) * double(mean[b]);
+      pose[4 * a + 3] += double(gp[a]);
+    }
   }
 }
 
@@ -1237,7 +1256,7 @@ void zero_culled(const Frame<T>& fr, int64_t i0, int64_t i1, const InputGrads<T>
   const int64_t F = fr.F;
   for (int64_t i = i0; i < i1; ++i) {
     if (fr.rank[i] >= 0) continue;
-    for (int k = 0; k < 3; ++k) g.pcam[3 * i + k] = g.rgb[3 * i + k] = T(0);
+    for (int k = 0; k < 3; ++k) g.means[3 * i + k] = g.rgb[3 * i + k] = T(0);
     g.radii[i] = g.opac[i] = T(0);
     for (int64_t f = 0; f < F; ++f) g.feat[i * F + f] = T(0);
   }
@@ -1258,6 +1277,7 @@ int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const Inpu
   std::atomic<bool> failed{false};
   Phase replayed, gathered;
   const int64_t n_gather = n_chunks(M, CHUNK), n_zero = n_chunks(N, CHUNK);
+  std::vector<double> pose(size_t(std::max<int64_t>(n_gather, 1)) * 12, 0.0);  // per chunk
 
   parallel_region(nt, [&] {
     std::unique_ptr<BackwardScratch<T>> ws;
@@ -1273,12 +1293,18 @@ int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const Inpu
     gathered.run(n_gather + n_zero, [&](int64_t k) {
       if (k < n_gather)
         gather_gradients(fr, rows.get(), stride, k * CHUNK, std::min(M, (k + 1) * CHUNK),
-                         gc.data(), g);
+                         gc.data(), g, pose.data() + k * 12);
       else
         zero_culled(fr, (k - n_gather) * CHUNK, std::min(N, (k - n_gather + 1) * CHUNK), g);
     });
   });
-  return failed ? 2 : 0;
+  if (failed) return 2;
+  double total[12] = {0};  // chunks added in order: deterministic
+  for (int64_t k = 0; k < n_gather; ++k)
+    for (int q = 0; q < 12; ++q) total[q] += pose[k * 12 + q];
+  for (int q = 0; q < 12; ++q) g.w2c[q] = T(total[q]);
+  for (int q = 12; q < 16; ++q) g.w2c[q] = T(0);
+  return 0;
 }
 
 template <typename Fn>
@@ -1299,7 +1325,7 @@ int to_threads(int64_t n) { return clamp_threads(n); }
 extern "C" {
 
 // Version of this C ABI; sgtool/render/native.py refuses a library with another one.
-int sg_abi_version() { return 6; }
+int sg_abi_version() { return 7; }
 
 // 1 when compiled with OpenMP (else std::thread is used).
 int sg_has_openmp() {
@@ -1310,28 +1336,32 @@ int sg_has_openmp() {
 #endif
 }
 
-// Forward. Inputs, all row-major (N Gaussians, F features): pcam [N, 3] camera-frame centres
-//   (metres), radii [N] metres, rgb [N, 3], opacity [N], feat [N, F], and intrinsics
+// Forward. Inputs, all row-major (N Gaussians, F features): means [N, 3] world metres,
+//   radii [N] metres, rgb [N, 3], opacity [N], feat [N, F], w2c [4, 4], and intrinsics
 //   [fx, fy, cx, cy, near].
 // Writes out_rgb [H, W, 3], out_feat [H, W, F], out_depth [H, W], out_sil [H, W], and per
 // Gaussian out_radii_px [N] (3-sigma pixel radius, 0 where culled) and out_visible [N] uint8.
 // When `frame` is not null, *frame receives a handle for sg_backward_* (free it with
 // sg_release_*); when it is null nothing is kept.
 // Backward: the handle plus the output gradients g_rgb [H, W, 3], g_feat [H, W, F],
-// g_depth [H, W], g_sil [H, W]; writes the input gradients for pcam, radii, rgb, opacity and
-// feat (zero for culled Gaussians). It does not free the handle (a graph kept with
-// retain_graph may run it again).
+// g_depth [H, W], g_sil [H, W]; writes the input gradients for means, radii, rgb, opacity,
+// feat (zero for culled Gaussians) and w2c [4, 4]. It does not free the handle (a graph kept
+// with retain_graph may run it again).
 // Return codes: 0 ok, 1 unexpected error, 2 out of memory.
 #define SG_DEFINE(SUFFIX, T)                                                                     \
-  int sg_forward_##SUFFIX(int64_t N, int64_t F, int64_t H, int64_t W, const T* pcam,            \
+  int sg_forward_##SUFFIX(int64_t N, int64_t F, int64_t H, int64_t W, const T* means,           \
                           const T* radii, const T* rgb, const T* opac, const T* feat,           \
-                          const T* intrinsics, T* out_rgb, T* out_feat, T* out_depth,           \
-                          T* out_sil, T* out_radii_px, uint8_t* out_visible, void** frame,      \
-                          int64_t nthreads) {                                                   \
+                          const T* w2c, const T* intrinsics, T* out_rgb, T* out_feat,           \
+                          T* out_depth, T* out_sil, T* out_radii_px, uint8_t* out_visible,      \
+                          void** frame, int64_t nthreads) {                                     \
     if (frame) *frame = nullptr;                                                                \
     return guarded([&] {                                                                        \
-      const Scene<T> sc{N, F, 3 + F + 1, pcam, radii, rgb, opac, feat, intrinsics[0],           \
-                        intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4]};            \
+      Scene<T> sc{N, F, 3 + F + 1, means, radii, rgb, opac, feat, {}, {},                       \
+                  intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4]};   \
+      for (int a = 0; a < 3; ++a) {                                                             \
+        for (int b = 0; b < 3; ++b) sc.R[3 * a + b] = w2c[4 * a + b];                           \
+        sc.t[a] = w2c[4 * a + 3];                                                               \
+      }                                                                                         \
       const Images<T> img{out_rgb, out_feat, out_depth, out_sil};                               \
       std::unique_ptr<Frame<T>> keep(frame ? new Frame<T>() : nullptr);                         \
       const int rc = render_forward<T>(sc, int(H), int(W), img, out_radii_px, out_visible,      \
@@ -1341,12 +1371,12 @@ int sg_has_openmp() {
     });                                                                                         \
   }                                                                                             \
   int sg_backward_##SUFFIX(void* frame, const T* g_rgb, const T* g_feat, const T* g_depth,      \
-                           const T* g_sil, T* gi_pcam, T* gi_radii, T* gi_rgb, T* gi_opac,      \
-                           T* gi_feat, int64_t nthreads) {                                      \
+                           const T* g_sil, T* gi_means, T* gi_radii, T* gi_rgb, T* gi_opac,     \
+                           T* gi_feat, T* gi_w2c, int64_t nthreads) {                           \
     if (!frame) return 1;                                                                       \
     return guarded([&] {                                                                        \
       const Images<const T> g_img{g_rgb, g_feat, g_depth, g_sil};                               \
-      const InputGrads<T> g{gi_pcam, gi_radii, gi_rgb, gi_opac, gi_feat};                       \
+      const InputGrads<T> g{gi_means, gi_radii, gi_rgb, gi_opac, gi_feat, gi_w2c};              \
       return render_backward<T>(*static_cast<const Frame<T>*>(frame), g_img, g,                 \
                                 to_threads(nthreads));                                          \
     });                                                                                         \
