@@ -145,7 +145,7 @@ class BAConfig:
     every: int = 16  # run after mapping on every k-th frame
     window: int = 8  # keyframes per call
     selection: str = "covisible"  # covisible: newest + those seeing it most | recent: last k
-    iterations: int = 10  # Adam steps per call
+    iterations: int = 15  # Adam steps per call
     terms: list[str] = field(default_factory=lambda: ["sem", "rgb", "depth"])  # warp terms used
     sem_weight: float = 0.004  # L_BA = sem_weight L_sem + rgb_weight L_rgb + depth_weight L_depth
     rgb_weight: float = 0.5
@@ -155,11 +155,16 @@ class BAConfig:
     max_pairs: int = 8  # at most this many directed pairs (the most co-visible ones)
     sil_threshold: float = 0.9  # warp pixels need silhouette above this in both views
     occlusion_threshold_m: float = 0.05  # |projected depth - partner depth| above = occluded
-    lr_quat: float = 0.001  # learning rate of each keyframe's rotation correction
-    lr_trans: float = 0.001  # learning rate of each keyframe's translation correction, metres
+    lr_quat: float = 0.004  # learning rate of each pose's rotation correction
+    lr_trans: float = 0.004  # learning rate of each pose's translation correction, metres
     map_lr_scale: float = 1.0  # x mapping.lr_* for the Gaussians (0 = poses only)
     overlap_samples: int = 400  # pixels per keyframe projected to measure co-visibility
     max_jump_m: float = 0.1  # a keyframe moved further than this = diverged, stop
+    recent_frames: int = 4  # also refine up to this many non-keyframe frames tracked since
+    # the previous call, evenly spaced (0 = keyframes only)
+    final: bool = True  # one more call after the last frame (covers the sequence's tail)
+    min_gain: float = 0.1  # keep a call's result only if it lowers the objective by this
+    # fraction of its start value (0 = any decrease)
 
 
 @dataclass
@@ -362,6 +367,9 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.eval.holdout_every >= 0, "eval.holdout_every must be >= 0 (0 = off)"),
         (cfg.eval.holdout_every != 1, "eval.holdout_every=1 would hold out every frame"),
         (cfg.checkpoint.every >= 0, "checkpoint.every must be >= 0"),
+        (cfg.ba.every >= 1, "ba.every must be >= 1"),
+        (cfg.ba.recent_frames >= 0, "ba.recent_frames must be >= 0 (0 = keyframes only)"),
+        (0 <= cfg.ba.min_gain < 1, "ba.min_gain must be in [0, 1)"),
         (cfg.device in ("auto", "cpu") or cfg.device.startswith("cuda"), "device: auto|cpu|cuda"),
     ]
     for ok, msg in checks:

@@ -2,9 +2,11 @@
 
 Every ``ba.every`` frames the pipeline calls :func:`bundle_adjust` after mapping. It picks a
 window of ``ba.window`` keyframes (the newest plus those that see most of it, or simply the
-most recent ones: ``ba.selection``), keeps the pairs that see each other (co-visibility measured
-by projecting sampled observed pixels), and jointly optimises the keyframe poses (the oldest of
-the window stays fixed: gauge freedom) and the Gaussians with Adam on
+most recent ones: ``ba.selection``), adds the non-keyframe ``frames`` the pipeline passes
+(``ba.recent_frames`` of those tracked since the previous call), keeps the pairs that see each
+other (co-visibility measured by projecting sampled observed pixels), and jointly optimises
+the poses (the oldest keyframe of the window stays fixed: gauge freedom) and the Gaussians
+with Adam on
 
     L = L_BA + obs_weight * mean_k L_obs(k)
     L_BA = mean over directed pairs (i, j) of
@@ -26,7 +28,9 @@ classifier) over pixels with valid depth and silhouette above ``ba.sil_threshold
 tracking (no SSIM term: on CPU it costs more than a render).
 Adam starts close to an optimum and oscillates around it, so, as in tracking, the iterate with
 the lowest objective (the initial state included) is the one written back; when no iterate
-beats the start nothing changes (``reverted``).
+beats the start by the fraction ``ba.min_gain`` nothing changes (``reverted``): after
+converged tracking the poses sit at an optimum of the observation terms, and a small joint
+decrease is bought by trading map error for pose error.
 """
 
 from __future__ import annotations
@@ -88,19 +92,22 @@ def covisibility(
 ) -> Tensor:
     """[M, M] fraction of keyframe i's sampled valid pixels that project inside keyframe j.
 
-    Uses the observed depth and the current pose estimates (not a render), so it is cheap.
+    Uses the observed depth and the current pose estimates (not a render), so it is cheap:
+    all points go through all cameras in one batched projection (a loop over pairs of tiny
+    tensor ops cost seconds per call on a busy 2-core machine). A keyframe without valid depth
+    has an all-zero row.
     """
     K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
     m = len(keyframes)
-    out = torch.zeros(m, m)
     pts = [_sample_points(kf, K, samples, device) for kf in keyframes]
-    w2cs = [c2w_to_w2c(kf.c2w.to(device=device, dtype=torch.float32)) for kf in keyframes]
-    for i in range(m):
-        if pts[i].shape[0] == 0:
-            continue
-        for j in range(m):
-            out[i, j] = 1.0 if i == j else _inside_fraction(pts[i], w2cs[j], camera)
-    return out
+    counts = torch.tensor([p.shape[0] for p in pts], dtype=torch.float32, device=device)
+    owner = torch.repeat_interleave(torch.arange(m, device=device), counts.long())
+    inside = _inside(torch.cat(pts), _stacked_w2c(keyframes, device), camera)  # [M, P]
+    hits = torch.zeros(m, m, device=device).index_add_(1, owner, inside.float())  # [j, i]
+    out = (hits / counts.clamp_min(1.0)).T.contiguous()
+    idx = (counts > 0).nonzero()[:, 0]
+    out[idx, idx] = 1.0
+    return out.cpu()
 
 
 def select_keyframes(
@@ -120,27 +127,33 @@ def select_keyframes(
     newest = keyframes[-1]
     K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
     pts = _sample_points(newest, K, ba.overlap_samples, device)
-    scores = []
-    for idx, kf in enumerate(keyframes[:-1]):
-        w2c = c2w_to_w2c(kf.c2w.to(device=device, dtype=torch.float32))
-        scores.append((_inside_fraction(pts, w2c, camera), idx))
+    if pts.shape[0] == 0:
+        fractions = [0.0] * (len(keyframes) - 1)
+    else:
+        inside = _inside(pts, _stacked_w2c(keyframes[:-1], device), camera)
+        fractions = inside.float().mean(dim=1).tolist()
+    scores = [(f, idx) for idx, f in enumerate(fractions)]
     scores.sort(key=lambda x: (-x[0], -x[1]))
     chosen = sorted(i for f, i in scores[: ba.window - 1] if f >= ba.min_overlap)
     return [keyframes[i] for i in chosen] + [newest]
 
 
-def _inside_fraction(pts: Tensor, w2c: Tensor, camera: Camera) -> float:
-    """Fraction of world points [P, 3] that project inside the image of camera ``w2c``."""
-    if pts.shape[0] == 0:
-        return 0.0
-    p = pts @ w2c[:3, :3].T + w2c[:3, 3]
-    z = p[:, 2]
+def _stacked_w2c(keyframes: list[KeyframeLike], device) -> Tensor:
+    """[M, 4, 4] world-to-camera of the keyframes' current poses."""
+    c2w = torch.stack([kf.c2w.to(device=device, dtype=torch.float32) for kf in keyframes])
+    return c2w_to_w2c(c2w)
+
+
+def _inside(pts: Tensor, w2c: Tensor, camera: Camera) -> Tensor:
+    """[M, P] bool: world point p (of [P, 3]) projects inside the image of camera m
+    (``w2c`` [M, 4, 4]) and lies more than 1 cm in front of it."""
+    p = torch.einsum("mij,pj->mpi", w2c[:, :3, :3], pts) + w2c[:, None, :3, 3]
+    z = p[..., 2]
     zs = z.clamp_min(1e-6)
-    u = camera.fx * p[:, 0] / zs + camera.cx
-    v = camera.fy * p[:, 1] / zs + camera.cy
+    u = camera.fx * p[..., 0] / zs + camera.cx
+    v = camera.fy * p[..., 1] / zs + camera.cy
     inside = (z > 0.01) & (u >= 0) & (u <= camera.width - 1)
-    inside &= (v >= 0) & (v <= camera.height - 1)
-    return float(inside.float().mean())
+    return inside & (v >= 0) & (v <= camera.height - 1)
 
 
 def select_pairs(overlap: Tensor, min_overlap: float, max_pairs: int) -> list[tuple[int, int]]:
@@ -184,13 +197,15 @@ def bundle_adjust(
     classifier: torch.nn.Module | None = None,
     backend: str | None = None,
     device: str | torch.device = "cpu",
+    frames: list[KeyframeLike] | None = None,
 ) -> dict[str, Any]:
-    """Jointly refine the last ``cfg.ba.window`` keyframe poses and the map (in place).
+    """Jointly refine a window of keyframe poses (and ``frames``) and the map (in place).
 
     Args:
         gmap: the map; its parameters are updated in place (same tensor objects).
-        keyframes: all keyframes so far, oldest first; only the last ``ba.window`` are used.
-            Their ``c2w`` [4, 4] tensors are overwritten in place with the refined poses.
+        keyframes: all keyframes so far, oldest first; ``ba.window`` of them are used
+            (:func:`select_keyframes`). Their ``c2w`` [4, 4] tensors are overwritten in place
+            with the refined poses.
         camera: SLAM-resolution intrinsics (keyframe images are camera.height x camera.width).
         cfg: a SlamConfig (uses ``.ba``, ``.mapping`` weights/learning rates, ``.render``) or a
             bare BAConfig (then mapping defaults and render backend "auto" apply).
@@ -198,19 +213,26 @@ def bundle_adjust(
             None (no CE term).
         backend: render backend; None = ``cfg.render.backend`` (or "auto").
         device: where the optimisation runs.
+        frames: extra non-keyframe frames (``ba.recent_frames``; same fields as a keyframe)
+            whose poses join the optimisation, free, with their own observation loss and
+            warp pairs; their ``c2w`` tensors are overwritten in place too. The gauge stays
+            the oldest keyframe of the window.
 
     Returns:
         stats dict: ``seconds``, ``iterations``, ``loss_before``, ``loss_after`` (full
-        objective at the start and at the kept iterate), ``ba_loss_before/after`` (warp part),
-        ``pairs`` (directed pairs used), ``keyframes`` (frame indices in the window),
-        ``max_pose_change_cm`` / ``max_pose_change_deg``, ``reverted`` (no iterate beat
-        the start, nothing changed) and ``skipped`` (a reason string, or "" when BA ran).
+        objective at the start and at the best iterate), ``ba_loss_before/after`` (warp
+        part), ``pairs`` (directed pairs used), ``keyframes`` (frame indices of the window:
+        keyframes, then ``frames``), ``max_pose_change_cm`` / ``max_pose_change_deg``,
+        ``reverted`` (no iterate beat the start by ``ba.min_gain``, nothing changed) and
+        ``skipped`` (a reason string, or "" when BA ran).
     """
     t0 = time.perf_counter()
     ba, mapping, cfg_backend, near = _settings(cfg)
     backend = backend or cfg_backend
     device = torch.device(device)
     window = select_keyframes(keyframes, camera, ba, device)
+    if window and frames:
+        window = window + list(frames)  # keyframes first: window[0] holds the gauge
     stats: dict[str, Any] = {
         "seconds": 0.0,
         "iterations": 0,
@@ -346,8 +368,13 @@ def bundle_adjust(
         return done()
     stats["loss_after"], stats["ba_loss_after"] = best[0], best[1]
     best_q, best_t, best_map = best[2]
-    if not best[0] < loss_before[0]:  # no iterate improved on the start: change nothing
+    # no iterate improved on the start, or too little to trust the pose moves: change nothing
+    if not best[0] < (1.0 - ba.min_gain) * loss_before[0] or not best[0] < loss_before[0]:
         stats["reverted"] = True
+        log.info(
+            "bundle adjustment reverted: loss %.4f -> best %.4f, less than ba.min_gain = %g",
+            loss_before[0], best[0], ba.min_gain,
+        )  # fmt: skip
         return done()
 
     with torch.no_grad():

@@ -16,7 +16,10 @@ Per processed frame i (index into the start/stride-selected frames):
 3. every ``mapping.every`` frames (not held-out ones): densify at the estimated pose, pick the
    keyframe window by overlap, optimise the map, prune.
 4. every ``keyframes.every`` frames (not held out): the frame becomes a keyframe.
-5. bundle adjustment (``ba.enabled``, every ``ba.every`` frames), see :meth:`_bundle_adjust`.
+5. bundle adjustment (``ba.enabled``, every ``ba.every`` frames and, with ``ba.final``, after
+   the last frame), see :meth:`_bundle_adjust`. With ``ba.recent_frames`` > 0 the non-keyframe
+   frames since the previous call are kept (images at the SLAM resolution) and up to that many
+   of them, evenly spaced, are refined too.
 
 Determinism: every random choice uses ``numpy.random.default_rng([seed, i])``, so a run
 resumed from a checkpoint repeats the uninterrupted run exactly on CPU.
@@ -39,7 +42,7 @@ from sgtool import __version__
 from sgtool.config import SlamConfig
 from sgtool.data.types import Sequence
 from sgtool.errors import DataError, RunFolderError
-from sgtool.geometry.se3 import c2w_to_w2c
+from sgtool.geometry.se3 import c2w_to_w2c, matrix_to_quaternion, quaternion_to_matrix
 from sgtool.map.densify import DensifyStrategy
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.map.init import gaussians_from_frame
@@ -128,6 +131,7 @@ class SlamPipeline:
         self.timestamps: list[float] = []
         self.gt_poses: list[np.ndarray | None] = []
         self.keyframes: list[Keyframe] = []
+        self.ba_frames: list[Keyframe] = []  # non-keyframe frames since the last BA call
         self.stats: list[FrameStats] = []
         self.track_losses: list[float] = []
         self.scene_radius = 0.0
@@ -241,7 +245,11 @@ class SlamPipeline:
             if i % self.cfg.keyframes.every == 0:
                 self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
-        if self.cfg.ba.enabled and i > 0 and i % self.cfg.ba.every == 0 and len(self.keyframes) > 1:
+        bc = self.cfg.ba
+        if bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe and not st.held_out:
+            self.ba_frames.append(self._keyframe_of(frame, pose))
+        due = i % bc.every == 0 or (bc.final and i == len(self) - 1)
+        if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
             self._bundle_adjust()
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
@@ -300,33 +308,36 @@ class SlamPipeline:
         """Call ``bundle_adjust`` (given the whole SlamConfig; it reads ``.ba``, ``.mapping``
         and ``.render``) and keep the trajectory consistent.
 
-        Keyframe poses after BA are copied into ``self.poses``. Every non-keyframe frame is moved
-        with the correction ``new_k @ old_k^-1`` of the newest keyframe before it (its pose
-        relative to that keyframe is kept), so the trajectory stays consistent with the adjusted
-        keyframes and the next constant-velocity guess uses the corrected motion.
+        The poses BA refined (keyframes and ``ba.recent_frames`` frames, the "anchors") are
+        copied into ``self.poses``. Every other frame j between anchors a < j < b is moved by
+        the blend of their corrections ``D = new @ old^-1``: ``D_a @ pose_j`` and
+        ``D_b @ pose_j`` interpolated with weight (j - a) / (b - a) (slerp of the rotation,
+        linear in the camera centre), so a correction fades in and out between anchors instead
+        of jumping at each keyframe. Frames after the last anchor move with its correction,
+        so the next constant-velocity guess uses the corrected motion.
         """
         try:
             from sgtool.slam.bundle_adjustment import bundle_adjust
         except ImportError as exc:
             log.warning("bundle adjustment is enabled but unavailable (%s); skipped", exc)
             return
-        old_kf = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in self.keyframes}
+        frames = spread(self.ba_frames, self.cfg.ba.recent_frames)
+        for f in frames:  # their pose is the trajectory's (BA calls may have moved it)
+            f.set_c2w(torch.from_numpy(self.poses[f.frame_index]))
+        anchors = self.keyframes + frames
+        old = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         t0 = time.perf_counter()
+        kwargs = {"frames": frames} if frames else {}
         bundle_adjust(
             self.gmap, self.keyframes, self.camera, self.cfg, classifier=self.classifier,
-            backend=self.backend, device=self.device,
+            backend=self.backend, device=self.device, **kwargs,
         )  # fmt: skip
         self.ba_seconds += time.perf_counter() - t0
         for k, v in self.gmap.params.items():
             self.gmap.params[k] = v.detach()
-        new_kf = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in self.keyframes}
-        delta = np.eye(4)
-        for j in range(min(old_kf), len(self.poses)):
-            if j in new_kf:
-                self.poses[j] = new_kf[j]
-                delta = new_kf[j] @ np.linalg.inv(old_kf[j])
-            else:
-                self.poses[j] = delta @ self.poses[j]
+        new = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
+        self.ba_frames = []
+        self.poses = propagate_corrections(self.poses, old, new)
 
     def run(
         self,
@@ -362,6 +373,7 @@ class SlamPipeline:
             else {k: v.detach().clone() for k, v in self.classifier.state_dict().items()},
             "n": len(self.poses),
             "kf": [(kf, kf.c2w.clone()) for kf in self.keyframes],
+            "ba_frames": list(self.ba_frames),
             "track_losses": len(self.track_losses),
             "scalars": (self.initialised, self.scene_radius, self.ba_seconds, self.elapsed),
             "next": self.next_frame,
@@ -379,6 +391,7 @@ class SlamPipeline:
         for kf, c2w in s["kf"]:
             kf.c2w = c2w
             self.keyframes.append(kf)
+        self.ba_frames = s["ba_frames"]
         del self.track_losses[s["track_losses"] :]
         self.initialised, self.scene_radius, self.ba_seconds, self.elapsed = s["scalars"]
         self.next_frame = s["next"]
@@ -433,6 +446,7 @@ class SlamPipeline:
                 else self.semantics.prototypes.cpu(),
                 "rng": {"scheme": "numpy default_rng([seed, frame_index])", "seed": self.cfg.seed},
                 "keyframe_c2w": [kf.c2w.detach().cpu() for kf in self.keyframes],
+                "ba_frames": [f.frame_index for f in self.ba_frames],
             },
         }
 
@@ -467,6 +481,10 @@ class SlamPipeline:
                 if kf_c2w is not None:
                     kf.c2w = kf_c2w[j].to(self.device).float().clone()
                 self.keyframes.append(kf)
+            self.ba_frames = [
+                self._keyframe_of(self.load_frame(int(j)), self.poses[int(j)])
+                for j in ex.get("ba_frames", [])
+            ]
         except (KeyError, TypeError, ValueError) as exc:
             raise RunFolderError(
                 f"checkpoint cannot be resumed ({exc}); start a fresh run"
@@ -488,3 +506,67 @@ class SlamPipeline:
 
     def feature_target_of(self, labels: torch.Tensor) -> torch.Tensor:
         return feature_targets(labels, self.semantics.prototypes)
+
+
+def spread(items: list, n: int) -> list:
+    """At most ``n`` of ``items``, evenly spaced, the last one always included (order kept)."""
+    if n <= 0 or not items:
+        return []
+    if len(items) <= n:
+        return list(items)
+    last = len(items) - 1
+    picks = sorted({last - round(k * last / n) for k in range(n)})
+    return [items[i] for i in picks]
+
+
+def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """[4, 4] pose between ``a`` (w = 0) and ``b`` (w = 1): rotation slerp, centre linear."""
+    qa, qb = (matrix_to_quaternion(torch.from_numpy(p[:3, :3])) for p in (a, b))
+    dot = float((qa * qb).sum())
+    if dot < 0:
+        qb, dot = -qb, -dot
+    theta = math.acos(min(1.0, dot))
+    if theta < 1e-9:
+        q = qa
+    else:
+        q = (math.sin((1 - w) * theta) * qa + math.sin(w * theta) * qb) / math.sin(theta)
+    out = np.eye(4)
+    out[:3, :3] = quaternion_to_matrix(q / q.norm()).numpy()
+    out[:3, 3] = (1 - w) * a[:3, 3] + w * b[:3, 3]
+    return out
+
+
+def propagate_corrections(
+    poses: list[np.ndarray], old: dict[int, np.ndarray], new: dict[int, np.ndarray]
+) -> list[np.ndarray]:
+    """The trajectory after bundle adjustment moved some poses (see ``_bundle_adjust``).
+
+    Args:
+        poses: [4, 4] c2w per processed frame, before BA.
+        old, new: frame index -> [4, 4] c2w of the anchors (keyframes and BA frames) before
+            and after BA; anchors BA did not move have ``old == new``.
+
+    Returns:
+        new list: moved anchors at their new pose; frame j between anchors a < j < b at the blend
+        of ``D_a @ pose_j`` and ``D_b @ pose_j`` (``D = new @ old^-1``) with weight
+        (j - a) / (b - a); frames after the last anchor at ``D_last @ pose_j``; frames before
+        the first anchor and between two unmoved anchors unchanged.
+    """
+    out = [p.copy() for p in poses]
+    if not old:
+        return out
+    idx = sorted(old)
+    delta = {k: new[k] @ np.linalg.inv(old[k]) for k in idx if not np.array_equal(old[k], new[k])}
+    for k in delta:  # an unmoved anchor keeps its exact pose (keyframe copies are float32)
+        if k < len(out):
+            out[k] = new[k].copy()
+    for a, b in zip(idx, idx[1:] + [None], strict=True):
+        stop = len(out) if b is None else min(b, len(out))
+        if a not in delta and (b is None or b not in delta):
+            continue
+        da = delta.get(a, np.eye(4))
+        db = delta.get(b, np.eye(4)) if b is not None else da
+        for j in range(a + 1, stop):
+            ca = da @ poses[j]
+            out[j] = ca if b is None else _blend(ca, db @ poses[j], (j - a) / (b - a))
+    return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import torch
 from torch import Tensor
@@ -228,3 +229,49 @@ def test_divergent_step_is_reverted():
     for kf, p in zip(kfs, poses, strict=True):
         assert torch.equal(kf.c2w, p)
     assert torch.equal(gmap.params["means"], means)
+
+
+@pytest.mark.slow
+def test_extra_frames_are_refined_with_the_keyframes():
+    # view 1 joins as a non-keyframe frame (``frames``), 4.9 cm / 1.7 deg off; keyframes 0
+    # (gauge) and 2 are right
+    gmap = _scene()
+    kfs = _keyframes(gmap)
+    frame = kfs[1]
+    frame.c2w = GT_POSES[1] @ _pose([0.0, 0.0, 0.03], [0.02, -0.02, 0.04])
+    before = _pose_error(frame.c2w, GT_POSES[1])
+    anchor = kfs[0].c2w.clone()
+    cfg = _cfg(iterations=25, lr_quat=0.004, lr_trans=0.004, map_lr_scale=0.0)
+    cfg.ba.window = 2
+    stats = bundle_adjust(gmap, [kfs[0], kfs[2]], CAM, cfg, device="cpu", frames=[frame])
+    after = _pose_error(frame.c2w, GT_POSES[1])
+    assert stats["keyframes"] == [0, 10, 5] and not stats["reverted"]
+    assert torch.equal(kfs[0].c2w, anchor)  # the gauge is still the oldest keyframe
+    assert after[0] < 0.5 * before[0], (before, after)
+    assert _pose_error(kfs[2].c2w, GT_POSES[2])[0] < 0.013
+
+
+@pytest.mark.slow
+def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
+    # the drift recipe of docs/bundle_adjustment.md on a tiny `sgtool synth` scene: 1 cm depth
+    # noise, 8 tracking iterations; BA with its defaults (every 8 frames here) must cut the ATE
+    from sgtool.config import load_config
+    from sgtool.data import open_sequence
+    from sgtool.eval.trajectory import ate
+    from sgtool.slam.pipeline import SlamPipeline
+    from sgtool.synth import SynthConfig, write_scene
+
+    write_scene(tmp_path / "S", SynthConfig(frames=20, width=64, height=48, seed=7,
+                                            depth_noise=0.01))  # fmt: skip
+    seq = open_sequence(tmp_path / "S", None)
+    drift = ["device=cpu", "data.downscale=1.0", "tracking.iterations=8", "mapping.iterations=10",
+             "mapping.first_iterations=60", "checkpoint.every=0", "eval.every=100"]  # fmt: skip
+
+    def ate_cm(extra: list[str]) -> float:
+        p = SlamPipeline(load_config("synthetic", drift + extra), seq)
+        p.run(None)
+        return ate(p.estimated_c2w(), np.stack(p.gt_poses))["rmse_cm"]
+
+    without = ate_cm([])
+    with_ba = ate_cm(["ba.enabled=true", "ba.every=8"])
+    assert with_ba < 0.85 * without, (without, with_ba)  # measured 2.06 -> 1.58 cm

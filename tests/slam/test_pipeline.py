@@ -118,15 +118,19 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_
 
 
 @pytest.mark.slow
-def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch):
-    """A fake BA that moves the last keyframe by 1 cm and the first by 2 cm: keyframe poses are
-    copied into the trajectory and every non-keyframe frame moves with the keyframe before it."""
+@pytest.mark.parametrize("recent", [0, 1])
+def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch, recent):
+    """A fake BA moves the last keyframe by 1 cm (x), the first by 2 cm (y) and, with
+    ``ba.recent_frames=1``, the newest non-keyframe frame by 3 cm (z): the refined poses are
+    copied into the trajectory and the other frames blend the corrections of the anchors
+    around them."""
     import types
 
     calls, pre = [], []
 
-    def fake_bundle_adjust(gmap, keyframes, camera, cfg, *, classifier, backend, device):
-        calls.append([kf.frame_index for kf in keyframes])
+    def fake_bundle_adjust(gmap, keyframes, camera, cfg, *, classifier, backend, device,
+                           frames=None):  # fmt: skip
+        calls.append(([kf.frame_index for kf in keyframes], [f.frame_index for f in frames or []]))
         pre.extend(q.copy() for q in p.poses)
         new = keyframes[-1].c2w.clone()
         new[0, 3] += 0.01
@@ -134,23 +138,84 @@ def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch):
         first = keyframes[0].c2w.clone()
         first[1, 3] += 0.02
         keyframes[0].set_c2w(first)
+        for f in frames or []:
+            moved = f.c2w.clone()
+            moved[2, 3] += 0.03
+            f.set_c2w(moved)
         return {"seconds": 0.0}
 
     fake = types.ModuleType("sgtool.slam.bundle_adjustment")
     fake.bundle_adjust = fake_bundle_adjust
     monkeypatch.setitem(sys.modules, "sgtool.slam.bundle_adjustment", fake)
-    p = _pipeline(n=4, extra=["ba.enabled=true", "ba.every=3", "keyframes.every=2"])
+    extra = ["ba.enabled=true", "ba.every=3", "keyframes.every=2", f"ba.recent_frames={recent}"]
+    p = _pipeline(n=5, extra=extra)
     for i in range(3):
         p.step(p.load_frame(i))
-    st = p.step(p.load_frame(3))  # BA runs at i = 3 with keyframes 0 and 2
-    assert calls == [[0, 2]] and p.ba_seconds > 0 and not st.keyframe
+    st = p.step(p.load_frame(3))  # BA runs at i = 3 with keyframes 0 and 2 (+ frame 3)
+    assert calls == [([0, 2], [3] if recent else [])] and p.ba_seconds > 0 and not st.keyframe
+    assert p.ba_frames == []  # the kept frames are dropped after the call
     assert p.poses[2][0, 3] == pytest.approx(pre[2][0, 3] + 0.01, abs=1e-6)
     assert p.poses[0][1, 3] == pytest.approx(pre[0][1, 3] + 0.02, abs=1e-6)
-    # frame 1 (between keyframes 0 and 2) moved by keyframe 0's correction
-    delta0 = p.poses[0] @ np.linalg.inv(pre[0])
-    np.testing.assert_allclose(p.poses[1], delta0 @ pre[1], atol=1e-6)
-    assert not np.allclose(p.poses[1], pre[1])
     np.testing.assert_allclose(p.poses[2], p.keyframes[-1].c2w.double().numpy(), atol=1e-7)
-    # frame 3 (after the last keyframe) moved by the same correction
-    delta = p.poses[2] @ np.linalg.inv(pre[2])
-    np.testing.assert_allclose(p.poses[3], delta @ pre[3], atol=1e-6)
+    # frame 1, halfway between keyframes 0 and 2: half of each (translation-only) correction
+    expect = pre[1].copy()
+    expect[:3, 3] += [0.005, 0.01, 0.0]
+    np.testing.assert_allclose(p.poses[1], expect, atol=1e-6)
+    if recent:  # frame 3 was refined itself
+        assert p.poses[3][2, 3] == pytest.approx(pre[3][2, 3] + 0.03, abs=1e-6)
+    else:  # frame 3 (after the last keyframe) moved by its correction
+        delta = p.poses[2] @ np.linalg.inv(pre[2])
+        np.testing.assert_allclose(p.poses[3], delta @ pre[3], atol=1e-6)
+    p.step(p.load_frame(4))  # 4 % 3 != 0, but it is the last frame: ba.final calls again
+    assert len(calls) == 2 and calls[1] == ([0, 2, 4], [])
+
+
+def _yaw(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
+    a = np.radians(deg)
+    p = np.eye(4)
+    p[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    p[:3, 3] = t
+    return p
+
+
+def test_spread_picks_evenly_spaced_items_with_the_last():
+    from sgtool.slam.pipeline import spread
+
+    items = list(range(1, 16))
+    assert spread(items, 0) == [] and spread([], 3) == []
+    assert spread(items, 20) == items
+    assert spread(items, 1) == [15]
+    picks = spread(items, 6)
+    assert len(picks) == 6 and picks[-1] == 15
+    assert max(np.diff(picks)) <= 3 and picks[0] <= 3  # gaps of 14 / 6 rounded
+
+
+def test_propagate_corrections_blends_between_anchors():
+    from sgtool.slam.pipeline import propagate_corrections
+
+    poses = [_yaw(2.0 * j, (0.1 * j, 0.0, 0.0)) for j in range(7)]
+    old = {0: poses[0], 2: poses[2], 6: poses[6]}
+    # anchor 2 rotated by 10 deg about the world y axis and shifted 4 cm; 0 and 6 unmoved
+    d2 = _yaw(10.0, (0.0, 0.04, 0.0))
+    new = {0: poses[0], 2: d2 @ poses[2], 6: poses[6]}
+    out = propagate_corrections(poses, old, new)
+    np.testing.assert_array_equal(out[0], poses[0])
+    np.testing.assert_allclose(out[2], new[2])
+    np.testing.assert_allclose(out[6], poses[6])
+    # frame 1: halfway between an unmoved anchor and anchor 2 -> half the correction (5 deg)
+    rel = out[1] @ np.linalg.inv(poses[1])
+    np.testing.assert_allclose(rel[:3, :3], _yaw(5.0)[:3, :3], atol=1e-9)
+    centre = 0.5 * poses[1][:3, 3] + 0.5 * (d2 @ poses[1])[:3, 3]
+    np.testing.assert_allclose(out[1][:3, 3], centre, atol=1e-12)
+    # frames 3..5 fade out towards anchor 6: 3/4, 1/2, 1/4 of anchor 2's rotation
+    for j, frac in ((3, 0.75), (4, 0.5), (5, 0.25)):
+        rel = out[j] @ np.linalg.inv(poses[j])
+        np.testing.assert_allclose(rel[:3, :3], _yaw(10.0 * frac)[:3, :3], atol=1e-9)
+    # after the last anchor: its correction; nothing moved -> nothing changes
+    tail = propagate_corrections(poses, {0: poses[0], 4: poses[4]}, {0: poses[0], 4: d2 @ poses[4]})
+    np.testing.assert_allclose(tail[6], d2 @ poses[6])
+    rel = tail[2] @ np.linalg.inv(poses[2])  # halfway between unmoved 0 and moved 4
+    np.testing.assert_allclose(rel[:3, :3], _yaw(5.0)[:3, :3], atol=1e-9)
+    same = propagate_corrections(poses, old, dict(old))
+    for a, b in zip(same, poses, strict=True):
+        np.testing.assert_array_equal(a, b)
