@@ -87,12 +87,19 @@ def test_holdout_frames_are_never_mapped_or_keyframes(tmp_path):
     assert load_checkpoint_dict(tmp_path)["extra"]["holdout"] == [2, 4]
 
 
+BA_RESUME = ["ba.enabled=true", "ba.every=4", "ba.min_gain=0", "ba.iterations=3"]
+
+
 @pytest.mark.slow
-def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread):
-    ref = _pipeline(n=5)
+@pytest.mark.parametrize("extra", [[], BA_RESUME], ids=["no-ba", "ba"])
+def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread, extra):
+    # with BA the checkpoint at frame 3 also holds the kept non-keyframe frame 1, which the
+    # BA call at frame 4 refines
+    n = 6 if extra else 5
+    ref = _pipeline(n=n, extra=extra)
     ref.run()
 
-    p = _pipeline(n=5)
+    p = _pipeline(n=n, extra=extra)
     calls = {"n": 0}
     orig = p.mapper.optimize
 
@@ -107,8 +114,9 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_
         p.run(tmp_path)
     ck = load_checkpoint_dict(tmp_path)
     assert ck["next_frame"] == 3 and np.asarray(ck["c2w"]).shape == (3, 4, 4)
+    assert ck["extra"]["ba_frames"] == ([1] if extra else [])
 
-    q = _pipeline(n=5)
+    q = _pipeline(n=n, extra=extra)
     q.load_checkpoint(ck)
     q.run(tmp_path)
     np.testing.assert_array_equal(np.stack(q.poses), np.stack(ref.poses))
