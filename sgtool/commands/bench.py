@@ -96,23 +96,16 @@ def bench_render_cmd(
         from rich.table import Table
 
         table = Table(title=f"render {width}x{height}, {gaussians} Gaussians, F={features}")
+        with_ratio = reference is not None
         cols = ("backend", "device", "forward ms", "backward ms", "total ms", "peak MB", "runs")
-        for col in (*cols, "x reference") if reference is not None else cols:
+        for col in (*cols, "x reference") if with_ratio else cols:
             table.add_column(col, justify="left" if col in ("backend", "device") else "right")
         for r in rows:
-            table.add_row(
-                r["backend"],
-                r["device"],
-                f"{r['forward_ms']:.1f}",
-                f"{r['backward_ms']:.1f}",
-                f"{r['total_ms']:.1f}",
-                f"{r['peak_mb']:.1f}",
-                str(r["repeats"]),
-                *(
-                    [f"{r['speedup_vs_reference']:.1f}" if "speedup_vs_reference" in r else "1.0"]
-                    if reference is not None
-                    else []
-                ),
-            )
+            cells = [r["backend"], r["device"]]
+            cells += [f"{r[k]:.1f}" for k in ("forward_ms", "backward_ms", "total_ms", "peak_mb")]
+            cells.append(str(r["repeats"]))
+            if with_ratio:  # the reference's own row reads 1.0
+                cells.append(f"{r.get('speedup_vs_reference', 1.0):.1f}")
+            table.add_row(*cells)
         console.print(table)
         console.print(f"torch threads: {torch.get_num_threads()}")

@@ -867,11 +867,14 @@ inline void camera_point(const Scene<T>& sc, const T* m, T* p) {
 template <typename T>
 struct Projection {
   std::vector<T> uv, sigma, depth;  // [N, 2] pixels, [N, 2] pixels, [N] metres
+  std::vector<T> xy;                // [N, 2] camera-frame x, y (z is depth), metres
 };
 
-// Gaussians [i0, i1): p = camera_point(mean); z_safe = z if z >= near else 1; u = fx x / z_safe + cx, v
-// likewise; su = fx r / z_safe, sv = fy r / z_safe; visible = z >= near, r > 0 and the 3-sigma
-// box overlaps the image; radii_px = 3 max(su, sv) where visible, else 0.
+// Gaussians [i0, i1): p = camera_point(mean); z_safe = z if z >= near else 1;
+// u = fx x / z_safe + cx, v likewise; su = fx r / z_safe, sv = fy r / z_safe;
+// visible = z >= near, r > 0 and the 3-sigma box overlaps the image;
+// radii_px = 3 max(su, sv) where visible, else 0. The camera-frame point is kept in pr (xy,
+// depth) for the backward's packed copy.
 template <typename T>
 void project(const Scene<T>& sc, int H, int W, int64_t i0, int64_t i1, Projection<T>& pr,
              T* radii_px, uint8_t* visible) {
@@ -893,6 +896,8 @@ void project(const Scene<T>& sc, int H, int W, int64_t i0, int64_t i1, Projectio
     pr.sigma[2 * i] = su;
     pr.sigma[2 * i + 1] = sv;
     pr.depth[i] = z;
+    pr.xy[2 * i] = x;
+    pr.xy[2 * i + 1] = y;
     visible[i] = vis ? 1 : 0;
     radii_px[i] = vis ? ext * std::max(su, sv) : T(0);
   }
@@ -938,7 +943,9 @@ void pack(const Scene<T>& sc, const Projection<T>& pr, Frame<T>& fr, bool keep, 
     c[4 + F] = T(1);  // the silhouette: sum_i alpha_i T_i * 1
     for (int64_t q = 5 + F; q < CP; ++q) c[q] = T(0);
     if (keep) {
-      camera_point(sc, sc.means + 3 * i, fr.pcam.data() + 3 * m);  // = project()'s values
+      fr.pcam[3 * m] = pr.xy[2 * i];
+      fr.pcam[3 * m + 1] = pr.xy[2 * i + 1];
+      fr.pcam[3 * m + 2] = pr.depth[i];
       std::copy(sc.means + 3 * i, sc.means + 3 * i + 3, fr.mean.data() + 3 * m);
       fr.radius[m] = sc.radii[i];
     }
@@ -1046,6 +1053,7 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
   pr.uv.resize(2 * N);
   pr.sigma.resize(2 * N);
   pr.depth.resize(N);
+  pr.xy.resize(2 * N);
   fr.rank.assign(size_t(N), -1);
   fr.uv.resize(2 * N);
   fr.sigma.resize(2 * N);
@@ -1289,7 +1297,8 @@ int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const Inpu
       failed = true;  // this thread takes no chunks; the others (if any) still finish
       return;
     }
-    replayed.run(n_tiles, [&](int64_t tile) { replay_tile(fr, tile, *ws, g_img, rows.get(), stride); });
+    replayed.run(n_tiles,
+                 [&](int64_t tile) { replay_tile(fr, tile, *ws, g_img, rows.get(), stride); });
     gathered.run(n_gather + n_zero, [&](int64_t k) {
       if (k < n_gather)
         gather_gradients(fr, rows.get(), stride, k * CHUNK, std::min(M, (k + 1) * CHUNK),
@@ -1317,8 +1326,6 @@ int guarded(Fn&& f) {
     return 1;
   }
 }
-
-int to_threads(int64_t n) { return clamp_threads(n); }
 
 }  // namespace
 
@@ -1365,7 +1372,7 @@ int sg_has_openmp() {
       const Images<T> img{out_rgb, out_feat, out_depth, out_sil};                               \
       std::unique_ptr<Frame<T>> keep(frame ? new Frame<T>() : nullptr);                         \
       const int rc = render_forward<T>(sc, int(H), int(W), img, out_radii_px, out_visible,      \
-                                       keep.get(), to_threads(nthreads));                       \
+                                       keep.get(), clamp_threads(nthreads));                    \
       if (rc == 0 && frame) *frame = keep.release();                                            \
       return rc;                                                                                \
     });                                                                                         \
@@ -1378,7 +1385,7 @@ int sg_has_openmp() {
       const Images<const T> g_img{g_rgb, g_feat, g_depth, g_sil};                               \
       const InputGrads<T> g{gi_means, gi_radii, gi_rgb, gi_opac, gi_feat, gi_w2c};              \
       return render_backward<T>(*static_cast<const Frame<T>*>(frame), g_img, g,                 \
-                                to_threads(nthreads));                                          \
+                                clamp_threads(nthreads));                                       \
     });                                                                                         \
   }                                                                                             \
   void sg_release_##SUFFIX(void* frame) { delete static_cast<Frame<T>*>(frame); }
