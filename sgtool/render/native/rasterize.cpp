@@ -263,6 +263,22 @@ inline void Footprint<float>::offsets(int tx0, int ty0, float u, float v, float 
 
 inline int lowest_bit(uint32_t bits) { return __builtin_ctz(bits); }
 
+// Bits b (of 16) with lk[b] >= jl: the pixels of a tile row (lk = their last contributing
+// list positions) that list position jl still reaches in the backward.
+inline uint32_t active_bits(const int32_t* lk, int32_t jl) {
+#if defined(__AVX2__)
+  const __m256i t = _mm256_set1_epi32(jl - 1);
+  const __m256i a = _mm256_cmpgt_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(lk)), t);
+  const __m256i b = _mm256_cmpgt_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(lk + 8)), t);
+  return uint32_t(_mm256_movemask_ps(_mm256_castsi256_ps(a))) |
+         (uint32_t(_mm256_movemask_ps(_mm256_castsi256_ps(b))) << 8);
+#else
+  uint32_t bits = 0;
+  for (int b = 0; b < TILE; ++b) bits |= uint32_t(lk[b] >= jl) << b;
+  return bits;
+#endif
+}
+
 // The per-row step shared by forward and backward, for the pixels b with bit b of `live`:
 //   power = 0.5 * (ax + ay), alpha = min(ALPHA_MAX, o * (ey * ex)),
 //   ok = power <= POWER_MAX and alpha >= ALPHA_MIN.
@@ -271,7 +287,8 @@ inline int lowest_bit(uint32_t bits) { return __builtin_ctz(bits); }
 // Backward (row_backward): T becomes T / (1 - alpha) on the ok pixels (bits in the return
 // value); om = 1 - alpha, w = alpha T_new, ex = exp(-power), raw = o exp(-power) are stored.
 // The generic versions and the AVX2 float versions do the same IEEE operations in the same
-// order (no FMA), so they give bitwise identical alphas and transmittances.
+// order (no FMA), so they give bitwise identical alphas and transmittances. The AVX2 versions
+// also set w = 0 on the lanes that are not hit / ok, for the fixed-trip channel loops below.
 template <typename T>
 inline void row_forward(const Footprint<T>& fp, int r, T o, uint32_t live, T* tr, T* w,
                         int32_t* last, int32_t jl, uint32_t* hit, uint32_t* stop) {
@@ -356,7 +373,7 @@ inline void row_forward<float>(const Footprint<float>& fp, int r, float o, uint3
     const __m256 t_next = _mm256_mul_ps(t, _mm256_sub_ps(one, alpha));
     const __m256 low = _mm256_and_ps(ok, _mm256_cmp_ps(t_next, tmin, _CMP_LT_OQ));
     const __m256 go = _mm256_andnot_ps(low, ok);
-    _mm256_storeu_ps(w + q, _mm256_mul_ps(alpha, t));
+    _mm256_storeu_ps(w + q, _mm256_and_ps(go, _mm256_mul_ps(alpha, t)));
     _mm256_storeu_ps(tr + q, _mm256_blendv_ps(t, t_next, go));
     float* lq = reinterpret_cast<float*>(last + q);  // int32 lanes moved as raw bits
     _mm256_storeu_ps(lq, _mm256_blendv_ps(_mm256_loadu_ps(lq), vjl, go));
@@ -390,7 +407,7 @@ inline uint32_t row_backward<float>(const Footprint<float>& fp, int r, float o, 
     const __m256 t_i = _mm256_div_ps(t, m);
     _mm256_storeu_ps(tr + q, _mm256_blendv_ps(t, t_i, ok));
     _mm256_storeu_ps(om + q, m);
-    _mm256_storeu_ps(w + q, _mm256_mul_ps(alpha, t_i));
+    _mm256_storeu_ps(w + q, _mm256_and_ps(ok, _mm256_mul_ps(alpha, t_i)));
     _mm256_storeu_ps(ex + q, e);
     _mm256_storeu_ps(raw + q, rw);
     okbits |= uint32_t(_mm256_movemask_ps(ok)) << q;
@@ -549,18 +566,23 @@ inline __m256 madd(__m256 a, __m256 b, __m256 c) {
 #endif
 }
 
-// NCH = CP / 8 chunks held in registers
+// NCH = CP / 8 chunks held in registers. Both loops visit all 8 pixels of every half row that
+// has a hit (w = 0 on the others adds exactly nothing) instead of only the hit pixels: the
+// trip count is then fixed, and the mispredicted exits of a data-dependent bit loop cost more
+// than the extra lanes (about 8 % of forward + backward on the default bench scene).
 template <int NCH>
 inline void row_accumulate_avx(const float* cg, uint32_t hit, const float* w, float* buf) {
   __m256 a[NCH];
   for (int c = 0; c < NCH; ++c) a[c] = _mm256_loadu_ps(cg + 8 * c);
-  for (; hit; hit &= hit - 1) {
-    const int b = lowest_bit(hit);
-    const __m256 vw = _mm256_set1_ps(w[b]);
-    float* pk = buf + b * (8 * NCH);
-    for (int c = 0; c < NCH; ++c)
-      _mm256_storeu_ps(pk + 8 * c,
-                       madd(vw, a[c], _mm256_loadu_ps(pk + 8 * c)));
+  for (int h = 0; h < TILE; h += 8) {
+    if (!((hit >> h) & 0xffu)) continue;
+    for (int b = h; b < h + 8; ++b) {
+      const __m256 vw = _mm256_set1_ps(w[b]);
+      float* pk = buf + b * (8 * NCH);
+      for (int c = 0; c < NCH; ++c)
+        _mm256_storeu_ps(pk + 8 * c,
+                         madd(vw, a[c], _mm256_loadu_ps(pk + 8 * c)));
+    }
   }
 }
 
@@ -575,17 +597,19 @@ inline void row_dots_avx(const float* cg, uint32_t ok, const float* w, const flo
   for (int h = 0; h < TILE; h += 8)
     if ((ok >> h) & 0xffu)
       for (int q = 0; q < 8; ++q) part[h + q] = _mm256_setzero_ps();
-  for (uint32_t bits = ok; bits; bits &= bits - 1) {
-    const int b = lowest_bit(bits);
-    const __m256 vw = _mm256_set1_ps(w[b]);
-    const float* gk = g + b * (8 * NCH);
-    __m256 p = _mm256_setzero_ps();
-    for (int c = 0; c < NCH; ++c) {
-      const __m256 gv = _mm256_loadu_ps(gk + 8 * c);
-      p = madd(a[c], gv, p);
-      acc[c] = madd(vw, gv, acc[c]);
+  for (int h = 0; h < TILE; h += 8) {
+    if (!((ok >> h) & 0xffu)) continue;
+    for (int b = h; b < h + 8; ++b) {
+      const __m256 vw = _mm256_set1_ps(w[b]);
+      const float* gk = g + b * (8 * NCH);
+      __m256 p = _mm256_setzero_ps();
+      for (int c = 0; c < NCH; ++c) {
+        const __m256 gv = _mm256_loadu_ps(gk + 8 * c);
+        p = madd(a[c], gv, p);
+        acc[c] = madd(vw, gv, acc[c]);
+      }
+      part[b] = p;
     }
-    part[b] = p;
   }
   for (int c = 0; c < NCH; ++c) _mm256_storeu_ps(gacc + 8 * c, acc[c]);
   for (int h = 0; h < TILE; h += 8)
@@ -1125,11 +1149,9 @@ struct BackwardScratch {
   std::vector<T> tr, suffix;
   avector<T> gl;     // the tile's output gradients, [256, CP] zero-padded
   avector<T> local;  // the current pair's gradient row
-  std::vector<std::pair<int32_t, int>> order;  // (last, k) of the pixels that got anything
+  std::vector<int32_t> lastk;  // [256] last contributing list position per pixel, -1 if none
   BackwardScratch(int64_t CP, int64_t stride)
-      : tr(TILE_PIX), suffix(TILE_PIX), gl(TILE_PIX * CP, 0), local(stride, 0) {
-    order.reserve(TILE_PIX);
-  }
+      : tr(TILE_PIX), suffix(TILE_PIX), gl(TILE_PIX * CP, 0), local(stride, 0), lastk(TILE_PIX) {}
 };
 
 // One tile back to front: every (tile, Gaussian) pair's gradient row [chan (CP) | u, v, su,
@@ -1148,15 +1170,17 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
   const int64_t s = bins.start[tile], e = bins.start[tile + 1];
   T* tr = ws.tr.data();
   T* gl = ws.gl.data();
-  auto& order = ws.order;
-  order.clear();
+  int32_t* lastk = ws.lastk.data();
+  std::fill(lastk, lastk + TILE_PIX, -1);
+  int32_t lmax = -1;
   for (int r = 0; r < rect.th; ++r) {
     for (int b = 0; b < rect.tw; ++b) {
       const int k = r * TILE + b;
       const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
       tr[k] = fr.tfinal[p];
       ws.suffix[k] = T(0);
-      if (fr.last[p] >= 0) order.emplace_back(fr.last[p], k);
+      lastk[k] = fr.last[p];
+      lmax = std::max(lmax, lastk[k]);
       T* gk = gl + int64_t(k) * CP;  // [rgb, features, depth, silhouette, 0...]
       gk[0] = g_img.rgb[3 * p];
       gk[1] = g_img.rgb[3 * p + 1];
@@ -1166,10 +1190,7 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
       gk[4 + F] = g_img.sil[p];
     }
   }
-  std::sort(order.begin(), order.end(), [](const auto& a, const auto& b) {
-    return a.first > b.first || (a.first == b.first && a.second < b.second);
-  });
-  const int64_t jmax = order.empty() ? s - 1 : s + order[0].first;
+  const int64_t jmax = s + lmax;
   for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
     T* row = rows + bins.row_of[j] * stride;
     std::fill(row, row + stride, T(0));
@@ -1180,20 +1201,22 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
   std::fill(w, w + TILE, T(0));
   std::fill(ex, ex + TILE, T(0));
   std::fill(raw, raw + TILE, T(0));
-  uint32_t act_row[TILE] = {};  // bit b of row r: the current list position <= that pixel's last
-  size_t next = 0;
+  // bit b of row r: the current list position <= that pixel's last (set for the pair's rows)
+  uint32_t act_row[TILE] = {};
   for (int64_t j = jmax; j >= s; --j) {
     if (j - PREFETCH >= s) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j - PREFETCH);
     const int32_t jl = int32_t(j - s);
-    for (; next < order.size() && order[next].first >= jl; ++next) {
-      const int k = order[next].second;
-      act_row[k / TILE] |= uint32_t(1) << (k % TILE);
-    }
     // accumulate in a local (cache-resident) row, then store it once at its Gaussian-major
     // place: a row read-modified-written in place would miss the cache on every pair
     T* const dst = rows + bins.row_of[j] * stride;
     const int64_t gi = bins.gauss[j];
-    if (!fp.clip(bins.box[gi], rect.tx0, rect.tx1, rect.ty0, rect.ty1) || !fp.any(act_row)) {
+    bool any = fp.clip(bins.box[gi], rect.tx0, rect.tx1, rect.ty0, rect.ty1);
+    if (any) {
+      uint32_t bits = 0;
+      for (int r = fp.ra; r <= fp.rb; ++r) bits |= act_row[r] = active_bits(lastk + r * TILE, jl);
+      any = (bits & fp.cols) != 0;
+    }
+    if (!any) {
       std::fill(dst, dst + stride, T(0));
       continue;
     }
