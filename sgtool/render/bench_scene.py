@@ -234,9 +234,11 @@ def bench_render(
 
     Returns:
         {"backend", "device", "width", "height", "gaussians", "features", "channels",
-        "forward_ms", "backward_ms", "total_ms", "cpu_ms", "peak_mb", "repeats", "threads"};
+        "forward_ms", "backward_ms", "total_ms", "cpu_ms", "peak_mb", "repeats", "threads",
+        "simd"};
         ``cpu_ms`` is the median process CPU time (all threads) of one forward + backward,
-        a useful cross-check of wall-clock times on a shared machine.
+        a useful cross-check of wall-clock times on a shared machine; ``simd`` is the native
+        kernel's forward instruction set (:func:`sgtool.render.native.simd`), else None.
     """
     from sgtool.render import render  # the public entry point, as users call it
 
@@ -310,4 +312,11 @@ def bench_render(
         "peak_mb": round(peak_mb, 1),
         "repeats": len(times),
         "threads": torch.get_num_threads(),
+        "simd": _native_simd() if backend == "native" else None,
     }
+
+
+def _native_simd() -> str | None:
+    from sgtool.render import native
+
+    return native.simd()

@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).resolve().parent / "native" / "rasterize.cpp"
 #: C ABI version the Python side expects (sg_abi_version() in rasterize.cpp)
-ABI_VERSION = 7
+ABI_VERSION = 8
 #: compiler flags; no FMA contraction, so the AVX2 and scalar paths give bitwise equal results
 BASE_FLAGS = (
     "-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off"
@@ -185,6 +185,12 @@ def _bind(path: Path) -> ctypes.CDLL:
         release = getattr(lib, f"sg_release_{suffix}")
         release.argtypes = [ptr]
         release.restype = None
+    lib.sg_simd.argtypes = []
+    lib.sg_simd.restype = ctypes.c_int
+    lib.sg_allow_avx512.argtypes = [ctypes.c_int]
+    lib.sg_allow_avx512.restype = ctypes.c_int
+    if os.environ.get("SGTOOL_NATIVE_AVX512", "1").strip().lower() in ("0", "off", "false", "no"):
+        lib.sg_allow_avx512(0)
     return lib
 
 
@@ -214,6 +220,25 @@ def _library(build_if_missing: bool = True) -> ctypes.CDLL | None:
             )
         return None
     return _state["lib"]  # type: ignore[return-value]
+
+
+_SIMD_NAMES = {0: "generic", 1: "avx2", 2: "avx512"}
+
+
+def simd() -> str | None:
+    """Instruction set of the float forward: "avx512" (row compositing, CPUs with AVX-512F),
+    "avx2" or "generic"; None when the kernel is unavailable. Float64 always runs the
+    generic C++ path, and the backward is AVX2 (or generic) in every case."""
+    lib = _library()
+    return None if lib is None else _SIMD_NAMES[lib.sg_simd()]
+
+
+def allow_avx512(allow: bool) -> str | None:
+    """Allow or forbid the AVX-512 forward (it is used only where the CPU has AVX-512F; the
+    environment variable ``SGTOOL_NATIVE_AVX512=0`` forbids it at load). Both paths give
+    bitwise identical results. Returns :func:`simd` afterwards."""
+    lib = _library()
+    return None if lib is None else _SIMD_NAMES[lib.sg_allow_avx512(int(bool(allow)))]
 
 
 def is_available(build: bool = True) -> bool:
@@ -376,7 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     threads = "OpenMP" if lib.sg_has_openmp() else "std::thread"
-    print(f"native renderer: {path} ({threads}; flags {' '.join(_flags())})")
+    isa = _SIMD_NAMES[lib.sg_simd()]
+    print(f"native renderer: {path} ({threads}, {isa}; flags {' '.join(_flags())})")
     return 0
 
 

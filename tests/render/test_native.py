@@ -210,6 +210,34 @@ def test_bitwise_deterministic_and_thread_count_independent():
             assert torch.equal(g[k], g0[k]), k
 
 
+@pytest.mark.parametrize(
+    ("width", "height", "n", "features", "sigma_px", "opacity"),
+    [
+        (160, 120, 20_000, 16, (0.5, 2.5), (0.2, 1.0)),  # the bench scene's shape
+        (45, 29, 3000, 0, (0.3, 12.0), (0.2, 1.0)),  # partial tiles, no features, big radii
+        (40, 30, 1500, 19, (0.5, 3.0), (0.02, 0.3)),  # 24 channels (the most in registers)
+        (33, 17, 800, 20, (0.5, 4.0), (0.2, 1.0)),  # 25 channels: falls back to AVX2
+    ],
+)
+def test_avx512_forward_is_bitwise_the_avx2_forward(width, height, n, features, sigma_px, opacity):
+    if native.simd() != "avx512":
+        pytest.skip("this CPU has no AVX-512F (or SGTOOL_NATIVE_AVX512=0)")
+    scene = random_test_scene(
+        n, width, height, features, seed=n, sigma_px=sigma_px, opacity=opacity
+    )
+    try:
+        assert native.allow_avx512(False) == "avx2"
+        out_b, g_b = _run("native", scene)
+    finally:
+        assert native.allow_avx512(True) == "avx512"
+    out_a, g_a = _run("native", scene)
+    assert float(out_a.silhouette.detach().max()) > 0.5
+    for k in OUTPUTS:
+        assert torch.equal(getattr(out_a, k), getattr(out_b, k)), k
+    for k in PARAMS:
+        assert torch.equal(g_a[k], g_b[k]), k
+
+
 def test_matches_reference_on_bench_like_scene():
     scene = make_bench_scene(100, 75, 6000, 16, seed=4)
     _assert_match(scene, "reference", value_atol=2e-6, grad_rel_atol=2e-5)
@@ -303,6 +331,7 @@ def test_portable_build_without_openmp_or_avx2(tmp_path, monkeypatch):
     path = native.build()
     lib = native._bind(path)
     assert lib.sg_has_openmp() == 0
+    assert lib.sg_simd() == 0  # generic C++: no AVX2, so no AVX-512 path either
     monkeypatch.setattr(native, "_state", {"lib": lib, "error": None, "warned": False})
     scene = random_test_scene(500, 45, 29, 6, seed=14)
     out_a = _assert_match(scene, "dense", value_atol=2e-6, grad_rel_atol=2e-5)

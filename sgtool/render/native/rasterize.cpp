@@ -49,6 +49,14 @@
 #if defined(__AVX2__)
 #include <immintrin.h>
 #endif
+#include <type_traits>
+
+// AVX2 builds on x86-64 with GCC or Clang also carry an AVX-512 forward path (functions
+// compiled for AVX-512 by attribute), used only when the CPU reports AVX-512F at run time.
+#if defined(__AVX2__) && defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define SG_X86_DISPATCH 1
+#define SG_AVX512 __attribute__((target("avx512f")))
+#endif
 
 namespace {
 
@@ -151,10 +159,16 @@ void parallel_region(int nt, Region&& region) {
 #endif
 }
 
+// Arguments of the float exp are clamped here: exp(-20) is about 2e-9, so products of two
+// factors with an opacity and a transmittance stay far from the subnormal range (subnormal
+// arithmetic is 100x slower, and the masked-off lanes of a footprint compute such products).
+// No value that is used changes: a factor below exp(-20) means power > 20 > POWER_MAX.
+constexpr float EXP_NEG_MIN = -20.0f;
+
 // exp(x) for x <= 0: float is branch-free (Cephes' polynomial, about 1 ulp) so that the loops
 // over a footprint's columns and rows vectorise; double uses the C library.
 inline float exp_neg(float x) {
-  x = x < -87.0f ? -87.0f : x;
+  x = x < EXP_NEG_MIN ? EXP_NEG_MIN : x;
   const float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round(x / ln 2)
   float r = x - n * 0.693359375f;
   r = r - n * -2.12194440e-4f;
@@ -221,7 +235,7 @@ struct Footprint {
 // exp_neg on 8 lanes: the same operations as the scalar float version, lane by lane
 inline __m256 exp_neg8(__m256 x) {
   const __m256 magic = _mm256_set1_ps(12582912.0f);
-  x = _mm256_max_ps(x, _mm256_set1_ps(-87.0f));
+  x = _mm256_max_ps(x, _mm256_set1_ps(EXP_NEG_MIN));
   const __m256 n = _mm256_sub_ps(
       _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)), magic), magic);
   __m256 r = _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(0.693359375f)));
@@ -1057,6 +1071,251 @@ void composite_tile(const Frame<T>& fr, int64_t tile, ForwardScratch<T>& ws, con
   }
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// Forward compositing by tile rows, AVX-512 (float; chosen at run time on CPUs that have it)
+//
+// The per-pixel arithmetic of composite_tile, operation for operation (so the same images,
+// transmittances and last positions, bit for bit), organised differently: a tile row's 16
+// pixels are the 16 lanes of one register, and the row's channel sums stay in NC registers
+// while its Gaussians are visited in depth order. There are no per-hit loads and stores of
+// accumulators and no loops whose trip count depends on the data (their mispredicted exits
+// dominated composite_tile). The tile list is taken ROW_CHUNK entries at a time: their
+// footprint factors are computed once into per-thread scratch, a bit mask of rows per entry
+// is turned into per-row entry lists (vector compress), then every row runs its list.
+// Memory is bounded for any list length.
+
+#if defined(SG_X86_DISPATCH)
+constexpr int ROWS_MAX_CH = 24;  // channels (3 + F + 2) held in registers: F <= 19
+constexpr int ROW_CHUNK = 128;
+
+struct RowScratch {
+  avector<float> ax, ex, ay, ey;   // [ROW_CHUNK, 16] Footprint's factors per column / row
+  std::vector<float> opac;         // [ROW_CHUNK]
+  std::vector<const float*> chan;  // [ROW_CHUNK] packed channel rows
+  std::vector<int32_t> jl;         // [ROW_CHUNK] tile-list positions
+  std::vector<uint32_t> cols;      // [ROW_CHUNK] box columns
+  std::vector<uint32_t> rowmask;   // [ROW_CHUNK] bit r: the entry is composited in tile row r
+  std::vector<int32_t> rows;       // [TILE, ROW_CHUNK + 16] the entries of every tile row
+  avector<float> acc;              // [TILE, NC, 16] channel sums, channel-major per row
+  avector<float> tr;               // [TILE, 16] transmittance
+  avector<int32_t> last;           // [TILE, 16] last contributing list position
+  explicit RowScratch(int nc)
+      : ax(ROW_CHUNK * 16), ex(ROW_CHUNK * 16), ay(ROW_CHUNK * 16), ey(ROW_CHUNK * 16),
+        opac(ROW_CHUNK), chan(ROW_CHUNK), jl(ROW_CHUNK), cols(ROW_CHUNK), rowmask(ROW_CHUNK),
+        rows(TILE * (ROW_CHUNK + 16)), acc(size_t(TILE) * nc * 16), tr(TILE_PIX),
+        last(TILE_PIX) {}
+};
+
+// exp_neg8's operations on 16 lanes
+SG_AVX512 inline __m512 exp_neg16(__m512 x) {
+  const __m512 magic = _mm512_set1_ps(12582912.0f);
+  x = _mm512_max_ps(x, _mm512_set1_ps(EXP_NEG_MIN));
+  const __m512 n = _mm512_sub_ps(
+      _mm512_add_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)), magic), magic);
+  __m512 r = _mm512_sub_ps(x, _mm512_mul_ps(n, _mm512_set1_ps(0.693359375f)));
+  r = _mm512_sub_ps(r, _mm512_mul_ps(n, _mm512_set1_ps(-2.12194440e-4f)));
+  const __m512 z = _mm512_mul_ps(r, r);
+  __m512 y = _mm512_set1_ps(1.9875691500e-4f);
+  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(1.3981999507e-3f));
+  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(8.3334519073e-3f));
+  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(4.1665795894e-2f));
+  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(1.6666665459e-1f));
+  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(5.0000001201e-1f));
+  y = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(y, z), r), _mm512_set1_ps(1.0f));
+  const __m512i bits =
+      _mm512_slli_epi32(_mm512_add_epi32(_mm512_cvttps_epi32(n), _mm512_set1_epi32(127)), 23);
+  return _mm512_mul_ps(y, _mm512_castsi512_ps(bits));
+}
+
+// Footprint::offsets' ax, ex, ay, ey (the same operations, 16 lanes at once) into entry n
+SG_AVX512 inline void offsets16(RowScratch& rs, int n, int tx0, int ty0, float u, float v,
+                                float su, float sv) {
+  const __m512 lane = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512 mhalf = _mm512_set1_ps(-0.5f);
+  const __m512 d = _mm512_div_ps(
+      _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(tx0)), lane), _mm512_set1_ps(u)),
+      _mm512_set1_ps(su));
+  const __m512 d2 = _mm512_mul_ps(d, d);
+  _mm512_store_ps(&rs.ax[n * 16], d2);
+  _mm512_store_ps(&rs.ex[n * 16], exp_neg16(_mm512_mul_ps(mhalf, d2)));
+  const __m512 e = _mm512_div_ps(
+      _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(ty0)), lane), _mm512_set1_ps(v)),
+      _mm512_set1_ps(sv));
+  const __m512 e2 = _mm512_mul_ps(e, e);
+  _mm512_store_ps(&rs.ay[n * 16], e2);
+  _mm512_store_ps(&rs.ey[n * 16], exp_neg16(_mm512_mul_ps(mhalf, e2)));
+}
+
+// Tile row r over the n chunk entries of `list` (depth order), with the row's state
+// (acc [NC, 16], tr [16], last [16]) loaded into registers and stored back; returns the row's
+// still-live pixels. row_forward's operations per lane, row_accumulate's fused sums.
+template <int NC>
+SG_AVX512 uint32_t composite_row(const RowScratch& rs, const int32_t* list, int n, int r,
+                                 float* acc_row, float* tr_row, int32_t* last_row,
+                                 uint32_t live) {
+  const __m512 half = _mm512_set1_ps(0.5f), one = _mm512_set1_ps(1.0f);
+  const __m512 pmax = _mm512_set1_ps(float(POWER_MAX)), amin = _mm512_set1_ps(float(ALPHA_MIN));
+  const __m512 amax = _mm512_set1_ps(float(ALPHA_MAX)), tmin = _mm512_set1_ps(float(T_MIN));
+  __m512 acc[NC];
+#pragma GCC unroll 32
+  for (int c = 0; c < NC; ++c) acc[c] = _mm512_load_ps(acc_row + 16 * c);
+  __m512 t = _mm512_load_ps(tr_row);
+  __m512i last = _mm512_load_si512(last_row);
+  __mmask16 lv = _cvtu32_mask16(live);
+  for (int q = 0; q < n && lv; ++q) {
+    const int p = list[q];
+    const __m512 power = _mm512_mul_ps(
+        half, _mm512_add_ps(_mm512_load_ps(&rs.ax[p * 16]), _mm512_set1_ps(rs.ay[p * 16 + r])));
+    const __m512 alpha = _mm512_min_ps(
+        _mm512_mul_ps(_mm512_set1_ps(rs.opac[p]), _mm512_mul_ps(_mm512_set1_ps(rs.ey[p * 16 + r]),
+                                                                _mm512_load_ps(&rs.ex[p * 16]))),
+        amax);
+    const __mmask16 in_box = _kand_mask16(lv, _cvtu32_mask16(rs.cols[p]));
+    const __mmask16 ok = _mm512_mask_cmp_ps_mask(
+        _mm512_mask_cmp_ps_mask(in_box, power, pmax, _CMP_LE_OQ), alpha, amin, _CMP_GE_OQ);
+    const __m512 t_next = _mm512_mul_ps(t, _mm512_sub_ps(one, alpha));
+    const __mmask16 go = _mm512_mask_cmp_ps_mask(ok, t_next, tmin, _CMP_GE_OQ);
+    const __m512 w = _mm512_mul_ps(alpha, t);
+    t = _mm512_mask_mov_ps(t, go, t_next);
+    last = _mm512_mask_mov_epi32(last, go, _mm512_set1_epi32(rs.jl[p]));
+    lv = _kandn_mask16(_kandn_mask16(go, ok), lv);  // the stopped pixels leave
+    const float* cg = rs.chan[p];
+#pragma GCC unroll 32
+    for (int c = 0; c < NC; ++c)
+      acc[c] = _mm512_mask3_fmadd_ps(w, _mm512_set1_ps(cg[c]), acc[c], go);
+  }
+#pragma GCC unroll 32
+  for (int c = 0; c < NC; ++c) _mm512_store_ps(acc_row + 16 * c, acc[c]);
+  _mm512_store_ps(tr_row, t);
+  _mm512_store_si512(last_row, last);
+  return _cvtmask16_u32(lv);
+}
+
+using RowFn = uint32_t (*)(const RowScratch&, const int32_t*, int, int, float*, float*, int32_t*,
+                           uint32_t);
+
+template <int... K>
+RowFn row_fn_for(int nc, std::integer_sequence<int, K...>) {
+  RowFn fn = nullptr;
+  ((nc == K + 1 ? (fn = &composite_row<K + 1>, 0) : 0), ...);
+  return fn;
+}
+
+// composite_row for nc channels, null when nc > ROWS_MAX_CH
+inline RowFn row_fn(int nc) {
+  return row_fn_for(nc, std::make_integer_sequence<int, ROWS_MAX_CH>{});
+}
+
+SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScratch& rs,
+                                   RowFn fn, int nc, const Images<float>& img, float* tfinal,
+                                   int32_t* last_out) {
+  const int64_t CP = fr.CP, F = fr.F;
+  const int W = fr.W;
+  const Bins& bins = fr.bins;
+  const float* uv = fr.uv.data();
+  const float* sigma = fr.sigma.data();
+  const float* opac = fr.opac.data();
+  const float* chan = fr.chan.data();
+  const TileRect rect(tile, bins.ntx, W, fr.H);
+  std::fill(rs.acc.begin(), rs.acc.end(), 0.0f);
+  std::fill(rs.tr.begin(), rs.tr.end(), 1.0f);
+  std::fill(rs.last.begin(), rs.last.end(), -1);
+  alignas(64) uint32_t live_row[TILE];
+  for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
+  const __m512 half = _mm512_set1_ps(0.5f), pmax = _mm512_set1_ps(float(POWER_MAX));
+  const __m512i lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const int64_t s = bins.start[tile], e = bins.start[tile + 1];
+  for (int64_t j = s; j < e;) {
+    const __m512i live = _mm512_load_si512(live_row);
+    if (!_mm512_test_epi32_mask(live, live)) break;  // every pixel of the tile has stopped
+    int n = 0;
+    for (; j < e && n < ROW_CHUNK; ++j) {
+      if (j + PREFETCH < e) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j + PREFETCH);
+      const int64_t g = bins.gauss[j];
+      const Box& bx = bins.box[g];
+      const int xa = std::max(bx.x0, rect.tx0), xb = std::min(bx.x1, rect.tx1);
+      const int ya = std::max(bx.y0, rect.ty0), yb = std::min(bx.y1, rect.ty1);
+      if (xa > xb || ya > yb) continue;
+      const uint32_t cols = ((uint32_t(1) << (xb - xa + 1)) - 1) << (xa - rect.tx0);
+      const uint32_t box_rows =
+          ((uint32_t(2) << (yb - rect.ty0)) - 1) & ~((uint32_t(1) << (ya - rect.ty0)) - 1);
+      offsets16(rs, n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g],
+                sigma[2 * g + 1]);
+      // rows of the box with a live pixel in its columns and power >= ay / 2 not too large
+      const uint32_t rows =
+          box_rows & _mm512_test_epi32_mask(live, _mm512_set1_epi32(int(cols))) &
+          _mm512_cmp_ps_mask(_mm512_mul_ps(half, _mm512_load_ps(&rs.ay[n * 16])), pmax,
+                             _CMP_LE_OQ);
+      if (!rows) continue;
+      rs.rowmask[n] = rows;
+      rs.opac[n] = opac[g];
+      rs.chan[n] = chan + g * CP;
+      rs.cols[n] = cols;
+      rs.jl[n] = int32_t(j - s);
+      ++n;
+    }
+    for (int r = 0; r < rect.th; ++r) {
+      if (!live_row[r]) continue;
+      int32_t* list = rs.rows.data() + r * (ROW_CHUNK + 16);
+      const __m512i bit = _mm512_set1_epi32(int(uint32_t(1) << r));
+      int count = 0;
+      for (int p0 = 0; p0 < n; p0 += 16) {  // the entries with bit r, in order
+        const __mmask16 valid =
+            _cvtu32_mask16(n - p0 >= 16 ? 0xffffu : (uint32_t(1) << (n - p0)) - 1);
+        const __mmask16 m =
+            _mm512_mask_test_epi32_mask(valid, _mm512_loadu_si512(rs.rowmask.data() + p0), bit);
+        _mm512_storeu_si512(list + count, _mm512_maskz_compress_epi32(
+                                              m, _mm512_add_epi32(lanes, _mm512_set1_epi32(p0))));
+        count += __builtin_popcount(_cvtmask16_u32(m));
+      }
+      if (!count) continue;
+      live_row[r] = fn(rs, list, count, r, rs.acc.data() + size_t(r) * nc * 16,
+                       rs.tr.data() + r * TILE, rs.last.data() + r * TILE, live_row[r]);
+    }
+  }
+  for (int r = 0; r < rect.th; ++r) {
+    const float* a = rs.acc.data() + size_t(r) * nc * 16;
+    for (int b = 0; b < rect.tw; ++b) {
+      const int k = r * TILE + b;
+      const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
+      img.rgb[3 * p] = a[b];
+      img.rgb[3 * p + 1] = a[16 + b];
+      img.rgb[3 * p + 2] = a[32 + b];
+      for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[16 * (3 + f) + b];
+      img.depth[p] = a[16 * (3 + F) + b];
+      img.sil[p] = a[16 * (4 + F) + b];
+      if (tfinal) {
+        tfinal[p] = rs.tr[k];
+        last_out[p] = rs.last[k];
+      }
+    }
+  }
+}
+#endif  // SG_X86_DISPATCH
+
+
+// Whether the forward uses composite_tile_rows: -1 not decided yet, 0 no, 1 yes.
+std::atomic<int> g_rows{-1};
+
+inline bool cpu_has_avx512() {
+#if defined(SG_X86_DISPATCH)
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512f");
+#else
+  return false;
+#endif
+}
+
+inline bool use_rows() {
+  int v = g_rows.load(std::memory_order_relaxed);
+  if (v < 0) {
+    v = cpu_has_avx512() ? 1 : 0;
+    g_rows.store(v, std::memory_order_relaxed);
+  }
+  return v == 1;
+}
+
 template <typename T>
 int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* radii_px,
                    uint8_t* visible, Frame<T>* keep, int nthreads) {
@@ -1118,6 +1377,25 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
     });
     binner.run(fr.bins, fr.uv.data(), fr.sigma.data(), W, H, failed);
     if (failed) return;
+#if defined(SG_X86_DISPATCH)
+    if constexpr (std::is_same_v<T, float>) {
+      const int nc = int(sc.C + 1);
+      if (RowFn fn = use_rows() ? row_fn(nc) : nullptr) {
+        std::unique_ptr<RowScratch> rs;
+        try {
+          rs.reset(new RowScratch(nc));
+        } catch (...) {
+          failed = true;
+          return;
+        }
+        composited.run(n_tiles, [&](int64_t tile) {
+          composite_tile_rows(fr, tile, *rs, fn, nc, img, keep ? fr.tfinal.data() : nullptr,
+                              keep ? fr.last.data() : nullptr);
+        });
+        return;
+      }
+    }
+#endif
     std::unique_ptr<ForwardScratch<T>> ws;
     try {
       ws.reset(new ForwardScratch<T>(fr.CP));
@@ -1355,7 +1633,25 @@ int guarded(Fn&& f) {
 extern "C" {
 
 // Version of this C ABI; sgtool/render/native.py refuses a library with another one.
-int sg_abi_version() { return 7; }
+int sg_abi_version() { return 8; }
+
+// The instruction set of the float forward: 2 AVX-512 row compositing, 1 AVX2, 0 generic C++.
+int sg_simd() {
+#if defined(SG_X86_DISPATCH)
+  return use_rows() ? 2 : 1;
+#elif defined(__AVX2__)
+  return 1;
+#else
+  return 0;
+#endif
+}
+
+// Allow (1) or forbid (0) the AVX-512 path (it is only used where the CPU has AVX-512F);
+// returns sg_simd() afterwards.
+int sg_allow_avx512(int allow) {
+  g_rows.store(allow && cpu_has_avx512() ? 1 : 0, std::memory_order_relaxed);
+  return sg_simd();
+}
 
 // 1 when compiled with OpenMP (else std::thread is used).
 int sg_has_openmp() {
