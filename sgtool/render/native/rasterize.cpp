@@ -4,7 +4,10 @@
 // compiler: no Python headers, no torch headers, no ABI coupling to the torch version.
 // Threads: OpenMP when compiled with -fopenmp (libgomp's pool, shared with torch), else
 // std::thread; AVX2 row loops when compiled with -mavx2 (the same alphas, transmittances and
-// images as the scalar path, bit for bit; gradient sums are only reordered).
+// images as the scalar path, bit for bit; gradient sums are only reordered). AVX2 builds on
+// x86-64 also carry AVX-512 versions of the float forward and backward that work by tile rows
+// (composite_tile_rows, replay_tile_rows), picked at run time where the CPU has AVX-512F:
+// bitwise the AVX2 results, with no data-dependent inner loops.
 //
 // Input: the Gaussians' camera-frame centres (torch computes w2c @ means, one matrix product,
 // so the values are bitwise those of sgtool/render/projection.py), radii, colours, opacities
@@ -1518,6 +1521,294 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
   }
 }
 
+#if defined(SG_X86_DISPATCH)
+// ---------------------------------------------------------------------------------------------
+// Backward replay by tile rows, AVX-512 (float; with the AVX-512 forward)
+//
+// replay_tile's arithmetic, operation for operation and in the same order for every pixel
+// and every pair (so bitwise the same gradients), organised by tile row as the forward: a
+// row's transmittances, suffix sums and output gradients (channel-major, for the dot
+// products) stay in registers while its Gaussians are visited back to front. Per pair, the
+// channel-gradient sums (pixel-major FMAs, as row_dots) and GeoGrad's 8-lane accumulators
+// live in chunk scratch, and the pair's gradient row is written when its chunk is done.
+
+struct ReplayScratch {
+  avector<float> ax, ex, ay, ey, dx, dy;  // [ROW_CHUNK, 16] Footprint's arrays
+  std::vector<float> opac, su, sv;        // [ROW_CHUNK]
+  std::vector<const float*> chan;         // [ROW_CHUNK]
+  std::vector<int32_t> jl;                // [ROW_CHUNK]
+  std::vector<int64_t> dst;               // [ROW_CHUNK] gradient row numbers
+  std::vector<uint32_t> cols, rowmask;    // [ROW_CHUNK]
+  std::vector<int32_t> rows;              // [TILE, ROW_CHUNK + 16]
+  avector<float> gacc;                    // [ROW_CHUNK, CP] channel-gradient sums
+  avector<float> geo;                     // [ROW_CHUNK, NGEO, 8] GeoGrad's accumulators
+  avector<float> gch;                     // [TILE, NC, 16] output gradients, channel-major
+  avector<float> gpx;                     // [256, CP] output gradients, pixel-major
+  avector<float> tr, suffix;              // [256]
+  avector<int32_t> lastk;                 // [256]
+  ReplayScratch(int nc, int64_t CP)
+      : ax(ROW_CHUNK * 16), ex(ROW_CHUNK * 16), ay(ROW_CHUNK * 16), ey(ROW_CHUNK * 16),
+        dx(ROW_CHUNK * 16), dy(ROW_CHUNK * 16), opac(ROW_CHUNK), su(ROW_CHUNK), sv(ROW_CHUNK),
+        chan(ROW_CHUNK), jl(ROW_CHUNK), dst(ROW_CHUNK), cols(ROW_CHUNK), rowmask(ROW_CHUNK),
+        rows(TILE * (ROW_CHUNK + 16)), gacc(ROW_CHUNK * CP), geo(ROW_CHUNK * NGEO * 8),
+        gch(size_t(TILE) * nc * 16), gpx(TILE_PIX * CP, 0.0f), tr(TILE_PIX), suffix(TILE_PIX),
+        lastk(TILE_PIX) {}
+};
+
+// Footprint::offsets (all six arrays, the same operations on 16 lanes) into entry n
+SG_AVX512 inline void offsets16_all(ReplayScratch& rs, int n, int tx0, int ty0, float u, float v,
+                                    float su, float sv) {
+  const __m512 lane = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512 mhalf = _mm512_set1_ps(-0.5f);
+  const __m512 d = _mm512_div_ps(
+      _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(tx0)), lane), _mm512_set1_ps(u)),
+      _mm512_set1_ps(su));
+  const __m512 d2 = _mm512_mul_ps(d, d);
+  _mm512_store_ps(&rs.dx[n * 16], d);
+  _mm512_store_ps(&rs.ax[n * 16], d2);
+  _mm512_store_ps(&rs.ex[n * 16], exp_neg16(_mm512_mul_ps(mhalf, d2)));
+  const __m512 e = _mm512_div_ps(
+      _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(ty0)), lane), _mm512_set1_ps(v)),
+      _mm512_set1_ps(sv));
+  const __m512 e2 = _mm512_mul_ps(e, e);
+  _mm512_store_ps(&rs.dy[n * 16], e);
+  _mm512_store_ps(&rs.ay[n * 16], e2);
+  _mm512_store_ps(&rs.ey[n * 16], exp_neg16(_mm512_mul_ps(mhalf, e2)));
+}
+
+SG_AVX512 inline __m256 lo8(__m512 x) { return _mm512_castps512_ps256(x); }
+SG_AVX512 inline __m256 hi8(__m512 x) {
+  return _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(x), 1));
+}
+
+// acc8 += the half rows of x that have bits in `ok`, low half first (GeoGrad's order)
+SG_AVX512 inline void add_halves(float* acc8, __m512 x, uint32_t ok) {
+  __m256 a = _mm256_load_ps(acc8);
+  if (ok & 0xffu) a = _mm256_add_ps(a, lo8(x));
+  if (ok & 0xff00u) a = _mm256_add_ps(a, hi8(x));
+  _mm256_store_ps(acc8, a);
+}
+
+// Tile row r over the n entries of `list` (back to front). NC channels, CP = 8 NCH.
+template <int NC, int NCH>
+SG_AVX512 void replay_row(ReplayScratch& rs, const int32_t* list, int n, int r) {
+  const __m512 half = _mm512_set1_ps(0.5f), one = _mm512_set1_ps(1.0f);
+  const __m512 pmax = _mm512_set1_ps(float(POWER_MAX)), amin = _mm512_set1_ps(float(ALPHA_MIN));
+  const __m512 amax = _mm512_set1_ps(float(ALPHA_MAX));
+  constexpr int CP = 8 * NCH;
+  __m512 G[NC];
+#pragma GCC unroll 32
+  for (int c = 0; c < NC; ++c) G[c] = _mm512_load_ps(&rs.gch[(size_t(r) * NC + c) * 16]);
+  __m512 t = _mm512_load_ps(&rs.tr[r * TILE]);
+  __m512 sfx = _mm512_load_ps(&rs.suffix[r * TILE]);
+  const __m512i lk = _mm512_load_si512(&rs.lastk[r * TILE]);
+  const float* gp = &rs.gpx[size_t(r) * TILE * CP];
+  alignas(64) float wv[TILE];
+  for (int q = 0; q < n; ++q) {
+    const int p = list[q];
+    const __mmask16 act = _kand_mask16(
+        _mm512_cmp_epi32_mask(lk, _mm512_set1_epi32(rs.jl[p]), _MM_CMPINT_NLT),
+        _cvtu32_mask16(rs.cols[p]));
+    const __m512 power = _mm512_mul_ps(
+        half, _mm512_add_ps(_mm512_load_ps(&rs.ax[p * 16]), _mm512_set1_ps(rs.ay[p * 16 + r])));
+    const __m512 e =
+        _mm512_mul_ps(_mm512_set1_ps(rs.ey[p * 16 + r]), _mm512_load_ps(&rs.ex[p * 16]));
+    const __m512 rw = _mm512_mul_ps(_mm512_set1_ps(rs.opac[p]), e);
+    const __m512 alpha = _mm512_min_ps(rw, amax);
+    const __mmask16 ok = _mm512_mask_cmp_ps_mask(
+        _mm512_mask_cmp_ps_mask(act, power, pmax, _CMP_LE_OQ), alpha, amin, _CMP_GE_OQ);
+    const uint32_t okb = _cvtmask16_u32(ok);
+    if (!okb) continue;
+    // row_backward
+    const __m512 m = _mm512_sub_ps(one, alpha);
+    const __m512 t_i = _mm512_div_ps(t, m);
+    t = _mm512_mask_mov_ps(t, ok, t_i);
+    const __m512 w = _mm512_maskz_mul_ps(ok, alpha, t_i);
+    // row_dots: per pixel, eight FMA chains over the channel chunks, summed as hsum8x8
+    const float* cg = rs.chan[p];
+    __m512 part[8];
+#pragma GCC unroll 8
+    for (int l = 0; l < 8; ++l) {
+      part[l] = _mm512_setzero_ps();
+#pragma GCC unroll 8
+      for (int k = 0; k < NCH; ++k)
+        if (8 * k + l < NC)
+          part[l] = _mm512_fmadd_ps(_mm512_set1_ps(cg[8 * k + l]), G[8 * k + l], part[l]);
+    }
+    const __m512 cd = _mm512_add_ps(
+        _mm512_add_ps(_mm512_add_ps(part[0], part[1]), _mm512_add_ps(part[2], part[3])),
+        _mm512_add_ps(_mm512_add_ps(part[4], part[5]), _mm512_add_ps(part[6], part[7])));
+    _mm512_store_ps(wv, w);
+    // row_dots' channel sums (the same FMAs, pixel by pixel)
+    float* ga = &rs.gacc[size_t(p) * CP];
+    __m256 acc[NCH];
+#pragma GCC unroll 8
+    for (int k = 0; k < NCH; ++k) acc[k] = _mm256_load_ps(ga + 8 * k);
+    for (int h = 0; h < TILE; h += 8) {
+      if (!((okb >> h) & 0xffu)) continue;
+#pragma GCC unroll 8
+      for (int b = h; b < h + 8; ++b) {
+        const __m256 vw = _mm256_set1_ps(wv[b]);
+#pragma GCC unroll 8
+        for (int k = 0; k < NCH; ++k)
+          acc[k] = _mm256_fmadd_ps(vw, _mm256_load_ps(gp + b * CP + 8 * k), acc[k]);
+      }
+    }
+#pragma GCC unroll 8
+    for (int k = 0; k < NCH; ++k) _mm256_store_ps(ga + 8 * k, acc[k]);
+    // GeoGrad::add_row
+    const __m512 c = _mm512_maskz_mov_ps(ok, cd);
+    const __m512 d_alpha =
+        _mm512_maskz_sub_ps(ok, _mm512_mul_ps(t_i, c), _mm512_div_ps(sfx, m));
+    sfx = _mm512_mask_add_ps(sfx, ok, sfx, _mm512_mul_ps(w, c));
+    const __m512 g = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(rw, amax, _CMP_LE_OQ), d_alpha);
+    const __m512 x = _mm512_load_ps(&rs.dx[p * 16]);
+    const __m512 vdy = _mm512_set1_ps(rs.dy[p * 16 + r]);
+    const __m512 dpa = _mm512_mul_ps(g, rw);
+    const __m512 dpx = _mm512_mul_ps(dpa, x);
+    const __m512 dpy = _mm512_mul_ps(dpa, vdy);
+    float* geo = &rs.geo[size_t(p) * NGEO * 8];  // o, u, v, su, sv
+    add_halves(geo, _mm512_mul_ps(g, e), okb);
+    add_halves(geo + 8, dpx, okb);
+    add_halves(geo + 16, dpy, okb);
+    add_halves(geo + 24, _mm512_mul_ps(dpx, x), okb);
+    add_halves(geo + 32, _mm512_mul_ps(dpy, vdy), okb);
+  }
+  _mm512_store_ps(&rs.tr[r * TILE], t);
+  _mm512_store_ps(&rs.suffix[r * TILE], sfx);
+}
+
+using ReplayFn = void (*)(ReplayScratch&, const int32_t*, int, int);
+
+template <int... K>
+ReplayFn replay_fn_for(int nc, std::integer_sequence<int, K...>) {
+  ReplayFn fn = nullptr;
+  ((nc == K + 1 ? (fn = &replay_row<K + 1, (K + 1 + 7) / 8>, 0) : 0), ...);
+  return fn;
+}
+
+// replay_row for nc channels (CP = padded(nc)), null when nc > ROWS_MAX_CH
+inline ReplayFn replay_fn(int nc) {
+  return replay_fn_for(nc, std::make_integer_sequence<int, ROWS_MAX_CH>{});
+}
+
+SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScratch& rs,
+                                ReplayFn fn, int nc, const Images<const float>& g_img,
+                                float* rows_out, int64_t stride) {
+  const int64_t F = fr.F, CP = fr.CP;
+  const int W = fr.W;
+  const Bins& bins = fr.bins;
+  const float* uv = fr.uv.data();
+  const float* sigma = fr.sigma.data();
+  const float* opac = fr.opac.data();
+  const float* chan = fr.chan.data();
+  const TileRect rect(tile, bins.ntx, W, fr.H);
+  const int64_t s = bins.start[tile], e = bins.start[tile + 1];
+  std::fill(rs.tr.begin(), rs.tr.end(), 1.0f);
+  std::fill(rs.suffix.begin(), rs.suffix.end(), 0.0f);
+  std::fill(rs.lastk.begin(), rs.lastk.end(), -1);
+  std::fill(rs.gch.begin(), rs.gch.end(), 0.0f);
+  alignas(64) int32_t row_last[TILE];  // the largest last position of every tile row
+  std::fill(row_last, row_last + TILE, -1);
+  int32_t lmax = -1;
+  for (int r = 0; r < rect.th; ++r) {
+    float* gr = &rs.gch[size_t(r) * nc * 16];
+    for (int b = 0; b < rect.tw; ++b) {
+      const int k = r * TILE + b;
+      const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
+      rs.tr[k] = fr.tfinal[p];
+      rs.lastk[k] = fr.last[p];
+      row_last[r] = std::max(row_last[r], rs.lastk[k]);
+      float* gk = &rs.gpx[size_t(k) * CP];  // [rgb, features, depth, silhouette, 0...]
+      gk[0] = g_img.rgb[3 * p];
+      gk[1] = g_img.rgb[3 * p + 1];
+      gk[2] = g_img.rgb[3 * p + 2];
+      for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
+      gk[3 + F] = g_img.depth[p];
+      gk[4 + F] = g_img.sil[p];
+      for (int c = 0; c < nc; ++c) gr[c * 16 + b] = gk[c];
+    }
+    lmax = std::max(lmax, row_last[r]);
+  }
+  const int64_t jmax = s + lmax;
+  for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
+    float* row = rows_out + bins.row_of[j] * stride;
+    std::fill(row, row + stride, 0.0f);
+  }
+  const __m512 half = _mm512_set1_ps(0.5f), pmax = _mm512_set1_ps(float(POWER_MAX));
+  const __m512i lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512i rlast = _mm512_load_si512(row_last);
+  for (int64_t j = jmax; j >= s;) {
+    int n = 0;
+    for (; j >= s && n < ROW_CHUNK; --j) {
+      if (j - PREFETCH >= s) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j - PREFETCH);
+      const int64_t g = bins.gauss[j];
+      float* const dst = rows_out + bins.row_of[j] * stride;
+      const Box& bx = bins.box[g];
+      const int xa = std::max(bx.x0, rect.tx0), xb = std::min(bx.x1, rect.tx1);
+      const int ya = std::max(bx.y0, rect.ty0), yb = std::min(bx.y1, rect.ty1);
+      const int32_t jl = int32_t(j - s);
+      // rows of the box that some pixel still reaches (any column: the row loop masks the
+      // exact pixels) and where power >= ay / 2 can be small
+      uint32_t rows_mask = 0;
+      if (xa <= xb && ya <= yb) {
+        const uint32_t box_rows =
+            ((uint32_t(2) << (yb - rect.ty0)) - 1) & ~((uint32_t(1) << (ya - rect.ty0)) - 1);
+        rows_mask = box_rows &
+                    _cvtmask16_u32(_mm512_cmp_epi32_mask(rlast, _mm512_set1_epi32(jl),
+                                                         _MM_CMPINT_NLT));
+      }
+      if (!rows_mask) {
+        std::fill(dst, dst + stride, 0.0f);
+        continue;
+      }
+      const float su = sigma[2 * g], sv = sigma[2 * g + 1];
+      offsets16_all(rs, n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], su, sv);
+      rows_mask &= _cvtmask16_u32(_mm512_cmp_ps_mask(
+          _mm512_mul_ps(half, _mm512_load_ps(&rs.ay[n * 16])), pmax, _CMP_LE_OQ));
+      rs.rowmask[n] = rows_mask;
+      rs.cols[n] = ((uint32_t(1) << (xb - xa + 1)) - 1) << (xa - rect.tx0);
+      rs.opac[n] = opac[g];
+      rs.su[n] = su;
+      rs.sv[n] = sv;
+      rs.chan[n] = chan + g * CP;
+      rs.jl[n] = jl;
+      rs.dst[n] = bins.row_of[j];
+      std::fill(&rs.gacc[size_t(n) * CP], &rs.gacc[size_t(n + 1) * CP], 0.0f);
+      std::fill(&rs.geo[size_t(n) * NGEO * 8], &rs.geo[size_t(n + 1) * NGEO * 8], 0.0f);
+      ++n;
+    }
+    for (int r = 0; r < rect.th; ++r) {
+      int32_t* list = rs.rows.data() + r * (ROW_CHUNK + 16);
+      const __m512i bit = _mm512_set1_epi32(int(uint32_t(1) << r));
+      int count = 0;
+      for (int p0 = 0; p0 < n; p0 += 16) {  // the entries with bit r, in order
+        const __mmask16 valid =
+            _cvtu32_mask16(n - p0 >= 16 ? 0xffffu : (uint32_t(1) << (n - p0)) - 1);
+        const __mmask16 m =
+            _mm512_mask_test_epi32_mask(valid, _mm512_loadu_si512(rs.rowmask.data() + p0), bit);
+        _mm512_storeu_si512(list + count, _mm512_maskz_compress_epi32(
+                                              m, _mm512_add_epi32(lanes, _mm512_set1_epi32(p0))));
+        count += __builtin_popcount(_cvtmask16_u32(m));
+      }
+      if (count) fn(rs, list, count, r);
+    }
+    for (int p = 0; p < n; ++p) {  // GeoGrad::store and the channel sums
+      float* dst = rows_out + rs.dst[p] * stride;
+      const float* ga = &rs.gacc[size_t(p) * CP];
+      std::copy(ga, ga + CP, dst);
+      const float* geo = &rs.geo[size_t(p) * NGEO * 8];
+      dst[CP + 0] = hsum8(_mm256_load_ps(geo + 8)) / rs.su[p];
+      dst[CP + 1] = hsum8(_mm256_load_ps(geo + 16)) / rs.sv[p];
+      dst[CP + 2] = hsum8(_mm256_load_ps(geo + 24)) / rs.su[p];
+      dst[CP + 3] = hsum8(_mm256_load_ps(geo + 32)) / rs.sv[p];
+      dst[CP + 4] = hsum8(_mm256_load_ps(geo));
+      std::fill(dst + CP + NGEO, dst + stride, 0.0f);
+    }
+  }
+}
+#endif  // SG_X86_DISPATCH
+
 // Packed Gaussians [m0, m1): sum their pair rows (contiguous, in tile order: deterministic for
 // any schedule), apply the projection's chain rule and write at the input index; the pose
 // gradient of the chunk, sum of g_p [m, 1]^T, is accumulated in double into pose[12].
@@ -1598,8 +1889,28 @@ int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const Inpu
       failed = true;  // this thread takes no chunks; the others (if any) still finish
       return;
     }
-    replayed.run(n_tiles,
-                 [&](int64_t tile) { replay_tile(fr, tile, *ws, g_img, rows.get(), stride); });
+    bool done = false;
+#if defined(SG_X86_DISPATCH)
+    if constexpr (std::is_same_v<T, float>) {
+      const int nc = int(fr.C + 1);
+      if (ReplayFn fn = use_rows() ? replay_fn(nc) : nullptr) {
+        std::unique_ptr<ReplayScratch> rs;
+        try {
+          rs.reset(new ReplayScratch(nc, fr.CP));
+        } catch (...) {
+          failed = true;
+          return;
+        }
+        replayed.run(n_tiles, [&](int64_t tile) {
+          replay_tile_rows(fr, tile, *rs, fn, nc, g_img, rows.get(), stride);
+        });
+        done = true;
+      }
+    }
+#endif
+    if (!done)
+      replayed.run(n_tiles,
+                   [&](int64_t tile) { replay_tile(fr, tile, *ws, g_img, rows.get(), stride); });
     gathered.run(n_gather + n_zero, [&](int64_t k) {
       if (k < n_gather)
         gather_gradients(fr, rows.get(), stride, k * CHUNK, std::min(M, (k + 1) * CHUNK),
