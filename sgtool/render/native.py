@@ -226,17 +226,17 @@ _SIMD_NAMES = {0: "generic", 1: "avx2", 2: "avx512"}
 
 
 def simd() -> str | None:
-    """Instruction set of the float forward: "avx512" (row compositing, CPUs with AVX-512F),
-    "avx2" or "generic"; None when the kernel is unavailable. Float64 always runs the
-    generic C++ path, and the backward is AVX2 (or generic) in every case."""
+    """Instruction set of the float kernels: "avx512" (forward and backward by tile rows, on
+    CPUs with AVX-512F), "avx2" or "generic"; None when the kernel is unavailable. Float64
+    always runs the generic C++ path."""
     lib = _library()
     return None if lib is None else _SIMD_NAMES[lib.sg_simd()]
 
 
 def allow_avx512(allow: bool) -> str | None:
-    """Allow or forbid the AVX-512 forward (it is used only where the CPU has AVX-512F; the
-    environment variable ``SGTOOL_NATIVE_AVX512=0`` forbids it at load). Both paths give
-    bitwise identical results. Returns :func:`simd` afterwards."""
+    """Allow or forbid the AVX-512 kernels (used only where the CPU has AVX-512F; the
+    environment variable ``SGTOOL_NATIVE_AVX512=0`` forbids them at load). They give bitwise
+    the AVX2 results. Returns :func:`simd` afterwards."""
     lib = _library()
     return None if lib is None else _SIMD_NAMES[lib.sg_allow_avx512(int(bool(allow)))]
 

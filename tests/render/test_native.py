@@ -219,7 +219,7 @@ def test_bitwise_deterministic_and_thread_count_independent():
         (33, 17, 800, 20, (0.5, 4.0), (0.2, 1.0)),  # 25 channels: falls back to AVX2
     ],
 )
-def test_avx512_forward_is_bitwise_the_avx2_forward(width, height, n, features, sigma_px, opacity):
+def test_avx512_paths_are_bitwise_the_avx2_paths(width, height, n, features, sigma_px, opacity):
     if native.simd() != "avx512":
         pytest.skip("this CPU has no AVX-512F (or SGTOOL_NATIVE_AVX512=0)")
     scene = random_test_scene(

@@ -168,20 +168,23 @@ void parallel_region(int nt, Region&& region) {
 // No value that is used changes: a factor below exp(-20) means power > 20 > POWER_MAX.
 constexpr float EXP_NEG_MIN = -20.0f;
 
-// exp(x) for x <= 0: float is branch-free (Cephes' polynomial, about 1 ulp) so that the loops
-// over a footprint's columns and rows vectorise; double uses the C library.
+// Cephes' expf: x = n ln2 + r (ln2 split in two), exp(r) = 1 + r + r^2 P(r). The scalar,
+// AVX2 and AVX-512 versions below do these operations in this order, lane by lane.
+constexpr float EXP_LOG2E = 1.44269504088896341f, EXP_ROUND = 12582912.0f;  // 1.5 * 2^23
+constexpr float EXP_LN2_HI = 0.693359375f, EXP_LN2_LO = -2.12194440e-4f;
+constexpr float EXP_P[6] = {1.9875691500e-4f, 1.3981999507e-3f, 8.3334519073e-3f,
+                            4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f};
+
+// exp(x) for x <= 0: float is branch-free (about 1 ulp) so that the loops over a footprint's
+// columns and rows vectorise; double uses the C library.
 inline float exp_neg(float x) {
   x = x < EXP_NEG_MIN ? EXP_NEG_MIN : x;
-  const float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round(x / ln 2)
-  float r = x - n * 0.693359375f;
-  r = r - n * -2.12194440e-4f;
+  const float n = (x * EXP_LOG2E + EXP_ROUND) - EXP_ROUND;  // round(x / ln 2)
+  float r = x - n * EXP_LN2_HI;
+  r = r - n * EXP_LN2_LO;
   const float z = r * r;
-  float y = 1.9875691500e-4f;
-  y = y * r + 1.3981999507e-3f;
-  y = y * r + 8.3334519073e-3f;
-  y = y * r + 4.1665795894e-2f;
-  y = y * r + 1.6666665459e-1f;
-  y = y * r + 5.0000001201e-1f;
+  float y = EXP_P[0];
+  for (int k = 1; k < 6; ++k) y = y * r + EXP_P[k];
   y = y * z + r + 1.0f;
   const int32_t bits = (int32_t(n) + 127) << 23;
   float scale;
@@ -237,19 +240,15 @@ struct Footprint {
 #if defined(__AVX2__)
 // exp_neg on 8 lanes: the same operations as the scalar float version, lane by lane
 inline __m256 exp_neg8(__m256 x) {
-  const __m256 magic = _mm256_set1_ps(12582912.0f);
+  const __m256 round = _mm256_set1_ps(EXP_ROUND);
   x = _mm256_max_ps(x, _mm256_set1_ps(EXP_NEG_MIN));
   const __m256 n = _mm256_sub_ps(
-      _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)), magic), magic);
-  __m256 r = _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(0.693359375f)));
-  r = _mm256_sub_ps(r, _mm256_mul_ps(n, _mm256_set1_ps(-2.12194440e-4f)));
+      _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(EXP_LOG2E)), round), round);
+  __m256 r = _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(EXP_LN2_HI)));
+  r = _mm256_sub_ps(r, _mm256_mul_ps(n, _mm256_set1_ps(EXP_LN2_LO)));
   const __m256 z = _mm256_mul_ps(r, r);
-  __m256 y = _mm256_set1_ps(1.9875691500e-4f);
-  y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(1.3981999507e-3f));
-  y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(8.3334519073e-3f));
-  y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(4.1665795894e-2f));
-  y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(1.6666665459e-1f));
-  y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(5.0000001201e-1f));
+  __m256 y = _mm256_set1_ps(EXP_P[0]);
+  for (int k = 1; k < 6; ++k) y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(EXP_P[k]));
   y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(y, z), r), _mm256_set1_ps(1.0f));
   const __m256i bits =
       _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(n), _mm256_set1_epi32(127)), 23);
@@ -1112,42 +1111,59 @@ struct RowScratch {
 
 // exp_neg8's operations on 16 lanes
 SG_AVX512 inline __m512 exp_neg16(__m512 x) {
-  const __m512 magic = _mm512_set1_ps(12582912.0f);
+  const __m512 round = _mm512_set1_ps(EXP_ROUND);
   x = _mm512_max_ps(x, _mm512_set1_ps(EXP_NEG_MIN));
   const __m512 n = _mm512_sub_ps(
-      _mm512_add_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)), magic), magic);
-  __m512 r = _mm512_sub_ps(x, _mm512_mul_ps(n, _mm512_set1_ps(0.693359375f)));
-  r = _mm512_sub_ps(r, _mm512_mul_ps(n, _mm512_set1_ps(-2.12194440e-4f)));
+      _mm512_add_ps(_mm512_mul_ps(x, _mm512_set1_ps(EXP_LOG2E)), round), round);
+  __m512 r = _mm512_sub_ps(x, _mm512_mul_ps(n, _mm512_set1_ps(EXP_LN2_HI)));
+  r = _mm512_sub_ps(r, _mm512_mul_ps(n, _mm512_set1_ps(EXP_LN2_LO)));
   const __m512 z = _mm512_mul_ps(r, r);
-  __m512 y = _mm512_set1_ps(1.9875691500e-4f);
-  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(1.3981999507e-3f));
-  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(8.3334519073e-3f));
-  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(4.1665795894e-2f));
-  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(1.6666665459e-1f));
-  y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(5.0000001201e-1f));
+  __m512 y = _mm512_set1_ps(EXP_P[0]);
+  for (int k = 1; k < 6; ++k) y = _mm512_add_ps(_mm512_mul_ps(y, r), _mm512_set1_ps(EXP_P[k]));
   y = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(y, z), r), _mm512_set1_ps(1.0f));
   const __m512i bits =
       _mm512_slli_epi32(_mm512_add_epi32(_mm512_cvttps_epi32(n), _mm512_set1_epi32(127)), 23);
   return _mm512_mul_ps(y, _mm512_castsi512_ps(bits));
 }
 
-// Footprint::offsets' ax, ex, ay, ey (the same operations, 16 lanes at once) into entry n
-SG_AVX512 inline void offsets16(RowScratch& rs, int n, int tx0, int ty0, float u, float v,
-                                float su, float sv) {
+// Footprint::offsets (the same operations, 16 lanes at once) into entry n of [ROW_CHUNK, 16]
+// arrays; dx and dy (the backward's) only when given
+SG_AVX512 inline void offsets16(int n, int tx0, int ty0, float u, float v, float su, float sv,
+                                float* ax, float* ex, float* ay, float* ey, float* dx = nullptr,
+                                float* dy = nullptr) {
   const __m512 lane = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   const __m512 mhalf = _mm512_set1_ps(-0.5f);
   const __m512 d = _mm512_div_ps(
       _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(tx0)), lane), _mm512_set1_ps(u)),
       _mm512_set1_ps(su));
   const __m512 d2 = _mm512_mul_ps(d, d);
-  _mm512_store_ps(&rs.ax[n * 16], d2);
-  _mm512_store_ps(&rs.ex[n * 16], exp_neg16(_mm512_mul_ps(mhalf, d2)));
+  if (dx) _mm512_store_ps(dx + n * 16, d);
+  _mm512_store_ps(ax + n * 16, d2);
+  _mm512_store_ps(ex + n * 16, exp_neg16(_mm512_mul_ps(mhalf, d2)));
   const __m512 e = _mm512_div_ps(
       _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(ty0)), lane), _mm512_set1_ps(v)),
       _mm512_set1_ps(sv));
   const __m512 e2 = _mm512_mul_ps(e, e);
-  _mm512_store_ps(&rs.ay[n * 16], e2);
-  _mm512_store_ps(&rs.ey[n * 16], exp_neg16(_mm512_mul_ps(mhalf, e2)));
+  if (dy) _mm512_store_ps(dy + n * 16, e);
+  _mm512_store_ps(ay + n * 16, e2);
+  _mm512_store_ps(ey + n * 16, exp_neg16(_mm512_mul_ps(mhalf, e2)));
+}
+
+// The chunk entries (of n) whose row mask has bit r, in order, written to list (room for
+// n + 16); returns how many. A vector compress per 16 entries: no data-dependent branches.
+SG_AVX512 inline int entries_of_row(const uint32_t* rowmask, int n, int r, int32_t* list) {
+  const __m512i lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512i bit = _mm512_set1_epi32(int(uint32_t(1) << r));
+  int count = 0;
+  for (int p0 = 0; p0 < n; p0 += 16) {
+    const __mmask16 valid =
+        _cvtu32_mask16(n - p0 >= 16 ? 0xffffu : (uint32_t(1) << (n - p0)) - 1);
+    const __mmask16 m = _mm512_mask_test_epi32_mask(valid, _mm512_loadu_si512(rowmask + p0), bit);
+    _mm512_storeu_si512(list + count, _mm512_maskz_compress_epi32(
+                                          m, _mm512_add_epi32(lanes, _mm512_set1_epi32(p0))));
+    count += __builtin_popcount(_cvtmask16_u32(m));
+  }
+  return count;
 }
 
 // Tile row r over the n chunk entries of `list` (depth order), with the row's state
@@ -1227,7 +1243,6 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
   alignas(64) uint32_t live_row[TILE];
   for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
   const __m512 half = _mm512_set1_ps(0.5f), pmax = _mm512_set1_ps(float(POWER_MAX));
-  const __m512i lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   const int64_t s = bins.start[tile], e = bins.start[tile + 1];
   for (int64_t j = s; j < e;) {
     const __m512i live = _mm512_load_si512(live_row);
@@ -1243,8 +1258,8 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
       const uint32_t cols = ((uint32_t(1) << (xb - xa + 1)) - 1) << (xa - rect.tx0);
       const uint32_t box_rows =
           ((uint32_t(2) << (yb - rect.ty0)) - 1) & ~((uint32_t(1) << (ya - rect.ty0)) - 1);
-      offsets16(rs, n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g],
-                sigma[2 * g + 1]);
+      offsets16(n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g], sigma[2 * g + 1],
+                rs.ax.data(), rs.ex.data(), rs.ay.data(), rs.ey.data());
       // rows of the box with a live pixel in its columns and power >= ay / 2 not too large
       const uint32_t rows =
           box_rows & _mm512_test_epi32_mask(live, _mm512_set1_epi32(int(cols))) &
@@ -1261,17 +1276,7 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
     for (int r = 0; r < rect.th; ++r) {
       if (!live_row[r]) continue;
       int32_t* list = rs.rows.data() + r * (ROW_CHUNK + 16);
-      const __m512i bit = _mm512_set1_epi32(int(uint32_t(1) << r));
-      int count = 0;
-      for (int p0 = 0; p0 < n; p0 += 16) {  // the entries with bit r, in order
-        const __mmask16 valid =
-            _cvtu32_mask16(n - p0 >= 16 ? 0xffffu : (uint32_t(1) << (n - p0)) - 1);
-        const __mmask16 m =
-            _mm512_mask_test_epi32_mask(valid, _mm512_loadu_si512(rs.rowmask.data() + p0), bit);
-        _mm512_storeu_si512(list + count, _mm512_maskz_compress_epi32(
-                                              m, _mm512_add_epi32(lanes, _mm512_set1_epi32(p0))));
-        count += __builtin_popcount(_cvtmask16_u32(m));
-      }
+      const int count = entries_of_row(rs.rowmask.data(), n, r, list);
       if (!count) continue;
       live_row[r] = fn(rs, list, count, r, rs.acc.data() + size_t(r) * nc * 16,
                        rs.tr.data() + r * TILE, rs.last.data() + r * TILE, live_row[r]);
@@ -1298,7 +1303,7 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
 #endif  // SG_X86_DISPATCH
 
 
-// Whether the forward uses composite_tile_rows: -1 not decided yet, 0 no, 1 yes.
+// Whether float renders use composite_tile_rows / replay_tile_rows: -1 not decided, 0, 1.
 std::atomic<int> g_rows{-1};
 
 inline bool cpu_has_avx512() {
@@ -1555,27 +1560,6 @@ struct ReplayScratch {
         lastk(TILE_PIX) {}
 };
 
-// Footprint::offsets (all six arrays, the same operations on 16 lanes) into entry n
-SG_AVX512 inline void offsets16_all(ReplayScratch& rs, int n, int tx0, int ty0, float u, float v,
-                                    float su, float sv) {
-  const __m512 lane = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-  const __m512 mhalf = _mm512_set1_ps(-0.5f);
-  const __m512 d = _mm512_div_ps(
-      _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(tx0)), lane), _mm512_set1_ps(u)),
-      _mm512_set1_ps(su));
-  const __m512 d2 = _mm512_mul_ps(d, d);
-  _mm512_store_ps(&rs.dx[n * 16], d);
-  _mm512_store_ps(&rs.ax[n * 16], d2);
-  _mm512_store_ps(&rs.ex[n * 16], exp_neg16(_mm512_mul_ps(mhalf, d2)));
-  const __m512 e = _mm512_div_ps(
-      _mm512_sub_ps(_mm512_add_ps(_mm512_set1_ps(float(ty0)), lane), _mm512_set1_ps(v)),
-      _mm512_set1_ps(sv));
-  const __m512 e2 = _mm512_mul_ps(e, e);
-  _mm512_store_ps(&rs.dy[n * 16], e);
-  _mm512_store_ps(&rs.ay[n * 16], e2);
-  _mm512_store_ps(&rs.ey[n * 16], exp_neg16(_mm512_mul_ps(mhalf, e2)));
-}
-
 SG_AVX512 inline __m256 lo8(__m512 x) { return _mm512_castps512_ps256(x); }
 SG_AVX512 inline __m256 hi8(__m512 x) {
   return _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(x), 1));
@@ -1736,7 +1720,6 @@ SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScra
     std::fill(row, row + stride, 0.0f);
   }
   const __m512 half = _mm512_set1_ps(0.5f), pmax = _mm512_set1_ps(float(POWER_MAX));
-  const __m512i lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   const __m512i rlast = _mm512_load_si512(row_last);
   for (int64_t j = jmax; j >= s;) {
     int n = 0;
@@ -1763,7 +1746,8 @@ SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScra
         continue;
       }
       const float su = sigma[2 * g], sv = sigma[2 * g + 1];
-      offsets16_all(rs, n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], su, sv);
+      offsets16(n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], su, sv, rs.ax.data(),
+                rs.ex.data(), rs.ay.data(), rs.ey.data(), rs.dx.data(), rs.dy.data());
       rows_mask &= _cvtmask16_u32(_mm512_cmp_ps_mask(
           _mm512_mul_ps(half, _mm512_load_ps(&rs.ay[n * 16])), pmax, _CMP_LE_OQ));
       rs.rowmask[n] = rows_mask;
@@ -1780,17 +1764,7 @@ SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScra
     }
     for (int r = 0; r < rect.th; ++r) {
       int32_t* list = rs.rows.data() + r * (ROW_CHUNK + 16);
-      const __m512i bit = _mm512_set1_epi32(int(uint32_t(1) << r));
-      int count = 0;
-      for (int p0 = 0; p0 < n; p0 += 16) {  // the entries with bit r, in order
-        const __mmask16 valid =
-            _cvtu32_mask16(n - p0 >= 16 ? 0xffffu : (uint32_t(1) << (n - p0)) - 1);
-        const __mmask16 m =
-            _mm512_mask_test_epi32_mask(valid, _mm512_loadu_si512(rs.rowmask.data() + p0), bit);
-        _mm512_storeu_si512(list + count, _mm512_maskz_compress_epi32(
-                                              m, _mm512_add_epi32(lanes, _mm512_set1_epi32(p0))));
-        count += __builtin_popcount(_cvtmask16_u32(m));
-      }
+      const int count = entries_of_row(rs.rowmask.data(), n, r, list);
       if (count) fn(rs, list, count, r);
     }
     for (int p = 0; p < n; ++p) {  // GeoGrad::store and the channel sums
@@ -1946,7 +1920,7 @@ extern "C" {
 // Version of this C ABI; sgtool/render/native.py refuses a library with another one.
 int sg_abi_version() { return 8; }
 
-// The instruction set of the float forward: 2 AVX-512 row compositing, 1 AVX2, 0 generic C++.
+// The instruction set of the float kernels: 2 AVX-512 (by tile rows), 1 AVX2, 0 generic C++.
 int sg_simd() {
 #if defined(SG_X86_DISPATCH)
   return use_rows() ? 2 : 1;
@@ -1957,7 +1931,7 @@ int sg_simd() {
 #endif
 }
 
-// Allow (1) or forbid (0) the AVX-512 path (it is only used where the CPU has AVX-512F);
+// Allow (1) or forbid (0) the AVX-512 kernels (only ever used where the CPU has AVX-512F);
 // returns sg_simd() afterwards.
 int sg_allow_avx512(int allow) {
   g_rows.store(allow && cpu_has_avx512() ? 1 : 0, std::memory_order_relaxed);
