@@ -59,6 +59,7 @@
 #if defined(__AVX2__) && defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #define SG_X86_DISPATCH 1
 #define SG_AVX512 __attribute__((target("avx512f")))
+#include <cpuid.h>
 #endif
 
 namespace {
@@ -1306,10 +1307,17 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
 // Whether float renders use composite_tile_rows / replay_tile_rows: -1 not decided, 0, 1.
 std::atomic<int> g_rows{-1};
 
+// AVX-512F in the CPU (CPUID leaf 7) and its registers enabled by the OS (XCR0: SSE, AVX,
+// opmask and both ZMM halves). Read directly, not via the compiler runtime's CPU model.
 inline bool cpu_has_avx512() {
 #if defined(SG_X86_DISPATCH)
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx512f");
+  unsigned a, b, c, d;
+  if (!__get_cpuid(1, &a, &b, &c, &d) || !(c & (1u << 27))) return false;  // OSXSAVE
+  unsigned lo, hi;
+  __asm__("xgetbv" : "=a"(lo), "=d"(hi) : "c"(0));
+  if ((lo & 0xe6u) != 0xe6u) return false;
+  if (!__get_cpuid_count(7, 0, &a, &b, &c, &d)) return false;
+  return (b & (1u << 16)) != 0;  // AVX512F
 #else
   return false;
 #endif
