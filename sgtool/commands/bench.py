@@ -108,4 +108,6 @@ def bench_render_cmd(
                 cells.append(f"{r.get('speedup_vs_reference', 1.0):.1f}")
             table.add_row(*cells)
         console.print(table)
-        console.print(f"torch threads: {torch.get_num_threads()}")
+        simd = next((r["simd"] for r in rows if r.get("simd")), None)
+        kernel = f"; native kernel: {simd}" if simd else ""
+        console.print(f"torch threads: {torch.get_num_threads()}{kernel}")

@@ -127,6 +127,7 @@ def test_bench_render_cli_prints_one_json_line_per_backend():
         assert r["forward_ms"] > 0 and r["backward_ms"] > 0 and r["peak_mb"] >= 0
         assert r["total_ms"] == pytest.approx(r["forward_ms"] + r["backward_ms"], abs=0.02)
     ref, dense = rows
+    assert ref["simd"] is None and dense["simd"] is None  # only the native kernel has one
     assert "speedup_vs_reference" not in ref
     assert dense["speedup_vs_reference"] == pytest.approx(
         ref["total_ms"] / dense["total_ms"], rel=0.01, abs=0.06

@@ -238,6 +238,14 @@ def test_avx512_paths_are_bitwise_the_avx2_paths(width, height, n, features, sig
         assert torch.equal(g_a[k], g_b[k]), k
 
 
+def test_bench_row_names_the_kernel_path():
+    from sgtool.render.bench_scene import bench_render
+
+    row = bench_render("native", make_bench_scene(32, 24, 300, 4), repeats=1)
+    assert row["simd"] == native.simd()
+    assert row["simd"] in ("avx512", "avx2", "generic")
+
+
 def test_matches_reference_on_bench_like_scene():
     scene = make_bench_scene(100, 75, 6000, 16, seed=4)
     _assert_match(scene, "reference", value_atol=2e-6, grad_rel_atol=2e-5)
