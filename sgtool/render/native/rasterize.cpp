@@ -1862,35 +1862,35 @@ int render_backward(const Frame<T>& fr, const Images<const T>& g_img, const Inpu
   std::vector<double> pose(size_t(std::max<int64_t>(n_gather, 1)) * 12, 0.0);  // per chunk
 
   parallel_region(nt, [&] {
-    std::unique_ptr<BackwardScratch<T>> ws;
     std::vector<T> gc;
-    try {
-      ws.reset(new BackwardScratch<T>(fr.CP, stride));
+    std::unique_ptr<BackwardScratch<T>> ws;
+#if defined(SG_X86_DISPATCH)
+    std::unique_ptr<ReplayScratch> rs;
+    ReplayFn fn = nullptr;
+    const int nc = int(fr.C + 1);
+    if constexpr (std::is_same_v<T, float>) fn = use_rows() ? replay_fn(nc) : nullptr;
+#endif
+    try {  // this thread's scratch for the path it takes
       gc.resize(fr.CP);
+#if defined(SG_X86_DISPATCH)
+      if (fn)
+        rs.reset(new ReplayScratch(nc, fr.CP));
+      else
+#endif
+        ws.reset(new BackwardScratch<T>(fr.CP, stride));
     } catch (...) {
       failed = true;  // this thread takes no chunks; the others (if any) still finish
       return;
     }
-    bool done = false;
 #if defined(SG_X86_DISPATCH)
     if constexpr (std::is_same_v<T, float>) {
-      const int nc = int(fr.C + 1);
-      if (ReplayFn fn = use_rows() ? replay_fn(nc) : nullptr) {
-        std::unique_ptr<ReplayScratch> rs;
-        try {
-          rs.reset(new ReplayScratch(nc, fr.CP));
-        } catch (...) {
-          failed = true;
-          return;
-        }
+      if (fn)
         replayed.run(n_tiles, [&](int64_t tile) {
           replay_tile_rows(fr, tile, *rs, fn, nc, g_img, rows.get(), stride);
         });
-        done = true;
-      }
     }
 #endif
-    if (!done)
+    if (ws)
       replayed.run(n_tiles,
                    [&](int64_t tile) { replay_tile(fr, tile, *ws, g_img, rows.get(), stride); });
     gathered.run(n_gather + n_zero, [&](int64_t k) {
