@@ -195,15 +195,12 @@ inline float exp_neg(float x) {
 
 inline double exp_neg(double x) { return std::exp(x); }
 
-// One Gaussian over the part of its box inside one tile. Arrays are indexed by tile column b
-// (pixel x = tx0 + b) and tile row r (pixel y = ty0 + r); cols masks the box's columns.
-template <typename T>
-struct Footprint {
-  int ra, rb;                      // tile rows of the box, inclusive
-  uint32_t cols;                   // bit b set for the box's columns
-  T dx[TILE], ax[TILE], ex[TILE];  // (x - u) / su, its square and exp(-square / 2)
-  T dy[TILE], ay[TILE], ey[TILE];  // the same per row, so exp(-power) = ex * ey
+// The part of a Gaussian's pixel box inside one tile: tile rows ra..rb, columns as a bit mask.
+struct TileSpan {
+  int ra, rb;      // tile rows of the box, inclusive
+  uint32_t cols;   // bit b set for the box's columns
 
+  // false when the box misses the tile [tx0, tx1] x [ty0, ty1]
   bool clip(const Box& bx, int tx0, int tx1, int ty0, int ty1) {
     const int xa = std::max(bx.x0, tx0), xb = std::min(bx.x1, tx1);
     const int ya = std::max(bx.y0, ty0), yb = std::min(bx.y1, ty1);
@@ -213,6 +210,17 @@ struct Footprint {
     rb = yb - ty0;
     return true;
   }
+
+  // bit r set for the box's rows
+  uint32_t rows() const { return ((uint32_t(2) << rb) - 1) & ~((uint32_t(1) << ra) - 1); }
+};
+
+// One Gaussian over the part of its box inside one tile. Arrays are indexed by tile column b
+// (pixel x = tx0 + b) and tile row r (pixel y = ty0 + r).
+template <typename T>
+struct Footprint : TileSpan {
+  T dx[TILE], ax[TILE], ex[TILE];  // (x - u) / su, its square and exp(-square / 2)
+  T dy[TILE], ay[TILE], ey[TILE];  // the same per row, so exp(-power) = ex * ey
 
   // some row of the box has one of its columns set in rowbits
   bool any(const uint32_t* rowbits) const {
@@ -1002,6 +1010,17 @@ struct Images {
   T *rgb, *feat, *depth, *sil;
 };
 
+// Pixel p's outputs from its channel sums a[c * step] (c = rgb, features, depth, silhouette):
+// step 1 for the pixel-major sums of composite_tile, 16 for the channel-major rows of
+// composite_tile_rows.
+template <typename T>
+inline void store_pixel(const Images<T>& img, int64_t p, int64_t F, const T* a, int64_t step) {
+  for (int k = 0; k < 3; ++k) img.rgb[3 * p + k] = a[k * step];
+  for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[(3 + f) * step];
+  img.depth[p] = a[(3 + F) * step];
+  img.sil[p] = a[(4 + F) * step];
+}
+
 // Per-thread pixel state of the tile being composited, local index k = row * TILE + column.
 template <typename T>
 struct ForwardScratch {
@@ -1059,13 +1078,7 @@ void composite_tile(const Frame<T>& fr, int64_t tile, ForwardScratch<T>& ws, con
     for (int b = 0; b < rect.tw; ++b) {
       const int k = r * TILE + b;
       const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
-      const T* a = acc + int64_t(k) * CP;
-      img.rgb[3 * p] = a[0];
-      img.rgb[3 * p + 1] = a[1];
-      img.rgb[3 * p + 2] = a[2];
-      for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[3 + f];
-      img.depth[p] = a[3 + F];
-      img.sil[p] = a[4 + F];
+      store_pixel(img, p, F, acc + int64_t(k) * CP, 1);
       if (tfinal) {
         tfinal[p] = tr[k];
         last_out[p] = last[k];
@@ -1252,25 +1265,20 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
     for (; j < e && n < ROW_CHUNK; ++j) {
       if (j + PREFETCH < e) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j + PREFETCH);
       const int64_t g = bins.gauss[j];
-      const Box& bx = bins.box[g];
-      const int xa = std::max(bx.x0, rect.tx0), xb = std::min(bx.x1, rect.tx1);
-      const int ya = std::max(bx.y0, rect.ty0), yb = std::min(bx.y1, rect.ty1);
-      if (xa > xb || ya > yb) continue;
-      const uint32_t cols = ((uint32_t(1) << (xb - xa + 1)) - 1) << (xa - rect.tx0);
-      const uint32_t box_rows =
-          ((uint32_t(2) << (yb - rect.ty0)) - 1) & ~((uint32_t(1) << (ya - rect.ty0)) - 1);
+      TileSpan span;
+      if (!span.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1)) continue;
       offsets16(n, rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g], sigma[2 * g + 1],
                 rs.ax.data(), rs.ex.data(), rs.ay.data(), rs.ey.data());
       // rows of the box with a live pixel in its columns and power >= ay / 2 not too large
       const uint32_t rows =
-          box_rows & _mm512_test_epi32_mask(live, _mm512_set1_epi32(int(cols))) &
+          span.rows() & _mm512_test_epi32_mask(live, _mm512_set1_epi32(int(span.cols))) &
           _mm512_cmp_ps_mask(_mm512_mul_ps(half, _mm512_load_ps(&rs.ay[n * 16])), pmax,
                              _CMP_LE_OQ);
       if (!rows) continue;
       rs.rowmask[n] = rows;
       rs.opac[n] = opac[g];
       rs.chan[n] = chan + g * CP;
-      rs.cols[n] = cols;
+      rs.cols[n] = span.cols;
       rs.jl[n] = int32_t(j - s);
       ++n;
     }
@@ -1288,12 +1296,7 @@ SG_AVX512 void composite_tile_rows(const Frame<float>& fr, int64_t tile, RowScra
     for (int b = 0; b < rect.tw; ++b) {
       const int k = r * TILE + b;
       const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
-      img.rgb[3 * p] = a[b];
-      img.rgb[3 * p + 1] = a[16 + b];
-      img.rgb[3 * p + 2] = a[32 + b];
-      for (int64_t f = 0; f < F; ++f) img.feat[p * F + f] = a[16 * (3 + f) + b];
-      img.depth[p] = a[16 * (3 + F) + b];
-      img.sil[p] = a[16 * (4 + F) + b];
+      store_pixel(img, p, F, a + b, 16);
       if (tfinal) {
         tfinal[p] = rs.tr[k];
         last_out[p] = rs.last[k];
@@ -1437,6 +1440,24 @@ struct InputGrads {
   T *means, *radii, *rgb, *opac, *feat, *w2c;
 };
 
+// Pixel p's output gradients into gk = [rgb, features, depth, silhouette, 0...] (CP floats).
+template <typename T>
+inline void load_pixel_grads(const Images<const T>& g_img, int64_t p, int64_t F, T* gk) {
+  for (int k = 0; k < 3; ++k) gk[k] = g_img.rgb[3 * p + k];
+  for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
+  gk[3 + F] = g_img.depth[p];
+  gk[4 + F] = g_img.sil[p];
+}
+
+// Tile-list entries [j0, j1) reach no pixel: their gradient rows are zero.
+template <typename T>
+inline void zero_rows(const Bins& bins, int64_t j0, int64_t j1, T* rows, int64_t stride) {
+  for (int64_t j = j0; j < j1; ++j) {
+    T* row = rows + bins.row_of[j] * stride;
+    std::fill(row, row + stride, T(0));
+  }
+}
+
 // Per-thread state of the tile being replayed.
 template <typename T>
 struct BackwardScratch {
@@ -1475,20 +1496,11 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
       ws.suffix[k] = T(0);
       lastk[k] = fr.last[p];
       lmax = std::max(lmax, lastk[k]);
-      T* gk = gl + int64_t(k) * CP;  // [rgb, features, depth, silhouette, 0...]
-      gk[0] = g_img.rgb[3 * p];
-      gk[1] = g_img.rgb[3 * p + 1];
-      gk[2] = g_img.rgb[3 * p + 2];
-      for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
-      gk[3 + F] = g_img.depth[p];
-      gk[4 + F] = g_img.sil[p];
+      load_pixel_grads(g_img, p, F, gl + int64_t(k) * CP);
     }
   }
   const int64_t jmax = s + lmax;
-  for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
-    T* row = rows + bins.row_of[j] * stride;
-    std::fill(row, row + stride, T(0));
-  }
+  zero_rows(bins, jmax + 1, e, rows, stride);  // behind every pixel's last contribution
   Footprint<T> fp;
   T om[TILE], w[TILE], ex[TILE], raw[TILE];
   std::fill(om, om + TILE, T(1));
@@ -1711,22 +1723,14 @@ SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScra
       rs.tr[k] = fr.tfinal[p];
       rs.lastk[k] = fr.last[p];
       row_last[r] = std::max(row_last[r], rs.lastk[k]);
-      float* gk = &rs.gpx[size_t(k) * CP];  // [rgb, features, depth, silhouette, 0...]
-      gk[0] = g_img.rgb[3 * p];
-      gk[1] = g_img.rgb[3 * p + 1];
-      gk[2] = g_img.rgb[3 * p + 2];
-      for (int64_t f = 0; f < F; ++f) gk[3 + f] = g_img.feat[p * F + f];
-      gk[3 + F] = g_img.depth[p];
-      gk[4 + F] = g_img.sil[p];
-      for (int c = 0; c < nc; ++c) gr[c * 16 + b] = gk[c];
+      float* gk = &rs.gpx[size_t(k) * CP];
+      load_pixel_grads(g_img, p, F, gk);
+      for (int c = 0; c < nc; ++c) gr[c * 16 + b] = gk[c];  // channel-major copy
     }
     lmax = std::max(lmax, row_last[r]);
   }
   const int64_t jmax = s + lmax;
-  for (int64_t j = jmax + 1; j < e; ++j) {  // behind every pixel's last contribution
-    float* row = rows_out + bins.row_of[j] * stride;
-    std::fill(row, row + stride, 0.0f);
-  }
+  zero_rows(bins, jmax + 1, e, rows_out, stride);  // behind every pixel's last contribution
   const __m512 half = _mm512_set1_ps(0.5f), pmax = _mm512_set1_ps(float(POWER_MAX));
   const __m512i rlast = _mm512_load_si512(row_last);
   for (int64_t j = jmax; j >= s;) {
@@ -1735,20 +1739,14 @@ SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScra
       if (j - PREFETCH >= s) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j - PREFETCH);
       const int64_t g = bins.gauss[j];
       float* const dst = rows_out + bins.row_of[j] * stride;
-      const Box& bx = bins.box[g];
-      const int xa = std::max(bx.x0, rect.tx0), xb = std::min(bx.x1, rect.tx1);
-      const int ya = std::max(bx.y0, rect.ty0), yb = std::min(bx.y1, rect.ty1);
       const int32_t jl = int32_t(j - s);
       // rows of the box that some pixel still reaches (any column: the row loop masks the
       // exact pixels) and where power >= ay / 2 can be small
+      TileSpan span;
       uint32_t rows_mask = 0;
-      if (xa <= xb && ya <= yb) {
-        const uint32_t box_rows =
-            ((uint32_t(2) << (yb - rect.ty0)) - 1) & ~((uint32_t(1) << (ya - rect.ty0)) - 1);
-        rows_mask = box_rows &
-                    _cvtmask16_u32(_mm512_cmp_epi32_mask(rlast, _mm512_set1_epi32(jl),
-                                                         _MM_CMPINT_NLT));
-      }
+      if (span.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1))
+        rows_mask = span.rows() & _cvtmask16_u32(_mm512_cmp_epi32_mask(
+                                      rlast, _mm512_set1_epi32(jl), _MM_CMPINT_NLT));
       if (!rows_mask) {
         std::fill(dst, dst + stride, 0.0f);
         continue;
@@ -1759,7 +1757,7 @@ SG_AVX512 void replay_tile_rows(const Frame<float>& fr, int64_t tile, ReplayScra
       rows_mask &= _cvtmask16_u32(_mm512_cmp_ps_mask(
           _mm512_mul_ps(half, _mm512_load_ps(&rs.ay[n * 16])), pmax, _CMP_LE_OQ));
       rs.rowmask[n] = rows_mask;
-      rs.cols[n] = ((uint32_t(1) << (xb - xa + 1)) - 1) << (xa - rect.tx0);
+      rs.cols[n] = span.cols;
       rs.opac[n] = opac[g];
       rs.su[n] = su;
       rs.sv[n] = sv;
