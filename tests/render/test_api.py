@@ -114,13 +114,17 @@ def test_bench_scene_is_seeded_and_has_the_promised_screen_sizes():
     assert a.features.shape == (2000, 16) and a.camera.width == 160
 
 
-def test_bench_render_cli_prints_one_json_line_per_backend():
-    args = ["bench", "render", "--backend", "reference", "--backend", "dense", "--width", "24",
-            "--height", "16", "--gaussians", "200", "--features", "4", "--repeats", "1",
-            "--json"]  # fmt: skip
-    result = CliRunner().invoke(app, args)
+def _bench_json(*args: str) -> list[dict]:
+    """Run `sgtool bench render ARGS --json`; its rows."""
+    result = CliRunner().invoke(app, ["bench", "render", *args, "--json"])
     assert result.exit_code == 0, result.output
-    rows = [json.loads(line) for line in result.output.strip().splitlines()]
+    return [json.loads(line) for line in result.output.strip().splitlines()]
+
+
+def test_bench_render_cli_prints_one_json_line_per_backend():
+    rows = _bench_json("--backend", "reference", "--backend", "dense", "--width", "24",
+                       "--height", "16", "--gaussians", "200", "--features", "4",
+                       "--repeats", "1")  # fmt: skip
     assert [r["backend"] for r in rows] == ["reference", "dense"]
     for r in rows:
         assert (r["width"], r["height"], r["gaussians"], r["channels"]) == (24, 16, 200, 9)
@@ -135,12 +139,9 @@ def test_bench_render_cli_prints_one_json_line_per_backend():
 
 
 def test_bench_render_repeats_until_min_seconds():
-    args = ["bench", "render", "--backend", "reference", "--width", "16", "--height", "16",
-            "--gaussians", "50", "--features", "2", "--repeats", "2", "--min-seconds", "0.3",
-            "--json"]  # fmt: skip
-    result = CliRunner().invoke(app, args)
-    assert result.exit_code == 0, result.output
-    row = json.loads(result.output.strip().splitlines()[0])
+    (row,) = _bench_json("--backend", "reference", "--width", "16", "--height", "16",
+                         "--gaussians", "50", "--features", "2", "--repeats", "2",
+                         "--min-seconds", "0.3")  # fmt: skip
     # each run takes well under 0.15 s on this tiny scene, so more than 2 are needed
     assert row["repeats"] > 2
     assert row["repeats"] * row["total_ms"] >= 0.3e3 * 0.5  # medians: allow spread

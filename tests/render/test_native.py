@@ -60,6 +60,15 @@ def _run(backend: str, scene: BenchScene, seed: int = 1):
     return out, dict(zip(PARAMS, grads, strict=True))
 
 
+def _assert_bitwise_equal(run_a, run_b) -> None:
+    """Two _run results: every output and every gradient bit for bit the same."""
+    (out_a, g_a), (out_b, g_b) = run_a, run_b
+    for k in OUTPUTS:
+        assert torch.equal(getattr(out_a, k), getattr(out_b, k)), k
+    for k in PARAMS:
+        assert torch.equal(g_a[k], g_b[k]), k
+
+
 def _assert_match(scene: BenchScene, oracle: str, *, value_atol: float, grad_rel_atol: float):
     out_n, g_n = _run("native", scene)
     out_o, g_o = _run(oracle, scene)
@@ -202,12 +211,8 @@ def test_bitwise_deterministic_and_thread_count_independent():
             runs.append(_run("native", scene))
     finally:
         torch.set_num_threads(threads)
-    (out0, g0) = runs[0]
-    for out, g in runs[1:]:
-        for k in OUTPUTS:
-            assert torch.equal(getattr(out, k), getattr(out0, k)), k
-        for k in PARAMS:
-            assert torch.equal(g[k], g0[k]), k
+    for run in runs[1:]:
+        _assert_bitwise_equal(run, runs[0])
 
 
 @pytest.mark.parametrize(
@@ -227,15 +232,12 @@ def test_avx512_paths_are_bitwise_the_avx2_paths(width, height, n, features, sig
     )
     try:
         assert native.allow_avx512(False) == "avx2"
-        out_b, g_b = _run("native", scene)
+        avx2 = _run("native", scene)
     finally:
         assert native.allow_avx512(True) == "avx512"
-    out_a, g_a = _run("native", scene)
-    assert float(out_a.silhouette.detach().max()) > 0.5
-    for k in OUTPUTS:
-        assert torch.equal(getattr(out_a, k), getattr(out_b, k)), k
-    for k in PARAMS:
-        assert torch.equal(g_a[k], g_b[k]), k
+    avx512 = _run("native", scene)
+    assert float(avx512[0].silhouette.detach().max()) > 0.5
+    _assert_bitwise_equal(avx512, avx2)
 
 
 def test_bench_row_names_the_kernel_path():
@@ -343,8 +345,5 @@ def test_portable_build_without_openmp_or_avx2(tmp_path, monkeypatch):
     monkeypatch.setattr(native, "_state", {"lib": lib, "error": None, "warned": False})
     scene = random_test_scene(500, 45, 29, 6, seed=14)
     out_a = _assert_match(scene, "dense", value_atol=2e-6, grad_rel_atol=2e-5)
-    _, g_a = _run("native", scene)
-    _, g_b = _run("native", scene)
     assert out_a.rgb.shape == (29, 45, 3)
-    for k in PARAMS:
-        assert torch.equal(g_a[k], g_b[k]), k
+    _assert_bitwise_equal(_run("native", scene), _run("native", scene))
