@@ -18,7 +18,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from sgtool.data.base import FileSequence, FrameFiles, check_counts
+from sgtool.data.base import FileSequence, check_counts, numbered_entries
 from sgtool.data.io import read_classes, read_json, read_matrix_lines
 from sgtool.errors import DataError
 from sgtool.geometry.camera import Camera
@@ -113,17 +113,10 @@ def open_folder(path: Path, **options) -> FolderSequence:
             )
     else:
         warnings.append("no poses.txt; the sequence has no ground-truth poses")
-    entries = [
-        FrameFiles(
-            rgb=rgbs[i],
-            depth=depths[i],
-            timestamp=i / fps,
-            source_index=i,
-            c2w=poses[i] if poses else None,
-            labels=labels[i] if labels else None,
-        )
-        for i in range(len(rgbs))
-    ]
+    entries = numbered_entries(
+        list(range(len(rgbs))), dict(enumerate(rgbs)), dict(enumerate(depths)), poses,
+        dict(enumerate(labels)), fps,
+    )  # fmt: skip
     seq = FolderSequence(path, camera, entries, scale, label_ignore=ignore, **options)
     if (path / "classes.json").is_file():
         seq.classes, extra = read_classes(path / "classes.json")
