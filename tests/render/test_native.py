@@ -15,14 +15,14 @@ import torch
 
 from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import pose_from_quaternion_translation
-from sgtool.render import native, render, resolve_backend
+from sgtool.render import native, native_build, render, resolve_backend
 from sgtool.render.bench_scene import BenchScene, make_bench_scene, random_test_scene
 
 OUTPUTS = ("rgb", "depth", "silhouette", "features")
 PARAMS = ("means", "radii", "rgb", "opacity", "features", "q", "t")
 INPUTS = ("means", "radii", "rgb", "opacity", "features")
 
-if native._compiler() is None:
+if native_build.compiler() is None:
     pytest.skip("no C++ compiler: the native backend cannot be built", allow_module_level=True)
 
 
@@ -295,7 +295,7 @@ def test_build_prunes_only_stale_cache_folders(tmp_path, monkeypatch):
     for folder in (old, recent):
         folder.mkdir()
         (folder / "libsgtool_rasterize.so").write_bytes(b"x")
-    past = time.time() - (native.STALE_DAYS + 1) * 86400
+    past = time.time() - (native_build.STALE_DAYS + 1) * 86400
     os.utime(old / "libsgtool_rasterize.so", (past, past))
     path = native.build()
     assert path.is_file()
@@ -336,8 +336,8 @@ def test_portable_build_without_openmp_or_avx2(tmp_path, monkeypatch):
     # the fallbacks a compiler without OpenMP / a CPU without AVX2 gets: std::thread workers
     # and the scalar float path; same results as dense, still deterministic
     monkeypatch.setenv("SGTOOL_CACHE", str(tmp_path))
-    monkeypatch.setattr(native, "OPENMP_FLAGS", ("-fno-such-openmp-flag",))
-    monkeypatch.setattr(native, "_cpu_flags", lambda: ())
+    monkeypatch.setattr(native_build, "OPENMP_FLAGS", ("-fno-such-openmp-flag",))
+    monkeypatch.setattr(native_build, "cpu_flags", lambda: ())
     path = native.build()
     lib = native._bind(path)
     assert lib.sg_has_openmp() == 0
