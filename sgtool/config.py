@@ -126,8 +126,10 @@ class PruneConfig:
 
 @dataclass
 class SemanticsConfig:
-    source: str = "gt"  # gt | none (a segmentation-network source is a later addition)
+    source: str = "gt"  # gt (dataset labels) | none | net (a 2D model, see seg_model)
     num_features: int = 16  # embedding channels per Gaussian
+    seg_model: str = ""  # net: model file from `sgtool train-seg` (or the authors' checkpoint)
+    backbone_weights: str = ""  # net with a dinov2-head model: local DINOv2 weights
     classifier_init_scale: float = 10.0  # classifier weight = scale x prototypes at start
 
 
@@ -361,7 +363,11 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
         (cfg.keyframes.every >= 1, "keyframes.every must be >= 1"),
         (cfg.keyframes.window >= 0, "keyframes.window must be >= 0"),
-        (cfg.semantics.source in ("gt", "none"), "semantics.source must be gt or none"),
+        (cfg.semantics.source in ("gt", "none", "net"), "semantics.source must be gt, none or net"),
+        (
+            cfg.semantics.source != "net" or bool(cfg.semantics.seg_model),
+            "semantics.source=net needs semantics.seg_model (--seg-model FILE)",
+        ),
         (cfg.semantics.num_features >= 1, "semantics.num_features must be >= 1"),
         (cfg.eval.every >= 1, "eval.every must be >= 1"),
         (cfg.eval.holdout_every >= 0, "eval.holdout_every must be >= 0 (0 = off)"),

@@ -202,7 +202,27 @@ def slam(
         ),
     ] = None,
     semantics: Annotated[
-        str | None, typer.Option(help="gt (dataset labels) or none.", rich_help_panel=PANEL_CFG)
+        str | None,
+        typer.Option(
+            help="gt (dataset labels), none, or net (a 2D model: --seg-model).",
+            rich_help_panel=PANEL_CFG,
+        ),
+    ] = None,
+    seg_model: Annotated[
+        Path | None,
+        typer.Option(
+            "--seg-model",
+            help="--semantics net: model file from `sgtool train-seg` (docs/segmentation.md).",
+            rich_help_panel=PANEL_CFG,
+        ),
+    ] = None,
+    backbone_weights: Annotated[
+        Path | None,
+        typer.Option(
+            "--backbone-weights",
+            help="--semantics net with a dinov2-head model: local DINOv2 weights.",
+            rich_help_panel=PANEL_CFG,
+        ),
     ] = None,
     max_frames: Annotated[
         int | None, typer.Option(help="Process at most N frames.", rich_help_panel=PANEL_CFG)
@@ -236,6 +256,12 @@ def slam(
     from sgtool.errors import ConfigError
 
     overrides = list(set_ or [])
+    if seg_model is not None:
+        overrides.append(f"semantics.seg_model={str(seg_model.resolve())!r}")
+        if semantics is None:
+            semantics = "net"
+    if backbone_weights is not None:
+        overrides.append(f"semantics.backbone_weights={str(backbone_weights.resolve())!r}")
     ck = None
     if resume:
         if out is None:

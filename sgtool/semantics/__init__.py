@@ -2,10 +2,11 @@
 
 from sgtool.semantics.classifier import make_classifier
 from sgtool.semantics.prototypes import class_prototypes
-from sgtool.semantics.sources import GTSource, NoSemantics, SemanticSource, make_source
+from sgtool.semantics.sources import GTSource, NetSource, NoSemantics, SemanticSource, make_source
 
 __all__ = [
     "GTSource",
+    "NetSource",
     "NoSemantics",
     "SemanticSource",
     "class_prototypes",

@@ -1,8 +1,11 @@
-"""Where per-pixel labels and feature targets come from (``--semantics gt|none``).
+"""Where per-pixel labels and feature targets come from (``--semantics gt|none|net``).
 
-A :class:`SemanticSource` turns a frame's labels into (labels, feature_target). ``gt`` uses
-the dataset labels and fixed class prototypes; ``none`` disables the semantic terms. A future
-segmentation-network source implements the same two methods (the seam is :func:`make_source`).
+A :class:`SemanticSource` turns a frame (its colour, depth and dataset labels) into
+(labels, feature_target) and builds the map's classifier head. ``gt`` uses the dataset labels
+and fixed class prototypes; ``none`` disables the semantic terms; ``net`` runs a 2D
+segmentation model (:mod:`sgtool.semantics.models`): its 16-d embedding is the feature target,
+its argmax the labels, its classifier the map's head (frozen), and dataset labels are only
+used for evaluation. The seam is :func:`make_source`.
 """
 
 from __future__ import annotations
@@ -11,21 +14,42 @@ import torch
 from torch import Tensor
 
 from sgtool.errors import ConfigError
+from sgtool.semantics.classifier import make_classifier
 from sgtool.semantics.prototypes import class_prototypes, feature_targets
 
 
 class SemanticSource:
-    """Interface: ``enabled``, ``num_classes``, ``targets(labels)``."""
+    """Interface: ``enabled``, ``num_classes``, ``class_names``, ``targets(...)``,
+    ``make_classifier(...)``. Only the ``gt`` source has class ``prototypes``."""
 
     enabled: bool = False
     num_classes: int = 0
+    class_names: list[str] | None = None
     prototypes: Tensor | None = None
+    #: whether mapping may train the classifier head
+    train_classifier: bool = True
 
     def targets(
-        self, labels: Tensor | None, shape: tuple[int, int]
+        self,
+        labels: Tensor | None,
+        shape: tuple[int, int],
+        rgb: Tensor | None = None,
+        depth: Tensor | None = None,
+        frame_index: int | None = None,
     ) -> tuple[Tensor | None, Tensor]:
-        """labels [H, W] int64 or None -> (labels or None, feature target [H, W, F])."""
+        """A frame -> (labels [H, W] int64 or None, feature target [H, W, F]).
+
+        Args:
+            labels: the dataset's labels [H, W] (-1 = void) or None.
+            shape: (H, W).
+            rgb: [H, W, 3] in [0, 1]; depth: [H, W] metres (what a 2D model looks at).
+            frame_index: the SLAM frame index (lets a source cache per frame).
+        """
         raise NotImplementedError
+
+    def make_classifier(self, init_scale: float) -> torch.nn.Linear | None:
+        """The map's classifier head Linear(F -> C), or None without semantics."""
+        return None
 
 
 class NoSemantics(SemanticSource):
@@ -33,7 +57,7 @@ class NoSemantics(SemanticSource):
         self.num_features = num_features
         self.device = torch.device(device)
 
-    def targets(self, labels, shape):
+    def targets(self, labels, shape, rgb=None, depth=None, frame_index=None):
         return None, torch.zeros(*shape, self.num_features, device=self.device)
 
 
@@ -42,16 +66,84 @@ class GTSource(SemanticSource):
 
     enabled = True
 
-    def __init__(self, num_classes: int, num_features: int, seed: int, device="cpu"):
+    def __init__(
+        self, num_classes: int, num_features: int, seed: int, device="cpu",
+        class_names: list[str] | None = None,
+    ):  # fmt: skip
         self.num_classes = num_classes
         self.num_features = num_features
+        self.class_names = class_names
         self.device = torch.device(device)
         self.prototypes = class_prototypes(num_classes, num_features, seed).to(self.device)
 
-    def targets(self, labels, shape):
+    def targets(self, labels, shape, rgb=None, depth=None, frame_index=None):
         if labels is None:
             labels = torch.full(shape, -1, dtype=torch.long, device=self.device)
         return labels, feature_targets(labels, self.prototypes)
+
+    def make_classifier(self, init_scale: float) -> torch.nn.Linear:
+        return make_classifier(self.prototypes, init_scale)
+
+
+class NetSource(SemanticSource):
+    """A 2D segmentation model's embedding and argmax labels (``--semantics net``).
+
+    The model runs once per frame index (a small LRU cache serves the repeated calls of
+    keyframes and bundle adjustment); dataset labels are ignored here.
+    """
+
+    enabled = True
+    train_classifier = False
+
+    def __init__(
+        self, model_path: str, backbone_weights: str | None, num_features: int,
+        device: torch.device | str = "cpu", cache_frames: int = 8,
+    ):  # fmt: skip
+        from sgtool.semantics.models import load_model
+
+        self.model, names, self.meta = load_model(model_path, backbone_weights or None)
+        if self.model.embed_dim != num_features:
+            raise ConfigError(
+                f"{model_path} gives {self.model.embed_dim}-channel embeddings but "
+                f"semantics.num_features is {num_features}; set --set "
+                f"semantics.num_features={self.model.embed_dim}"
+            )
+        self.device = torch.device(device)
+        self.model.to(self.device).requires_grad_(False)
+        self.class_names = names
+        self.num_classes = len(names)
+        self.num_features = num_features
+        self.seconds = 0.0  # time spent in the model
+        self._cache: dict[int, tuple[Tensor, Tensor]] = {}
+        self._cache_frames = cache_frames
+
+    @torch.no_grad()
+    def predict(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor]:
+        """rgb [H, W, 3], depth [H, W] -> (labels [H, W] int64, embedding [H, W, E])."""
+        import time
+
+        t0 = time.perf_counter()
+        x = rgb.to(self.device).float().permute(2, 0, 1)[None]
+        d = None if depth is None else depth.to(self.device).float()[None, None]
+        emb, logits = self.model(x, d)
+        self.seconds += time.perf_counter() - t0
+        return logits[0].argmax(0), emb[0].permute(1, 2, 0).contiguous()
+
+    def targets(self, labels, shape, rgb=None, depth=None, frame_index=None):
+        if rgb is None:
+            raise ValueError("the net semantic source needs the frame's colour")
+        if frame_index is not None and frame_index in self._cache:
+            return self._cache[frame_index]
+        out = self.predict(rgb, depth)
+        if frame_index is not None:
+            if len(self._cache) >= self._cache_frames:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[frame_index] = out
+        return out
+
+    def make_classifier(self, init_scale: float) -> torch.nn.Linear:
+        head = self.model.linear_classifier().to(self.device)
+        return head.requires_grad_(False)
 
 
 def make_source(
@@ -61,8 +153,10 @@ def make_source(
     seed: int,
     device: torch.device | str = "cpu",
     sequence_path: str = "",
+    seg_model: str = "",
+    backbone_weights: str = "",
 ) -> SemanticSource:
-    """Build the source named by ``--semantics`` (gt | none)."""
+    """Build the source named by ``--semantics`` (gt | none | net)."""
     if name == "none":
         return NoSemantics(num_features, device)
     if name == "gt":
@@ -70,5 +164,9 @@ def make_source(
             raise ConfigError(
                 f"{sequence_path or 'the sequence'} has no semantic labels; use --semantics none"
             )
-        return GTSource(len(class_names), num_features, seed, device)
-    raise ConfigError(f"unknown semantics source {name!r}; use gt or none")
+        return GTSource(len(class_names), num_features, seed, device, list(class_names))
+    if name == "net":
+        if not seg_model:
+            raise ConfigError("--semantics net needs a model file: add --seg-model FILE")
+        return NetSource(seg_model, backbone_weights, num_features, device)
+    raise ConfigError(f"unknown semantics source {name!r}; use gt, none or net")

@@ -67,8 +67,15 @@ def render_metrics(pipeline) -> dict[str, Any]:
     frames = [i for i in range(0, len(p.poses), every) if i not in skipped]
     if not frames or len(p.gmap) == 0:
         return {}
-    semantic = p.classifier is not None
+    # map labels are scored only where the dataset's classes are the run's (a 2D model may
+    # have its own class list)
+    semantic = p.classifier is not None and (
+        list(p.sequence.class_names or []) == list(p.semantics.class_names or [])
+    )
     cm = ConfusionMatrix(p.semantics.num_classes) if semantic else None
+    # --semantics net: the 2D model's own labels on the same frames (miou_2d_input)
+    net = semantic and hasattr(p.semantics, "predict")
+    cm_2d = ConfusionMatrix(p.semantics.num_classes) if net else None
     per: dict[str, list[float]] = {"psnr_db": [], "ssim": [], "depth_l1_cm": []}
     used = []
     for i in frames:
@@ -88,6 +95,9 @@ def render_metrics(pipeline) -> dict[str, Any]:
             pred = p.classifier(out.features).argmax(-1)
             gt = torch.where(valid, f.labels, torch.full_like(f.labels, -1))
             cm.update(pred.cpu().numpy(), gt.cpu().numpy())
+            if cm_2d is not None:
+                pred_2d, _ = p.semantics.predict(f.rgb, f.depth)
+                cm_2d.update(pred_2d.cpu().numpy(), gt.cpu().numpy())
         used.append(i)
     res: dict[str, Any] = {"eval_frames": used}
     for k, v in per.items():
@@ -96,7 +106,9 @@ def render_metrics(pipeline) -> dict[str, Any]:
     res["_per_frame"] = {k: dict(zip(used, v, strict=True)) for k, v in per.items()}
     if semantic and cm is not None and cm.total > 0:
         res["miou"] = cm.miou()
-        names = p.sequence.class_names or [str(c) for c in range(p.semantics.num_classes)]
+        if cm_2d is not None and cm_2d.total > 0:
+            res["miou_2d_input"] = cm_2d.miou()
+        names = p.semantics.class_names or [str(c) for c in range(p.semantics.num_classes)]
         iou = cm.per_class_iou()
         res["per_class_iou"] = {
             names[c]: (None if math.isnan(iou[c]) else float(iou[c])) for c in range(len(iou))

@@ -48,7 +48,7 @@ from sgtool.map.gaussian_map import GaussianMap
 from sgtool.map.init import gaussians_from_frame
 from sgtool.map.prune import PruneStrategy
 from sgtool.render import render, resolve_backend
-from sgtool.semantics import make_classifier, make_source
+from sgtool.semantics import make_source
 from sgtool.semantics.prototypes import feature_targets
 from sgtool.slam.frames import SlamFrame, prepare_frame, slam_camera
 from sgtool.slam.keyframes import Keyframe, select_window
@@ -111,7 +111,8 @@ class SlamPipeline:
         self.backend = resolve_backend(config.render.backend, self.device)
         self.semantics = make_source(
             config.semantics.source, sequence.class_names, config.semantics.num_features,
-            config.seed, self.device, str(sequence.path),
+            config.seed, self.device, str(sequence.path), config.semantics.seg_model,
+            config.semantics.backbone_weights,
         )  # fmt: skip
         self.tracker = Tracker(config.tracking, self.camera, self.backend, config.render.near)
         self.mapper = Mapper(config.mapping, self.camera, self.backend, config.render.near)
@@ -120,11 +121,9 @@ class SlamPipeline:
             dc.sil_threshold, dc.depth_error_factor, dc.subsample, dc.init_opacity, dc.radius_factor
         )
         self.prune = PruneStrategy(config.prune.min_opacity, config.prune.max_radius_fraction)
-        self.classifier: torch.nn.Linear | None = None
-        if self.semantics.enabled:
-            self.classifier = make_classifier(
-                self.semantics.prototypes, config.semantics.classifier_init_scale
-            )
+        self.classifier: torch.nn.Linear | None = self.semantics.make_classifier(
+            config.semantics.classifier_init_scale
+        )
         self.gmap = GaussianMap.empty(config.semantics.num_features, self.device)
         self.initialised = False
         self.poses: list[np.ndarray] = []  # [4, 4] float64 c2w per processed frame
@@ -157,7 +156,9 @@ class SlamPipeline:
         return [i for i in range(len(self)) if self.is_held_out(i)]
 
     def _targets(self, frame: SlamFrame):
-        labels, feat = self.semantics.targets(frame.labels, tuple(frame.depth.shape))
+        labels, feat = self.semantics.targets(
+            frame.labels, tuple(frame.depth.shape), frame.rgb, frame.depth, frame.index
+        )
         return labels, feat
 
     def _keyframe_of(self, frame: SlamFrame, c2w: np.ndarray) -> Keyframe:
@@ -399,7 +400,7 @@ class SlamPipeline:
     # checkpoints --------------------------------------------------------------------------
     def checkpoint_state(self) -> dict[str, Any]:
         """The checkpoint dict of :mod:`sgtool.run_folder` for the current state."""
-        names = self.sequence.class_names if self.semantics.enabled else None
+        names = self.semantics.class_names if self.semantics.enabled else None
         colors = None
         if names and self.sequence.classes is not None and self.sequence.classes.colors:
             colors = [tuple(int(x) for x in c) for c in self.sequence.classes.colors]

@@ -11,7 +11,7 @@ model speak the same language.
   Gaussian stores), upsample to the frame, 3x3 conv E -> C (the classifier). Module names
   match the authors' release (``backbone.*``, ``segmentation_conv.{1,3}``).
 - :class:`UNetSeg`: a small RGB-D U-Net (about 0.5 M parameters) that trains in minutes on
-  CPU, with the same 3x3 conv E -> C classifier.
+  CPU, with a per-pixel (1x1 conv) E -> C classifier.
 """
 
 from __future__ import annotations
@@ -44,6 +44,17 @@ class SegModel(nn.Module):
     def config(self) -> dict:
         """Constructor arguments, stored in the model file."""
         raise NotImplementedError
+
+    def linear_classifier(self) -> nn.Linear:
+        """The classifier as a per-pixel Linear(E -> C): a 1x1 conv exactly; a k x k conv by
+        the sum of its taps, which is exact wherever the embedding is locally constant (how a
+        semantic map labels a single Gaussian's embedding)."""
+        conv = self.classifier
+        head = nn.Linear(conv.in_channels, conv.out_channels)
+        with torch.no_grad():
+            head.weight.copy_(conv.weight.sum(dim=(2, 3)))
+            head.bias.copy_(conv.bias)
+        return head
 
 
 def _fit_to_patches(rgb: Tensor, input_height: int) -> Tensor:
@@ -173,7 +184,8 @@ class UNetSeg(SegModel):
         self.dec2 = _conv_block(c + b, b)
         self.dec1 = _conv_block(b + a, a)
         self.to_embedding = nn.Conv2d(a, embed_dim, 3, padding=1)
-        self.classifier = nn.Conv2d(embed_dim, num_classes, 3, padding=1)
+        # 1x1: per pixel, so a semantic map's linear head can be exactly this classifier
+        self.classifier = nn.Conv2d(embed_dim, num_classes, 1)
 
     def embed(self, rgb: Tensor, depth: Tensor | None = None) -> Tensor:
         if depth is None:
