@@ -1,22 +1,52 @@
 """The `sgtool` command line: a thin typer app over the library.
 
-Each command lives in ``sgtool/commands/<name>.py`` and exposes ``register(app)``.
-All user errors (:class:`sgtool.errors.SgtoolError`) end here as one ``error: ...`` line on
-stderr and exit code 2; ``--debug`` shows the traceback instead.
+Each command lives in ``sgtool/commands/<name>.py``, exposes ``register(app)`` and is listed in
+``COMMAND_MODULES``. What :func:`main` does for every command (new ones get it for free):
+
+- usage errors (unknown option or command, missing argument, ``--frames ten``): typer's usual
+  usage message and exit 2, with any typer the ``pyproject.toml`` range allows;
+- :class:`~sgtool.errors.SgtoolError`: one ``error: ...`` line on stderr, exit 2
+  (``--debug`` shows the traceback instead);
+- :class:`OSError` (read-only location, disk full, a file in the way): one
+  ``error: PATH: reason`` line, exit 2;
+- Ctrl-C: one line (``interrupted``, or the :class:`~sgtool.errors.Interrupted` message a
+  command raises, e.g. how to resume) and exit 130, also during start-up imports; a command
+  that raises ``SystemExit(130)`` or ``typer.Exit(130)`` ends with 130 too.
+
+How a new command should behave:
+
+- import only typer, rich and the standard library at module level; torch, numpy-heavy library
+  modules, open3d, matplotlib ... inside the command function (``sgtool --help`` must not
+  import torch: tests/test_cli_errors.py checks);
+- report bad input by raising ``SgtoolError`` (one sentence naming the file and the fix), never
+  by printing and exiting; let ``KeyboardInterrupt`` propagate (or raise ``Interrupted(line)``);
+- write outputs atomically (``sgtool.run_folder.atomic_write_bytes``) so that a failure loses
+  nothing already written.
 """
 
 from __future__ import annotations
 
-import importlib
-import logging
 import sys
-from typing import Annotated
 
-import typer
 
-from sgtool import __version__
-from sgtool.commands.common import STATE, err_console
-from sgtool.errors import SgtoolError
+def _startup_interrupted() -> None:
+    sys.stderr.write("interrupted\n")
+    raise SystemExit(130)
+
+
+try:  # Ctrl-C while the CLI itself loads: the same one line and exit code as later
+    import functools
+    import importlib
+    import logging
+    from typing import Annotated, Any
+
+    import typer
+
+    from sgtool import __version__
+    from sgtool.commands.common import STATE, err_console
+    from sgtool.errors import Interrupted, SgtoolError, os_error_message
+except KeyboardInterrupt:
+    _startup_interrupted()
 
 COMMAND_MODULES = ("demo", "synth", "info", "slam", "export", "compare", "eval", "render", "bench")
 
@@ -53,39 +83,73 @@ def root(
     )
 
 
-for _name in COMMAND_MODULES:
-    try:
-        _mod = importlib.import_module(f"sgtool.commands.{_name}")
-    except ModuleNotFoundError as _exc:  # a command not written yet
-        if _exc.name != f"sgtool.commands.{_name}":
-            raise
-        continue
-    _mod.register(app)
+def _guard(callback: Any) -> Any:
+    """``callback`` with Ctrl-C turned into :class:`Interrupted` before typer sees it (typer
+    maps KeyboardInterrupt to a silent exit 130 or to "Aborted!" and exit 1, by version)."""
+    if getattr(callback, "__sgtool_guarded__", False):
+        return callback
+
+    @functools.wraps(callback)
+    def guarded(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return callback(*args, **kwargs)
+        except KeyboardInterrupt as exc:
+            raise Interrupted() from exc
+
+    guarded.__sgtool_guarded__ = True  # type: ignore[attr-defined]
+    return guarded
+
+
+def _guard_commands(typer_app: typer.Typer) -> None:
+    """Wrap every registered command callback, in sub-apps (``bench ...``) too."""
+    for info in typer_app.registered_commands:
+        if info.callback is not None:
+            info.callback = _guard(info.callback)
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _guard_commands(group.typer_instance)
+
+
+try:
+    for _name in COMMAND_MODULES:
+        try:
+            _mod = importlib.import_module(f"sgtool.commands.{_name}")
+        except ModuleNotFoundError as _exc:  # a command not written yet
+            if _exc.name != f"sgtool.commands.{_name}":
+                raise
+            continue
+        _mod.register(app)
+    _guard_commands(app)
+except KeyboardInterrupt:
+    _startup_interrupted()
+
+
+def _fail(message: str, code: int) -> None:
+    err_console.print(message, markup=False, highlight=False, soft_wrap=True)
+    sys.exit(code)
 
 
 def main() -> None:
-    """Console-script entry point: run the app, map SgtoolError to exit code 2."""
+    """Console-script entry point: run the app; map errors and Ctrl-C to one line + exit code.
+
+    typer runs in standalone mode, so it prints usage errors its usual way (exit 2) and turns
+    ``typer.Exit(code)`` into ``sys.exit(code)``; everything else that escapes lands here."""
     try:
-        app(standalone_mode=False)
+        app()
+    except SystemExit:
+        raise
+    except Interrupted as exc:
+        _fail(str(exc), exc.exit_code)
+    except KeyboardInterrupt:  # between parsing and the command (typer's own code)
+        _fail("interrupted", 130)
     except SgtoolError as exc:
         if STATE.debug:
             raise
-        err_console.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
-        sys.exit(exc.exit_code)
-    except KeyboardInterrupt:
-        err_console.print("interrupted", markup=False)
-        sys.exit(130)
-    except typer.Exit as exc:
-        sys.exit(exc.exit_code)
-    except typer.Abort:
-        sys.exit(1)
-    except Exception as exc:  # click usage errors
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+        _fail(f"error: {exc}", exc.exit_code)
+    except OSError as exc:
+        if STATE.debug:
+            raise
+        _fail(f"error: {os_error_message(exc)}", 2)
 
 
 if __name__ == "__main__":

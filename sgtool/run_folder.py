@@ -24,10 +24,9 @@ The checkpoint is a dict (torch.save) with these keys:
 
 from __future__ import annotations
 
+import io
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 
 from sgtool.errors import RunFolderError
+from sgtool.files import atomic_write_bytes
 from sgtool.geometry.camera import Camera
 from sgtool.map.gaussian_map import GaussianMap
 
@@ -68,39 +68,19 @@ class Run:
             return self.classifier(self.map.embeddings.float()).argmax(-1).cpu().numpy()
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
-    """Atomically write ``state`` (keys as in the module docstring) to RUN/checkpoint.pt."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    target = run_dir / CHECKPOINT
-    fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=".checkpoint.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Atomically write ``state`` (keys as in the module docstring) to RUN/checkpoint.pt.
+
+    Serialised in memory first, so a full disk or a read-only folder raises OutputError (with
+    the OS reason) and leaves the previous checkpoint valid."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    target = Path(run_dir) / CHECKPOINT
+    atomic_write_bytes(target, buf.getvalue())
     return target
 
 

@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
 from rich.console import Console
 
 from sgtool.errors import ConfigError
 
-console = Console()
-err_console = Console(stderr=True)
+if TYPE_CHECKING:  # torch loads inside the commands that need it (`sgtool --help` stays fast)
+    import torch
+
+# soft_wrap: piped output is not wrapped at 80 columns mid-word (tables still fit the width)
+console = Console(soft_wrap=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 @dataclass
@@ -24,6 +28,8 @@ STATE = CliState()
 
 def resolve_device(name: str | None = None) -> torch.device:
     """'auto' -> cuda if available else cpu; 'cuda' without CUDA is a user error."""
+    import torch
+
     name = name or STATE.device
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
 import typer
 
 from sgtool.commands.common import console
+
+if TYPE_CHECKING:  # numpy loads inside the command (`sgtool --help` stays fast)
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +26,8 @@ def run_alignment(run_dir: Path, c2w: np.ndarray, mode: str) -> np.ndarray | Non
     estimated poses onto the ground truth (camera centres and the tips of their unit axes,
     Umeyama); both need RUN/trajectory_gt.txt (without it nothing is applied).
     """
+    import numpy as np
+
     from sgtool.errors import ConfigError
     from sgtool.run_folder import read_tum_trajectory
 

@@ -71,14 +71,16 @@ def run_slam(
     checkpoint: dict | None = None,
     semantics_explicit: bool = False,
     quiet: bool = False,
-) -> tuple[Path, dict[str, Any]]:
+    force: bool = False,
+) -> tuple[Path, dict[str, Any] | None]:
     """Open the sequence, run the pipeline with a progress bar, write the run folder.
 
-    Returns (run folder, public metrics)."""
+    Returns (run folder, public metrics); metrics is None when ``resume`` finds the run
+    already finished (and ``force`` is not set): then nothing is rewritten."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from sgtool.data import open_sequence
-    from sgtool.errors import ConfigError, DataError
+    from sgtool.errors import ConfigError, DataError, Interrupted, SgtoolError
     from sgtool.slam.metrics import run_metrics, running_ate_cm
     from sgtool.slam.outputs import write_config, write_outputs
     from sgtool.slam.pipeline import SlamPipeline
@@ -94,10 +96,8 @@ def run_slam(
     if out is None:
         out = Path("runs") / f"{seq.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out = Path(out)
-    if not resume and (out / "checkpoint.pt").exists():
-        raise ConfigError(
-            f"{out} already holds a run; pass --resume to continue it or another --out"
-        )
+    if not resume:
+        check_new_run_folder(out)
     pipe = SlamPipeline(cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""))
     if checkpoint is not None:
         if checkpoint.get("sequence", {}).get("path") not in (None, str(seq.path)):
@@ -105,6 +105,8 @@ def run_slam(
                 f"note: resuming a run made on {checkpoint['sequence']['path']} with {seq.path}"
             )
         pipe.load_checkpoint(checkpoint)
+        if not force and pipe.next_frame >= len(pipe) and (out / "metrics.json").is_file():
+            return out, None  # finished: nothing to redo (the caller says so)
     for w in seq.warnings:
         err_console.print(f"warning: {w}", markup=False)
     write_config(out, pipe)
@@ -132,17 +134,62 @@ def run_slam(
                     bar.console.print(f"warning: {w}", markup=False, highlight=False)
 
             pipe.run(out, on_frame=on_frame)
-    except KeyboardInterrupt:
-        err_console.print(
-            f"interrupted after {pipe.next_frame} frames; checkpoint saved. Continue with: "
-            f"sgtool slam {seq_path} --out {out} --resume",
-            markup=False,
-        )
-        raise
+    except KeyboardInterrupt as exc:
+        raise Interrupted(
+            f"interrupted after {plural(pipe.next_frame, 'frame')}; checkpoint saved. "
+            f"Continue with: {resume_command(seq_path, out, fmt)}"
+        ) from exc
+    except SgtoolError as exc:  # e.g. a corrupt frame: say what is kept and how to go on
+        if pipe.next_frame == 0 or not (out / "checkpoint.pt").is_file():
+            raise
+        raise type(exc)(
+            f"{exc} (the checkpoint in {out} keeps frames 0-{pipe.next_frame - 1}: fix the "
+            f"input, then continue with: {resume_command(seq_path, out, fmt)})"
+        ) from exc
     if not pipe.initialised:
         raise DataError(f"{seq_path}: no frame has valid depth; check the depth images")
     metrics = write_outputs(out, pipe, run_metrics(pipe))
     return out, metrics
+
+
+def plural(n: int, word: str) -> str:
+    """``plural(1, 'frame') == '1 frame'``, ``plural(3, 'frame') == '3 frames'``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def resume_command(seq_path: Path, out: Path, fmt: str | None = None) -> str:
+    """The shell command that continues the run in ``out`` (paths quoted for the shell)."""
+    import shlex
+
+    extra = f" --format {shlex.quote(fmt)}" if fmt else ""
+    return f"sgtool slam {shlex.quote(str(seq_path))} --out {shlex.quote(str(out))}{extra} --resume"
+
+
+#: what `sgtool slam` itself writes into a run folder (a folder holding only these is a run
+#: that stopped before its first checkpoint, and may be written into again)
+RUN_FILES = frozenset(
+    {"config.toml", "trajectory.txt", "trajectory_gt.txt", "metrics.json", "plots"}
+)
+
+
+def check_new_run_folder(out: Path) -> None:
+    """Refuse an ``--out`` that is a file, holds a run, or holds files that are not a run."""
+    from sgtool.errors import ConfigError
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a folder; pick another --out")
+    if (out / "checkpoint.pt").exists():
+        raise ConfigError(
+            f"{out} already holds a run; pass --resume to continue it or another --out"
+        )
+    if out.is_dir():
+        other = sorted(p.name for p in out.iterdir() if p.name not in RUN_FILES)
+        if other:
+            raise ConfigError(
+                f"--out {out} is not empty and not a run folder (it holds {other[0]}"
+                f"{f' and {len(other) - 1} more' if len(other) > 1 else ''}); "
+                "pick a new or empty folder"
+            )
 
 
 def default_recipe(seq: Path, fmt: str | None) -> str | None:
@@ -231,12 +278,22 @@ def slam(
             "--json", help="Print metrics.json instead of a table.", rich_help_panel=PANEL_RUN
         ),
     ] = False,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force",
+            help="With --resume: redo the outputs of a run that is already finished.",
+            rich_help_panel=PANEL_RUN,
+        ),
+    ] = False,
 ) -> None:
     """Track and map SEQ into a semantic Gaussian map; writes the run folder (docs/outputs.md)."""
     from sgtool.errors import ConfigError
 
     overrides = list(set_ or [])
     ck = None
+    if force and not resume:
+        raise ConfigError("--force only goes with --resume (it redoes a finished run's outputs)")
     if resume:
         if out is None:
             raise ConfigError("--resume needs --out RUN, the run folder to continue")
@@ -258,8 +315,18 @@ def slam(
     )
     run_dir, metrics = run_slam(
         seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
-        semantics_explicit=semantics is not None,
+        semantics_explicit=semantics is not None, force=force,
     )  # fmt: skip
+    if metrics is None:
+        try:
+            metrics = json.loads((run_dir / "metrics.json").read_text())
+        except (OSError, ValueError):
+            metrics = {}
+        err_console.print(
+            f"{run_dir} is already finished ({plural(int(ck['next_frame']), 'frame')}); "
+            "nothing was rewritten. Pass --force to redo its outputs.",
+            markup=False,
+        )
     if json_out:
         console.print_json(json.dumps(metrics))
     else:

@@ -15,12 +15,11 @@ The folder holds ``cameras.bin``, ``images.bin``, ``points3D.bin`` (and pycolmap
 from __future__ import annotations
 
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from sgtool.export.common import replace_dir_atomic
+from sgtool.files import replace_dir_atomic, temp_dir
 from sgtool.geometry.camera import Camera
 
 #: the COLMAP principal point is sgtool's plus this (pixel-centre conventions differ)
@@ -78,9 +77,8 @@ def write_colmap_model(
 ) -> Path:
     """Write the model folder ``out_dir`` (built in a temp folder, then renamed into place)."""
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     rec = build_reconstruction(camera, c2w, points, colors, frame_indices)
-    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.", suffix=".tmp"))
+    tmp = temp_dir(out_dir.parent, prefix=f".{out_dir.name}.", suffix=".tmp")
     try:
         rec.write(str(tmp))
         replace_dir_atomic(tmp, out_dir)

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from sgtool.files import replace_dir_atomic  # noqa: F401 - re-exported for the exporters
 from sgtool.run_folder import atomic_write_bytes, write_json
 
 #: vertex colour of points / vertices without a class (label -1)
@@ -132,15 +130,3 @@ def read_classes_json(path: Path) -> list[str] | None:
         return [by_id.get(i, f"class_{i}") for i in range(max(by_id) + 1)]
     names = obj.get("names") if isinstance(obj, dict) else obj
     return [str(n) for n in names] if isinstance(names, list) else None
-
-
-def replace_dir_atomic(tmp_dir: Path, target: Path) -> None:
-    """Move the finished folder ``tmp_dir`` to ``target``, replacing an old one."""
-    target = Path(target)
-    old = None
-    if target.exists():
-        old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old."))
-        os.replace(target, old / "x")
-    os.replace(tmp_dir, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

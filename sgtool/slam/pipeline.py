@@ -41,7 +41,7 @@ import torch
 from sgtool import __version__
 from sgtool.config import SlamConfig
 from sgtool.data.types import Sequence
-from sgtool.errors import DataError, RunFolderError
+from sgtool.errors import DataError, RunFolderError, SgtoolError
 from sgtool.geometry.se3 import c2w_to_w2c, matrix_to_quaternion, quaternion_to_matrix
 from sgtool.map.densify import DensifyStrategy
 from sgtool.map.gaussian_map import GaussianMap
@@ -345,8 +345,8 @@ class SlamPipeline:
         on_frame: Callable[[SlamPipeline, FrameStats], None] | None = None,
     ) -> None:
         """Process all remaining frames; checkpoint every ``checkpoint.every`` frames and at the
-        end when ``run_dir`` is given. On KeyboardInterrupt the state of the last completed
-        frame is checkpointed before the interrupt propagates."""
+        end when ``run_dir`` is given. On KeyboardInterrupt (or an SgtoolError such as a corrupt
+        frame) the state of the last completed frame is checkpointed before it propagates."""
         every = self.cfg.checkpoint.every
         while self.next_frame < len(self):
             snap = self._snapshot()
@@ -355,6 +355,11 @@ class SlamPipeline:
             except KeyboardInterrupt:
                 self._restore(snap)
                 if run_dir is not None:
+                    self.save_checkpoint(run_dir)
+                raise
+            except SgtoolError:  # e.g. a corrupt frame: keep the frames done for --resume
+                self._restore(snap)
+                if run_dir is not None and self.next_frame > 0:
                     self.save_checkpoint(run_dir)
                 raise
             if on_frame is not None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -11,11 +9,15 @@ import numpy as np
 
 
 def _save(fig, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+    from sgtool.files import replace_into, temp_file
+
+    tmp = temp_file(path.parent, prefix=f".{path.stem}.", suffix=".png")
+    try:
+        fig.savefig(tmp, dpi=110)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    replace_into(tmp, path)
 
 
 def write_plots(out_dir: Path, pipeline, metrics: dict[str, Any]) -> list[Path]:

@@ -15,10 +15,10 @@ Output folder::
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,7 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sgtool.errors import ConfigError
+from sgtool.errors import ConfigError, OutputError, os_error_message
+from sgtool.files import make_dirs, replace_dir_atomic, temp_dir
 from sgtool.geometry.camera import Camera
 from sgtool.synth.render import RoomRenderer
 from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
@@ -98,6 +99,12 @@ def write_ply(
     path.write_bytes(header.encode("ascii") + v.tobytes() + f.tobytes())
 
 
+def _imwrite(path: Path, img: np.ndarray, params: list[int] | None = None) -> None:
+    """cv2.imwrite that fails loudly (it returns False on a full disk instead of raising)."""
+    if not cv2.imwrite(str(path), img, params or []):
+        raise OSError(errno.EIO, "could not write the image (disk full?)", str(path))
+
+
 def _write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
@@ -121,13 +128,11 @@ def _write_views(
             noisy = depth + rng.normal(0.0, cfg.depth_noise, size=depth.shape).astype(np.float32)
             depth = np.where(depth > 0, np.maximum(noisy, 0.0), 0.0)
         bgr = cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-        cv2.imwrite(
-            str(results / f"frame{i:06d}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-        )
+        _imwrite(results / f"frame{i:06d}.jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         d16 = np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(results / f"depth{i:06d}.png"), d16)
+        _imwrite(results / f"depth{i:06d}.png", d16)
         lab = np.where(labels < 0, LABEL_IGNORE_VALUE, labels).astype(np.uint8)
-        cv2.imwrite(str(results / f"label{i:06d}.png"), lab)
+        _imwrite(results / f"label{i:06d}.png", lab)
         lines.append(" ".join(f"{x:.18e}" for x in c2w.ravel()))
         if progress is not None:
             progress(i + 1, len(poses))
@@ -173,16 +178,18 @@ def write_scene(
     cfg = cfg or SynthConfig()
     cfg.check()
     out = Path(out)
-    if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out} is a file, not a folder; pick another output folder")
+    if out.exists() and any(out.iterdir()) and not overwrite:
         raise ConfigError(
             f"{out} already exists and is not empty; pass --overwrite or pick another"
         )
-    out.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(out.parent)
     room = build_room(cfg.seed)
     renderer = RoomRenderer(room)
     camera = synth_camera(cfg.width, cfg.height)
     poses = orbit_trajectory(room.size, cfg.frames, cfg.seed)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = temp_dir(out.parent, prefix=f".{out.name}.")
     try:
         _write_views(tmp, renderer, camera, poses, cfg, 0, progress)
         write_ply(
@@ -203,9 +210,10 @@ def write_scene(
                 None,
             )
         _write_json(tmp / "synth.json", {"generator": "sgtool synth", **asdict(cfg)})
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+        replace_dir_atomic(tmp, out)  # an old OUT is removed only once the new one is in place
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise OutputError(os_error_message(exc, out)) from exc
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
