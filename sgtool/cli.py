@@ -26,7 +26,25 @@ How a new command should behave:
 
 from __future__ import annotations
 
+import signal
 import sys
+
+#: set by the SIGINT handler: an exception that follows a Ctrl-C is the Ctrl-C (a C extension
+#: being imported turns it into e.g. "ImportError: initialization failed")
+_sigint_seen = False
+
+
+def _on_sigint(signum, frame) -> None:
+    global _sigint_seen
+    _sigint_seen = True
+    raise KeyboardInterrupt
+
+
+try:  # the default behaviour (KeyboardInterrupt) plus the flag; only the main thread may
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
+except ValueError:
+    pass
 
 
 def _startup_interrupted() -> None:
@@ -95,6 +113,12 @@ def _guard(callback: Any) -> Any:
             return callback(*args, **kwargs)
         except KeyboardInterrupt as exc:
             raise Interrupted() from exc
+        except (Interrupted, SgtoolError):
+            raise
+        except Exception as exc:
+            if _sigint_seen:  # Ctrl-C that an extension turned into another exception
+                raise Interrupted() from exc
+            raise
 
     guarded.__sgtool_guarded__ = True  # type: ignore[attr-defined]
     return guarded

@@ -4,7 +4,9 @@ A format module lists its frames as :class:`FrameFiles` and its raw intrinsics; 
 does the rest the same way for all of them:
 
 1. select ``entries[start:stop:stride]``;
-2. colour resized to the depth resolution when they differ (ScanNet), area interpolation;
+2. colour (area interpolation) and labels (nearest) resized to the depth resolution when they
+   differ, only for formats that set ``resize_to_depth`` (ScanNet: its colour is 1296x968);
+   elsewhere a colour or label image of another size than the depth is an error naming it;
 3. undistortion when the raw camera has distortion coefficients: colour bilinear, depth and
    labels nearest-neighbour (no invented depths or classes), same K before and after;
 4. downscale by ``downscale`` (:meth:`Camera.scaled`): colour area interpolation, depth and
@@ -111,6 +113,10 @@ class FileSequence(Sequence):
         label_ignore: stored label values meaning "no class".
     """
 
+    #: colour / labels of another size than the depth are resized to it (ScanNet) instead of
+    #: being an error naming the file (every other format)
+    resize_to_depth: bool = False
+
     def __init__(
         self,
         path: Path,
@@ -187,6 +193,17 @@ class FileSequence(Sequence):
             img = img[c:-c, c:-c]
         return np.ascontiguousarray(img)
 
+    def _check_size(self, path: Path, what: str, shape: tuple[int, ...]) -> None:
+        """A colour / label image whose size differs from the depth's is an error, unless the
+        format resizes it (``resize_to_depth``)."""
+        if self.resize_to_depth:
+            return
+        raw = self.raw_camera
+        raise DataError(
+            f"{what} image {path} is {shape[1]}x{shape[0]} but the depth images (and the "
+            f"camera) are {raw.width}x{raw.height}; resize or replace it"
+        )
+
     def load(self, i: int) -> Frame:
         e = self.entries[i]
         raw = self.raw_camera
@@ -198,11 +215,13 @@ class FileSequence(Sequence):
             )
         rgb = read_rgb(e.rgb)
         if rgb.shape[:2] != depth.shape:
+            self._check_size(e.rgb, "colour", rgb.shape[:2])
             rgb = area_resize(rgb, raw.width, raw.height)
         labels = None
         if e.labels is not None:
             labels = read_labels(e.labels, self.label_ignore)
             if labels.shape != depth.shape:
+                self._check_size(e.labels, "label", labels.shape)
                 labels = nearest_resize(labels, raw.width, raw.height)
             labels = self._fit(labels, "labels")
         rgb = np.clip(self._fit(rgb, "rgb"), 0.0, 1.0).astype(np.float32)

@@ -41,6 +41,7 @@ def _numbered(folder: Path, exts: tuple[str, ...]) -> dict[int, Path]:
 
 class ScanNetSequence(FileSequence):
     format_name = FORMAT
+    resize_to_depth = True  # colour is 1296x968, depth 640x480 (registered)
 
 
 def open_scannet(path: Path, **options) -> ScanNetSequence:

@@ -1,0 +1,156 @@
+"""`sgtool slam` on awkward ground: a finished run resumed, a corrupt frame, an --out that is not
+a run, a full disk while resuming, Ctrl-C. Two tiny SLAM runs (4 frames at 32x24)."""
+
+from __future__ import annotations
+
+import errno
+import json
+import shutil
+import sys
+
+import pytest
+
+from sgtool.cli import main
+
+
+def _cli(monkeypatch, capsys, *args) -> tuple[int, str, str]:
+    monkeypatch.setattr(sys, "argv", ["sgtool", *[str(a) for a in args]])
+    try:
+        main()
+        code = 0
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def _lines(text: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.strip()]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from sgtool.synth import SynthConfig, write_scene
+
+    path = tmp_path_factory.mktemp("robust") / "s"
+    write_scene(path, SynthConfig(frames=4, width=64, height=48, seed=7))
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished_run(scene, tmp_path_factory):
+    """A finished 4-frame run; tests copy it before changing anything."""
+    run = tmp_path_factory.mktemp("robust_run") / "run"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sys, "argv", ["sgtool", "slam", str(scene), "--out", str(run), "--json"])
+    try:
+        with pytest.raises(SystemExit) as exc:
+            main()
+        assert exc.value.code in (0, None)
+    finally:
+        mp.undo()
+    return run
+
+
+def _copy(run, tmp_path):
+    dst = tmp_path / "run"
+    shutil.copytree(run, dst)
+    return dst
+
+
+def test_resume_of_a_finished_run_rewrites_nothing(monkeypatch, capsys, scene, finished_run,
+                                                   tmp_path):  # fmt: skip
+    run = _copy(finished_run, tmp_path)
+    m = json.loads((run / "metrics.json").read_text())
+    m["lpips"] = 0.125  # as `sgtool eval` adds
+    (run / "metrics.json").write_text(json.dumps(m))
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    code, out, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run, "--resume")
+    assert code == 0, err
+    assert "already finished (4 frames); nothing was rewritten" in err
+    assert "--force" in err
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+    assert "ATE RMSE" in out  # the stored summary is still shown
+    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run, "--resume", "--force")
+    assert code == 0, err
+    redone = json.loads((run / "metrics.json").read_text())
+    assert "lpips" not in redone and redone["frames"] == 4
+    assert redone["ate_rmse_cm"] == m["ate_rmse_cm"]  # same state, same numbers
+
+
+def test_force_without_resume_is_a_one_line_error(monkeypatch, capsys, scene, tmp_path):
+    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", tmp_path / "r", "--force")
+    assert code == 2 and _lines(err) == [err.strip()] and "--force only goes with --resume" in err
+
+
+def test_out_that_is_not_a_run_is_refused(monkeypatch, capsys, scene, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep\n")
+    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", mine)
+    assert code == 2 and len(_lines(err)) == 1
+    assert "not empty and not a run folder (it holds notes.txt)" in err
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", mine / "notes.txt")
+    assert code == 2 and "is a file, not a folder" in err
+    assert (mine / "notes.txt").read_text() == "keep\n"
+
+
+def test_disk_full_while_resuming_keeps_the_checkpoint(monkeypatch, capsys, scene, finished_run,
+                                                       tmp_path):  # fmt: skip
+    from sgtool import files
+
+    run = _copy(finished_run, tmp_path)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(files.os, "fsync", full)
+    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run, "--resume", "--force")
+    assert code == 2 and len(_lines(err)) == 1, err
+    assert err.startswith(f"error: {run}") and "No space left on device" in err
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+
+
+def test_corrupt_frame_keeps_the_checkpoint_and_says_how_to_resume(
+    monkeypatch, capsys, scene, finished_run, tmp_path
+):
+    seq = tmp_path / "s"
+    shutil.copytree(scene, seq)
+    depth = seq / "results" / "depth000002.png"
+    good = depth.read_bytes()
+    depth.write_bytes(good[: len(good) // 3])  # a truncated PNG
+    run = tmp_path / "run"
+    code, _, err = _cli(monkeypatch, capsys, "slam", seq, "--out", run)
+    assert code == 2 and len(_lines(err)) == 1, err
+    assert "depth000002.png" in err and "keeps frames 0-1" in err
+    assert f"sgtool slam {seq} --out {run} --resume" in err
+    depth.write_bytes(good)
+    code, _, err = _cli(monkeypatch, capsys, "slam", seq, "--out", run, "--resume")
+    assert code == 0, err
+    m = json.loads((run / "metrics.json").read_text())
+    ref = json.loads((finished_run / "metrics.json").read_text())
+    assert m["frames"] == 4
+    assert m["ate_rmse_cm"] == pytest.approx(ref["ate_rmse_cm"], abs=1e-9)
+
+
+def test_ctrl_c_prints_one_resume_line_and_exits_130(monkeypatch, capsys, scene, tmp_path):
+    from sgtool.slam.pipeline import SlamPipeline
+
+    real = SlamPipeline.step
+
+    def step(self, frame):
+        if self.next_frame == 1:
+            raise KeyboardInterrupt
+        return real(self, frame)
+
+    monkeypatch.setattr(SlamPipeline, "step", step)
+    run = tmp_path / "run"
+    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run)
+    assert code == 130
+    assert _lines(err) == [
+        f"interrupted after 1 frame; checkpoint saved. Continue with: "
+        f"sgtool slam {scene} --out {run} --resume"
+    ]
+    assert (run / "checkpoint.pt").is_file()
