@@ -63,6 +63,29 @@ def describe(seq, samples: int = 5) -> dict:
     }
 
 
+def check_frames(seq, progress=None) -> int:
+    """Read every frame of ``seq`` (colour, depth, labels); returns how many were read.
+
+    Raises DataError naming the first unreadable frame's file and how many are bad."""
+    from sgtool.errors import DataError
+
+    bad: list[str] = []
+    n = len(seq)
+    for i in range(n):
+        try:
+            seq[i]
+        except DataError as exc:
+            bad.append(str(exc))
+        if progress is not None:
+            progress(i + 1, n)
+    if bad:
+        raise DataError(
+            f"{len(bad)} of {n} frames cannot be read; the first: {bad[0]} "
+            "(fix or remove those frames before `sgtool slam`)"
+        )
+    return n
+
+
 def info(
     seq_path: Annotated[Path, typer.Argument(metavar="SEQ", help="Dataset folder.")],
     format: Annotated[  # noqa: A002
@@ -74,12 +97,28 @@ def info(
         typer.Option(help="TUM intrinsics preset: freiburg1, freiburg2, freiburg3, ros."),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
+    check: Annotated[
+        bool,
+        typer.Option(
+            "--check", help="Read every frame (not only 5 samples) and report unreadable ones."
+        ),
+    ] = False,
 ) -> None:
     """Describe a sequence: format, frames, resolution, intrinsics, depth range, ground truth."""
     from sgtool.data import open_sequence
 
     seq = open_sequence(seq_path, format, camera=camera)
     d = describe(seq)
+    if check:
+        from rich.progress import Progress
+
+        from sgtool.commands.common import err_console
+
+        with Progress(console=err_console, transient=True) as bar:
+            task = bar.add_task("reading frames", total=len(seq))
+            d["frames_checked"] = check_frames(
+                seq, progress=lambda i, n: bar.update(task, completed=i)
+            )
     if as_json:
         print(json.dumps(d, indent=2))
         return
@@ -113,6 +152,8 @@ def info(
     ]
     if d["classes"]:
         lines.append(f"classes     {len(d['classes'])}: {', '.join(d['classes'])}")
+    if check:
+        lines.append(f"check       all {d['frames_checked']} frames read")
     for w in d["warnings"]:
         lines.append(f"warning     {w}")
     console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -143,8 +144,9 @@ def run_slam(
         if pipe.next_frame == 0 or not (out / "checkpoint.pt").is_file():
             raise
         raise type(exc)(
-            f"{exc} (the checkpoint in {out} keeps frames 0-{pipe.next_frame - 1}: fix the "
-            f"input, then continue with: {resume_command(seq_path, out, fmt)})"
+            f"{exc} (the checkpoint in {out} keeps frames 0-{pipe.next_frame - 1}; "
+            f"`sgtool info --check {shlex.quote(str(seq_path))}` finds every bad frame; "
+            f"after fixing them continue with: {resume_command(seq_path, out, fmt)})"
         ) from exc
     if not pipe.initialised:
         raise DataError(f"{seq_path}: no frame has valid depth; check the depth images")
@@ -159,8 +161,6 @@ def plural(n: int, word: str) -> str:
 
 def resume_command(seq_path: Path, out: Path, fmt: str | None = None) -> str:
     """The shell command that continues the run in ``out`` (paths quoted for the shell)."""
-    import shlex
-
     extra = f" --format {shlex.quote(fmt)}" if fmt else ""
     return f"sgtool slam {shlex.quote(str(seq_path))} --out {shlex.quote(str(out))}{extra} --resume"
 

@@ -145,3 +145,42 @@ def test_synth_refuses_existing_folder_and_bad_options(sgtool_cli, one_line_erro
     code, _, err = sgtool_cli("synth", tmp_path / "c", "--depth-noise", "-1")
     one_line_error(code, err, "--depth-noise")
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+
+
+def test_colour_image_of_another_size_is_an_error_folder(sgtool_cli, one_line_error, make_folder):
+    """Like a wrong-size depth image: an error naming the file (the folder format never
+    resizes; only ScanNet, whose colour is larger by design, does)."""
+    from .conftest import write_rgb
+
+    root, _ = make_folder(3)
+    write_rgb(root / "rgb" / "1.png", np.zeros((30, 40, 3), np.uint8))
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(root / "rgb" / "1.png"), "40x30", "32x24")
+
+
+def test_label_image_of_another_size_is_an_error_folder(sgtool_cli, one_line_error, make_folder):
+    from .conftest import write_png
+
+    root, _ = make_folder(3)
+    write_png(root / "labels" / "2.png", np.zeros((12, 16), np.uint8))
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(root / "labels" / "2.png"), "16x12")
+
+
+def test_info_check_reads_every_frame(sgtool_cli, one_line_error, make_folder):
+    """`info` samples 5 frames; `info --check` reads all and names the first bad one."""
+    root, _ = make_folder(9)
+    bad = root / "depth" / "3.png"  # not among the 5 sampled frames (0, 2, 4, 6, 8)
+    bad.write_bytes(bad.read_bytes()[:40])
+    code, out, err = sgtool_cli("info", root)
+    assert code == 0, err
+    code, _, err = sgtool_cli("info", root, "--check")
+    one_line_error(code, err, "1 of 9 frames cannot be read", str(bad))
+    bad.unlink()
+    (root / "rgb" / "3.png").unlink()
+    (root / "labels" / "3.png").unlink()
+    lines = (root / "poses.txt").read_text().splitlines()
+    (root / "poses.txt").write_text("\n".join(lines[:3] + lines[4:]) + "\n")
+    code, out, err = sgtool_cli("info", root, "--check")
+    assert code == 0, err
+    assert "check       all 8 frames read" in out
