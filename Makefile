@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # torch is pinned to the CPU wheel so no multi-GB CUDA build is pulled in.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup demo test lint format bench clean native docs
+.PHONY: setup demo test test-typer lint format bench clean native docs
 
 setup: $(VENV)/.installed
 
@@ -27,6 +27,10 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -q
 
+# the CLI tests under the lowest and the highest typer that pyproject.toml allows
+test-typer: setup
+	BIN=$(BIN) bash scripts/test-typer-range.sh
+
 lint: setup
 	$(BIN)/ruff check sgtool tests
 	$(BIN)/ruff format --check sgtool tests
@@ -38,8 +42,10 @@ format: setup
 bench: setup
 	$(BIN)/sgtool bench render --json
 
+# also the native renderer's build cache (shared by every checkout; rebuilt on demand)
 clean:
 	rm -rf $(VENV) build *.egg-info
+	rm -rf "$${SGTOOL_CACHE:-$${XDG_CACHE_HOME:-$$HOME/.cache}/sgtool}"
 
 docs: setup
 	$(BIN)/typer sgtool.cli utils docs --name sgtool --title "sgtool command-line reference" --output docs/cli.md
