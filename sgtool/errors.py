@@ -46,14 +46,13 @@ class Interrupted(Exception):  # noqa: N818 - the user's word for it
 
 
 def os_error_message(exc: OSError, path: str | os.PathLike | None = None) -> str:
-    """One line for an OSError: the path (its own, else ``path``), the OS reason and a hint.
+    """One line for an OSError: ``path`` (the output the user named; else the error's own
+    file name), the OS reason and a hint.
 
     >>> os_error_message(PermissionError(13, "Permission denied", "/ro/run"))
     '/ro/run: Permission denied; choose a writable location (e.g. --out elsewhere)'
     """
-    where = exc.filename if exc.filename is not None else path
-    if getattr(exc, "filename2", None) is not None and exc.filename is not None:
-        where = f"{exc.filename} -> {exc.filename2}"
+    where = path if path is not None else exc.filename
     reason = exc.strerror or str(exc) or type(exc).__name__
     hint = {
         errno.ENOSPC: "free some disk space or write elsewhere",

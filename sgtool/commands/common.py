@@ -40,3 +40,8 @@ def resolve_device(name: str | None = None) -> torch.device:
     if name not in ("cpu",) and not name.startswith("cuda"):
         raise ConfigError(f"unknown device {name!r}; use auto, cpu or cuda")
     return torch.device(name)
+
+
+def plural(n: int, word: str) -> str:
+    """``plural(1, 'frame') == '1 frame'``, ``plural(3, 'frame') == '3 frames'``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"

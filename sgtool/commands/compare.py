@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from sgtool.commands.common import console
+from sgtool.commands.common import console, plural
 
 if TYPE_CHECKING:  # numpy loads inside the command (`sgtool --help` stays fast)
     import numpy as np
@@ -17,6 +17,8 @@ log = logging.getLogger(__name__)
 
 
 ALIGN_MODES = ("first", "trajectory", "none")
+#: below this % of the GT surface seen by the run, compare says the totals cover unseen parts
+SEEN_NOTE_BELOW = 95.0
 
 
 def run_alignment(run_dir: Path, c2w: np.ndarray, mode: str) -> np.ndarray | None:
@@ -131,6 +133,7 @@ def compare(
         raise ConfigError(f"unknown --align {align!r}; use one of {', '.join(ALIGN_MODES)}")
     gt_mesh = read_mesh(gt, what="GT mesh")
     info: dict = {"gt": str(gt)}
+    gt_seen = None
     if source is None or source.is_dir() or (not source.exists() and source.suffix == ""):
         run_dir = resolve_run_dir(source)
         if not run_dir.is_dir():
@@ -146,9 +149,17 @@ def compare(
         info["run"] = str(run_dir)
         from sgtool.run_folder import load_run
 
-        T = run_alignment(run_dir, load_run(run_dir).c2w, align)  # noqa: N806
+        run = load_run(run_dir)
+        T = run_alignment(run_dir, run.c2w, align)  # noqa: N806
         if T is not None:
             pred = pred.transformed(T)
+        views = run.c2w if T is None else T @ run.c2w
+
+        def gt_seen(points, views=views, camera=run.camera):
+            from sgtool.eval.visibility import seen_mask
+
+            return seen_mask(points, gt_mesh, camera, views)
+
         info["align"] = align
         info["alignment"] = None if T is None else T.tolist()
         out_dir = out or run_dir / "compare"
@@ -158,9 +169,19 @@ def compare(
         out_dir = out or source.parent / "compare"
     info["pred"] = str(mesh_path)
     m = write_comparison(
-        out_dir, pred, gt_mesh, samples=samples, threshold=threshold, seed=seed, info=info
-    )
+        out_dir, pred, gt_mesh, samples=samples, threshold=threshold, seed=seed, info=info,
+        gt_seen=gt_seen,
+    )  # fmt: skip
     _print_table(m, mesh_path, gt)
+    seen = m.get("seen")
+    if seen and seen["fraction"] < SEEN_NOTE_BELOW:
+        what = "completion, recall and mIoU" if "miou" in m else "completion and recall"
+        console.print(
+            f"note: {what} cover the whole GT mesh, of which the run's "
+            f"{plural(len(views), 'frame')} see {seen['fraction']:.0f}%; "
+            "the 'seen part' rows cover only that part",
+            markup=False,
+        )
     console.print(
         f"wrote {out_dir / 'compare.json'} and heat maps "
         f"{Path(m['heatmaps']['accuracy']).name}, "
@@ -187,6 +208,15 @@ def _print_table(m: dict, pred: Path, gt: Path) -> None:
     ]
     if "miou" in m:
         rows += [("mIoU (%)", m["miou"]), ("label accuracy (%)", m["label_accuracy"])]
+    seen = m.get("seen")
+    if seen:
+        rows += [
+            ("GT seen by the run (%)", seen["fraction"]),
+            ("completion, seen part (cm)", seen["completion_cm"]),
+            (f"recall, seen part (% < {thr:g} cm)", seen["recall"]),
+        ]
+        if "miou" in seen:
+            rows.append(("mIoU, seen part (%)", seen["miou"]))
     for name, v in rows:
         t.add_row(name, f"{v:.2f}" if v == v else "n/a")
     console.print(t)

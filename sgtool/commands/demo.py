@@ -65,9 +65,6 @@ def demo(
         standalone_mode=False,
     )
     console.print(
-        f"note: completion and recall cover the whole room, of which {frames} frames see a part"
-    )
-    console.print(
         f"demo done in {time.perf_counter() - t0:.0f} s: scene {scene}, run folder {run_dir}, "
         f"exports in {run_dir / 'export'}, comparison in {run_dir / 'compare' / 'compare.json'}"
     )

@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
-from sgtool.commands.common import STATE, console, err_console, resolve_device
+from sgtool.commands.common import STATE, console, err_console, plural, resolve_device
 
 PANEL_RUN = "Run"
 PANEL_CFG = "Configuration"
@@ -152,11 +152,6 @@ def run_slam(
         raise DataError(f"{seq_path}: no frame has valid depth; check the depth images")
     metrics = write_outputs(out, pipe, run_metrics(pipe))
     return out, metrics
-
-
-def plural(n: int, word: str) -> str:
-    """``plural(1, 'frame') == '1 frame'``, ``plural(3, 'frame') == '3 frames'``."""
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 def resume_command(seq_path: Path, out: Path, fmt: str | None = None) -> str:

@@ -23,10 +23,16 @@ other surface (the triangle vertex with the largest barycentric weight), and per
     miou       mean IoU over the classes present in the GT samples
 
 Samples labelled -1 (unlabelled) are left out of the per-class numbers.
+
+Given the views of a run (``gt_seen``), the GT-side numbers are also reported over the *seen*
+GT samples only (:mod:`sgtool.eval.visibility`), under ``seen``: ``fraction`` (% of GT samples
+seen), ``completion_cm``, ``completion_ratio``, ``recall`` and, with labels, ``miou`` and
+``label_accuracy`` (prediction samples all count: the prediction lies where the run looked).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -149,6 +155,7 @@ def compare_meshes(
     samples: int = DEFAULT_SAMPLES,
     threshold: float = DEFAULT_THRESHOLD,
     seed: int = 0,
+    gt_seen: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[dict, dict[str, np.ndarray]]:
     """Reconstruction metrics of ``pred`` against ``gt`` (module docstring).
 
@@ -156,6 +163,8 @@ def compare_meshes(
         samples: points sampled on each surface.
         threshold: precision / recall / F-score distance, metres.
         seed: sampling seed (prediction and GT use independent streams of it).
+        gt_seen: optional ``points [S, 3] -> bool [S]``, the GT points the run saw; adds the
+            ``seen`` section.
 
     Returns:
         (metrics, arrays): metrics is JSON-ready (distances in cm, ratios in percent);
@@ -201,6 +210,20 @@ def compare_meshes(
         metrics.update(
             _per_class(sp.labels, d_p, lab_p_gt, sg.labels, d_g, lab_g_pred, names, threshold)
         )
+    if gt_seen is not None:
+        seen = np.asarray(gt_seen(sg.points), dtype=bool)
+        d_s = d_g[seen]
+        part: dict = {
+            "fraction": _pct(seen),
+            "completion_cm": _mean_cm(d_s) if d_s.size else float("nan"),
+            "completion_ratio": _pct(d_s <= COMPLETION_RATIO_DIST),
+            "recall": _pct(d_s <= threshold),
+        }
+        if with_labels:
+            pc = _per_class(sp.labels, d_p, lab_p_gt, sg.labels[seen], d_s, lab_g_pred[seen],
+                            names, threshold)  # fmt: skip
+            part.update(miou=pc["miou"], label_accuracy=pc["label_accuracy"])
+        metrics["seen"] = part
     arrays = {
         "pred_vertex_dist": to_gt.query(pred.vertices)[0],
         "gt_vertex_dist": to_pred.query(gt.vertices)[0],
@@ -310,6 +333,7 @@ def write_comparison(
     threshold: float = DEFAULT_THRESHOLD,
     seed: int = 0,
     info: dict | None = None,
+    gt_seen: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict:
     """Compare, then write ``compare.json`` and the two heat maps into ``out_dir`` (atomic).
 
@@ -326,7 +350,9 @@ def write_comparison(
     from sgtool.run_folder import json_safe, write_json
 
     out_dir = Path(out_dir)
-    metrics, arrays = compare_meshes(pred, gt, samples=samples, threshold=threshold, seed=seed)
+    metrics, arrays = compare_meshes(
+        pred, gt, samples=samples, threshold=threshold, seed=seed, gt_seen=gt_seen
+    )
     acc_path = out_dir / "heatmap_accuracy.ply"
     comp_path = out_dir / "heatmap_completion.ply"
     write_mesh_ply(acc_path, heatmap_mesh(pred, arrays["pred_vertex_dist"], threshold))

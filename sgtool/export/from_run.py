@@ -48,6 +48,8 @@ def resolve_out(run: Run, fmt: str, out: Path | None) -> Path:
     if out is None:
         return run.path / EXPORT_DIR / name
     out = Path(out)
+    if fmt == "colmap" and out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; the colmap export writes a folder")
     if fmt != "colmap" and (out.is_dir() or out.suffix == ""):
         return out / name
     if fmt != "colmap" and out.suffix.lower() != ".ply":

@@ -110,6 +110,10 @@ def write_mesh_ply(path: str | Path, mesh: MeshData) -> Path:
     return path
 
 
+#: the mesh files read_mesh takes: PLY via plyfile, the rest via Open3D
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
+
+
 def read_mesh(path: str | Path, *, what: str = "mesh") -> MeshData:
     """Read a triangle mesh (PLY via plyfile; OBJ/OFF/STL/GLB via Open3D).
 
@@ -120,9 +124,19 @@ def read_mesh(path: str | Path, *, what: str = "mesh") -> MeshData:
         DataError: missing file, not a mesh, or a mesh without triangles.
     """
     path = Path(path)
+    if path.is_dir():
+        plys = sorted(p.name for p in path.glob("*.ply"))
+        hint = f", e.g. {path / plys[0]}" if plys else ""
+        raise DataError(f"{path} is a folder; give the {what} file itself (.ply){hint}")
     if not path.is_file():
         raise DataError(f"{path}: no such {what} file; give the path of a triangle mesh (.ply)")
-    mesh = _read_ply(path, what) if path.suffix.lower() == ".ply" else _read_o3d(path, what)
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise DataError(
+            f"{path}: not a mesh file ({suffix or 'no suffix'}); give a triangle mesh "
+            f"({', '.join(MESH_SUFFIXES)})"
+        )
+    mesh = _read_ply(path, what) if suffix == ".ply" else _read_o3d(path, what)
     if mesh.num_faces == 0 or mesh.num_vertices == 0:
         raise DataError(f"{path}: the {what} has no triangles; give a triangle mesh, not points")
     if mesh.faces.min() < 0 or mesh.faces.max() >= mesh.num_vertices:
@@ -184,10 +198,13 @@ def _faces(ply) -> np.ndarray:
 def _read_o3d(path: Path, what: str) -> MeshData:
     import open3d as o3d
 
-    try:
-        m = o3d.io.read_triangle_mesh(str(path))
+    try:  # Open3D's own "[Open3D WARNING] Read ... failed" would leak past the one-line error
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            m = o3d.io.read_triangle_mesh(str(path))
     except Exception as exc:  # noqa: BLE001 - open3d raises plain RuntimeErrors
         raise DataError(f"{path}: not a {what} Open3D can read ({exc})") from exc
+    if not m.has_vertices():
+        raise DataError(f"{path}: Open3D reads no {what} from it; give a triangle mesh (.ply)")
     colors = None
     if m.has_vertex_colors():
         colors = np.clip(np.rint(np.asarray(m.vertex_colors) * 255), 0, 255).astype(np.uint8)
