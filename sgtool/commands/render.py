@@ -7,9 +7,35 @@ from typing import Annotated
 
 import typer
 
-from sgtool.commands.common import console
+from sgtool.commands.common import console, plural
 
 _POSES = "Poses (choose one)"
+_SIZE = "Image size (default: the SLAM resolution)"
+MAX_SIDE = 8192
+
+
+def output_camera(camera, width: int | None, height: int | None, scale: float | None):
+    """The run's camera resized by --width/--height (one alone keeps the aspect) or --scale."""
+    from sgtool.errors import ConfigError
+
+    if scale is not None and (width is not None or height is not None):
+        raise ConfigError("give --scale or --width/--height, not both")
+    if scale is not None:
+        if not scale > 0:
+            raise ConfigError(f"--scale must be > 0, got {scale}")
+        width, height = round(camera.width * scale), round(camera.height * scale)
+    elif width is None and height is None:
+        return camera
+    elif height is None:
+        height = round(camera.height * width / camera.width)
+    elif width is None:
+        width = round(camera.width * height / camera.height)
+    if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+        raise ConfigError(
+            f"the image size {width}x{height} is outside 1..{MAX_SIDE} pixels a side; "
+            "choose another --width/--height/--scale"
+        )
+    return camera.resized(width, height)
 
 
 def render_cmd(
@@ -44,6 +70,30 @@ def render_cmd(
     backend: Annotated[
         str, typer.Option(help="Render backend: auto, reference, native, gsplat.")
     ] = "auto",
+    width: Annotated[
+        int | None,
+        typer.Option(
+            "--width",
+            help="Image width in pixels (default: the SLAM resolution); alone, keeps the aspect.",
+            rich_help_panel=_SIZE,
+        ),
+    ] = None,
+    height: Annotated[
+        int | None,
+        typer.Option(
+            "--height",
+            help="Image height in pixels; alone, keeps the aspect.",
+            rich_help_panel=_SIZE,
+        ),
+    ] = None,
+    scale: Annotated[
+        float | None,
+        typer.Option(
+            "--scale",
+            help="Size as a factor of the SLAM resolution, e.g. 2.",
+            rich_help_panel=_SIZE,
+        ),
+    ] = None,
 ) -> None:
     """Write colour, 16-bit depth (+ preview) and class-colour label images of a run's map."""
     from rich.progress import Progress
@@ -63,6 +113,7 @@ def render_cmd(
     if depth_scale <= 0:
         raise ConfigError(f"--depth-scale must be > 0, got {depth_scale}")
     r = load_run(run)
+    camera = output_camera(r.camera, width, height, scale)
     if frame is not None:
         n = len(r.c2w)
         if not 0 <= frame < n:
@@ -87,10 +138,15 @@ def render_cmd(
         counts = write_views(
             r, c2w, out, depth_scale=depth_scale, mp4=mp4, fps=fps, backend=backend,
             device=resolve_device(), progress=lambda i, n: bar.update(task, completed=i),
+            camera=camera,
         )  # fmt: skip
     videos = [k for k in counts if k.endswith(".mp4")]
     extra = f" and {', '.join(videos)}" if videos else ""
-    console.print(f"rendered {counts['poses']} view(s) to {out}{extra}")
+    console.print(
+        f"rendered {plural(counts['poses'], 'view')} ({camera.width}x{camera.height}) "
+        f"to {out}{extra}",
+        markup=False,
+    )
 
 
 def register(app: typer.Typer) -> None:

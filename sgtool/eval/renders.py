@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from sgtool.eval.views import class_palette, colorize_labels, render_view
+from sgtool.geometry.camera import Camera
 from sgtool.run_folder import Run, atomic_write_bytes, write_tum_trajectory
 
 log = logging.getLogger(__name__)
@@ -129,8 +130,11 @@ def write_views(
     backend: str = "auto",
     device: torch.device | str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    camera: Camera | None = None,
 ) -> dict[str, int]:
-    """Render ``poses`` and write the files listed in the module docstring; returns counts."""
+    """Render ``poses`` and write the files listed in the module docstring; returns counts.
+
+    ``camera``: intrinsics and size of the images (default: the run's, the SLAM resolution)."""
     out = Path(out)
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     if depth_scale <= 0:
@@ -143,7 +147,7 @@ def write_views(
     videos: dict[str, list[np.ndarray]] = {"rgb": [], "depth_vis": [], "labels": []}
     cache: dict = {}
     for k, pose in enumerate(poses):
-        v = render_view(run, pose, backend=backend, device=device, _cache=cache)
+        v = render_view(run, pose, camera=camera, backend=backend, device=device, _cache=cache)
         name = f"{k:05d}.png"
         rgb8 = cv2.cvtColor((v.rgb * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
         d16 = depth_to_png16(v.depth, v.silhouette, depth_scale)

@@ -52,6 +52,20 @@ class Camera:
             cy=(self.cy + 0.5) * sy - 0.5,
         )
 
+    def resized(self, width: int, height: int) -> Camera:
+        """Intrinsics of the image resized to ``width`` x ``height`` (each axis on its own;
+        pixel centres stay at integer coordinates, as in :meth:`scaled`)."""
+        sx, sy = width / self.width, height / self.height
+        return replace(
+            self,
+            width=int(width),
+            height=int(height),
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+        )
+
     def cropped(self, edge: int) -> Camera:
         """Intrinsics after removing ``edge`` pixels from every border."""
         if edge == 0:

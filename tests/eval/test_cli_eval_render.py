@@ -115,3 +115,24 @@ def test_user_error_exit_code_2_from_console_script(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
+
+
+def test_render_width_height_and_scale(fake_run, tmp_path):
+    """--width alone keeps the aspect; --scale 2 doubles each side, and its 2x2-averaged image
+    matches the SLAM-resolution render; the intrinsics follow (same view, more pixels)."""
+    run = load_run(fake_run)
+    w, h = run.camera.width, run.camera.height
+    base, big, wide = tmp_path / "base", tmp_path / "big", tmp_path / "wide"
+    for out, extra in ((base, []), (big, ["--scale", "2"]), (wide, ["--width", str(3 * w)])):
+        res = _invoke("render", str(fake_run), "--frame", "1", "--out", str(out),
+                      "--backend", "reference", *extra)  # fmt: skip
+        assert res.exit_code == 0, res.output
+    a = cv2.imread(str(base / "rgb" / "00000.png")).astype(np.float64)
+    b = cv2.imread(str(big / "rgb" / "00000.png")).astype(np.float64)
+    assert a.shape == (h, w, 3) and b.shape == (2 * h, 2 * w, 3)
+    assert cv2.imread(str(wide / "rgb" / "00000.png")).shape == (3 * h, 3 * w, 3)
+    pooled = b.reshape(h, 2, w, 2, 3).mean((1, 3))
+    assert np.abs(pooled - a).mean() < 6.0  # of 255: the same view, sampled finer
+    res = _invoke("render", str(fake_run), "--frame", "1", "--out", str(tmp_path / "x"),
+                  "--scale", "2", "--width", "10")  # fmt: skip
+    assert "not both" in str(res.exception)
