@@ -214,3 +214,43 @@ def test_recipes_folder_holds_the_package_recipes():
     assert "synthetic.toml" in names
     for name in names:
         assert (REPO / "recipes" / name).read_text() == (pkg / name).read_text()
+
+
+def test_compare_gt_messages_name_the_real_problem(capsys, tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a mesh\n")
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    (folder / "mesh.ply").write_text("ply\n")
+    bad_obj = tmp_path / "bad.obj"
+    bad_obj.write_text("garbage\n")
+    pred = tmp_path / "pred.ply"
+    cases = [
+        (notes, "not a mesh file (.txt)"),
+        (folder, f"is a folder; give the GT mesh file itself (.ply), e.g. {folder / 'mesh.ply'}"),
+        (bad_obj, "Open3D reads no GT mesh from it"),
+    ]
+    for gt, needle in cases:
+        code, out, err = _cli(["compare", pred, "--gt", gt], capsys)
+        assert code == 2 and len(_lines(err)) == 1 and err.startswith("error: "), err
+        assert needle in err and "Open3D WARNING" not in err + out, err
+
+
+def test_plural_and_piped_output_do_not_wrap(capsys, tmp_path):
+    """`sgtool info` on a long path, piped (capsys is not a terminal): one line, unwrapped."""
+    from sgtool.commands.common import plural
+
+    assert (plural(1, "frame"), plural(0, "frame"), plural(2, "view")) == (
+        "1 frame", "0 frames", "2 views",
+    )  # fmt: skip
+    deep = tmp_path / ("a-very-long-folder-name-" * 5) / "nope"
+    code, _, err = _cli(["info", deep], capsys)
+    assert code == 2 and len(_lines(err)) == 1 and str(deep) in err
+
+
+def test_export_counts_are_singular_for_one():
+    from sgtool.commands.export import count_phrase
+
+    assert [count_phrase(1, "views"), count_phrase(1, "vertices"), count_phrase(2, "views")] == [
+        "1 view", "1 vertex", "2 views",
+    ]  # fmt: skip

@@ -12,6 +12,17 @@ from sgtool.commands.common import console
 _MESH = "Mesh (TSDF)"
 
 
+_SINGULAR = {"vertices": "vertex"}
+
+
+def count_phrase(n: int, plural_noun: str) -> str:
+    """``count_phrase(1, 'views') == '1 view'``, ``count_phrase(2, 'vertices') == '2 vertices'``."""
+    if n != 1:
+        return f"{n} {plural_noun}"
+    default = plural_noun[:-1] if plural_noun.endswith("s") else plural_noun
+    return f"1 {_SINGULAR.get(plural_noun, default)}"
+
+
 def resolve_run_dir(run: Path | None) -> Path:
     """RUN, or the newest run folder under runs/ (and say which one was taken)."""
     from sgtool.run_folder import newest_run
@@ -80,7 +91,7 @@ def export(
         backend=backend,
         device=str(resolve_device()),
     )
-    counts = ", ".join(f"{v} {k}" for k, v in result.counts.items())
+    counts = ", ".join(count_phrase(v, k) for k, v in result.counts.items())
     console.print(f"wrote {format} export ({counts}):")
     for p in result.paths:
         console.print(f"  {p}", markup=False, highlight=False)

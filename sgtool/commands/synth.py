@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sgtool.commands.common import console
+from sgtool.commands.common import console, plural
 
 
 def synth(
@@ -42,8 +42,11 @@ def synth(
             out, cfg, overwrite=overwrite, progress=lambda i, n: bar.update(task, completed=i)
         )
     dt = time.perf_counter() - t0
-    extra = f" + {novel} novel views in {out / 'novel'}" if novel else ""
-    console.print(f"wrote {frames} frames ({width}x{height}){extra} to {out} in {dt:.1f} s")
+    extra = f" + {plural(novel, 'novel view')} in {out / 'novel'}" if novel else ""
+    console.print(
+        f"wrote {plural(frames, 'frame')} ({width}x{height}){extra} to {out} in {dt:.1f} s",
+        markup=False,
+    )
 
 
 def register(app: typer.Typer) -> None:

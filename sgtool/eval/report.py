@@ -184,7 +184,7 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str, str]]:
         if f"{prefix}eval_frames" not in m and not (prefix == "" and "eval_frames" in m):
             continue
         frames = m.get(f"{prefix}eval_frames") or []
-        sec = f"{title}: {len(frames)} frames"
+        sec = f"{title}: {len(frames)} frame{'' if len(frames) == 1 else 's'}"
         rows += [
             (sec, "Depth L1 (cm)", _fmt(m.get(prefix + "depth_l1_cm"))),
             (sec, "PSNR (dB), pixels with GT depth", _fmt(m.get(prefix + "psnr_db"), 2)),
