@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
 from rich.console import Console
 
 from sgtool.errors import ConfigError
 
-console = Console()
-err_console = Console(stderr=True)
+if TYPE_CHECKING:  # torch loads inside the commands that need it (`sgtool --help` stays fast)
+    import torch
+
+# soft_wrap: piped output is not wrapped at 80 columns mid-word (tables still fit the width)
+console = Console(soft_wrap=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 @dataclass
@@ -24,6 +28,8 @@ STATE = CliState()
 
 def resolve_device(name: str | None = None) -> torch.device:
     """'auto' -> cuda if available else cpu; 'cuda' without CUDA is a user error."""
+    import torch
+
     name = name or STATE.device
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -34,3 +40,8 @@ def resolve_device(name: str | None = None) -> torch.device:
     if name not in ("cpu",) and not name.startswith("cuda"):
         raise ConfigError(f"unknown device {name!r}; use auto, cpu or cuda")
     return torch.device(name)
+
+
+def plural(n: int, word: str) -> str:
+    """``plural(1, 'frame') == '1 frame'``, ``plural(3, 'frame') == '3 frames'``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
