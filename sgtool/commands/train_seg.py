@@ -70,6 +70,7 @@ def train_seg_cmd(
     from sgtool.commands.common import console
     from sgtool.data import open_sequence
     from sgtool.errors import ConfigError
+    from sgtool.files import atomic_write_bytes
     from sgtool.semantics.models import save_model
     from sgtool.semantics.train import TrainConfig, train_segmenter
 
@@ -105,7 +106,7 @@ def train_seg_cmd(
         )
     save_model(out, model, report.class_names, report=report.to_dict())
     report_path = out.with_name(out.name + ".report.json")
-    report_path.write_text(json.dumps(report.to_dict(), indent=1))
+    atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1).encode())
     console.print(
         f"model: {out} ({report.train_frames} training / {report.val_frames} validation frames, "
         f"{report.seconds:.0f} s); report: {report_path}"

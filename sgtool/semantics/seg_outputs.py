@@ -23,13 +23,16 @@ import numpy as np
 from sgtool.data.types import IGNORE_LABEL, Sequence
 from sgtool.eval.semantic import PerFrameMIoU
 from sgtool.export.common import class_color_table
+from sgtool.files import atomic_write_bytes, make_dirs
 from sgtool.semantics.models.heads import SegModel
 from sgtool.semantics.train import predict
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"could not write {path}")
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def segment_sequence(
@@ -45,8 +48,8 @@ def segment_sequence(
     sequence's class names are the model's (the report says so otherwise).
     """
     out = Path(out)
-    (out / "labels").mkdir(parents=True, exist_ok=True)
-    (out / "overlay").mkdir(exist_ok=True)
+    make_dirs(out / "labels")
+    make_dirs(out / "overlay")
     num_classes = len(class_names)
     colors = [tuple(c) for c in (seq.classes.colors if seq.classes else [])]
     table = class_color_table(num_classes, colors if len(colors) >= num_classes else None)
@@ -71,7 +74,8 @@ def segment_sequence(
         if progress is not None:
             progress(i + 1, n)
     seconds = time.perf_counter() - started
-    (out / "classes.json").write_text(
+    atomic_write_bytes(
+        out / "classes.json",
         json.dumps(
             {
                 "classes": [
@@ -80,7 +84,7 @@ def segment_sequence(
                 ]
             },
             indent=1,
-        )
+        ).encode(),
     )
     report: dict = {
         "sequence": str(seq.path),
@@ -100,5 +104,5 @@ def segment_sequence(
         }
     if seq.has_labels and not has_gt:
         report["note"] = "the sequence's classes differ from the model's; no 2D mIoU"
-    (out / "report.json").write_text(json.dumps(report, indent=1))
+    atomic_write_bytes(out / "report.json", json.dumps(report, indent=1).encode())
     return report

@@ -148,6 +148,9 @@ def test_cnn_round_trip_and_size(tmp_path):
     assert emb.shape == (2, 16, 45, 61) and logits.shape == (2, 13, 45, 61)
     names = [f"c{i}" for i in range(13)]
     path = save_model(tmp_path / "m.pt", model, names, report={"miou_2d": 50.0})
+    from sgtool.files import file_mode
+
+    assert path.stat().st_mode & 0o777 == file_mode()  # honours the umask, like every output
     loaded, got_names, meta = load_model(path)
     assert got_names == names and meta["report"] == {"miou_2d": 50.0}
     emb2, logits2 = loaded(rgb, depth)

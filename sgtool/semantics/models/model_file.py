@@ -21,8 +21,7 @@ missing / unexpected key or shape. Files are read with ``weights_only=True`` (no
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from sgtool.errors import DataError
+from sgtool.files import atomic_write_bytes, make_dirs
 from sgtool.semantics.models.heads import DinoV2Head, SegModel, build_model
 from sgtool.semantics.models.vit import SPECS
 
@@ -198,12 +198,8 @@ def save_model(
         "state_dict": {k: v.detach().cpu().clone() for k, v in state.items()},
         "report": dict(report or {}),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    make_dirs(path.parent)
+    atomic_write_bytes(path, buf.getvalue())
     return path
