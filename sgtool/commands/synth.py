@@ -22,6 +22,14 @@ def synth(
     novel: Annotated[
         int, typer.Option(help="Extra off-path views with ground truth, written to OUT/novel/.")
     ] = 0,
+    label_noise: Annotated[
+        float,
+        typer.Option(
+            "--label-noise",
+            help="Labels with segmenter-like errors of strength P in [0, 1] (boundary shifts, "
+            "wrong-class blobs, flicker); exact labels go to OUT/clean_labels/ for eval.",
+        ),
+    ] = 0.0,
     overwrite: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
 ) -> None:
     """Render a synthetic room (colour, depth, labels, poses, mesh); same seed, same bytes."""
@@ -32,8 +40,9 @@ def synth(
     from sgtool.synth import SynthConfig, write_scene
 
     cfg = SynthConfig(
-        frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel
-    )
+        frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel,
+        label_noise=label_noise,
+    )  # fmt: skip
     cfg.check()
     t0 = time.perf_counter()
     with Progress(console=console, transient=True) as bar:

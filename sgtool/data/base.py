@@ -41,6 +41,7 @@ class FrameFiles:
     source_index: int
     c2w: np.ndarray | None = None  # [4, 4] float64
     labels: Path | None = None
+    eval_labels: Path | None = None  # exact labels when ``labels`` are noisy supervision
 
 
 def numbered_entries(
@@ -50,6 +51,7 @@ def numbered_entries(
     poses: list[np.ndarray],
     labels: dict[int, Path],
     fps: float = 30.0,
+    eval_labels: dict[int, Path] | None = None,
 ) -> list[FrameFiles]:
     """Entries of formats whose files are numbered: frame k has pose line k (if present)."""
     return [
@@ -60,6 +62,7 @@ def numbered_entries(
             source_index=k,
             c2w=poses[k] if k < len(poses) else None,
             labels=labels.get(k),
+            eval_labels=(eval_labels or {}).get(k),
         )
         for k in ids
     ]
@@ -217,13 +220,10 @@ class FileSequence(Sequence):
         if rgb.shape[:2] != depth.shape:
             self._check_size(e.rgb, "colour", rgb.shape[:2])
             rgb = area_resize(rgb, raw.width, raw.height)
-        labels = None
-        if e.labels is not None:
-            labels = read_labels(e.labels, self.label_ignore)
-            if labels.shape != depth.shape:
-                self._check_size(e.labels, "label", labels.shape)
-                labels = nearest_resize(labels, raw.width, raw.height)
-            labels = self._fit(labels, "labels")
+        labels = None if e.labels is None else self._read_labels(e.labels, depth.shape)
+        eval_labels = (
+            None if e.eval_labels is None else self._read_labels(e.eval_labels, depth.shape)
+        )
         rgb = np.clip(self._fit(rgb, "rgb"), 0.0, 1.0).astype(np.float32)
         depth = self._fit(depth, "depth").astype(np.float32)
         return Frame(
@@ -234,7 +234,15 @@ class FileSequence(Sequence):
             c2w=None if e.c2w is None else np.array(e.c2w, dtype=np.float64),
             labels=labels,
             source_index=e.source_index,
+            eval_labels=eval_labels,
         )
+
+    def _read_labels(self, path: Path, shape: tuple[int, int]) -> np.ndarray:
+        labels = read_labels(path, self.label_ignore)
+        if labels.shape != shape:
+            self._check_size(path, "label", labels.shape)
+            labels = nearest_resize(labels, self.raw_camera.width, self.raw_camera.height)
+        return self._fit(labels, "labels")
 
 
 def check_counts(folder: Path, n_rgb: int, n_depth: int, what: str = "colour") -> None:

@@ -5,6 +5,8 @@ Layout (docs/formats/replica.md)::
     SCENE/results/frame%06d.jpg     colour
     SCENE/results/depth%06d.png     uint16 depth, metres = value / 6553.5 (scale in cam_params)
     SCENE/results/label%06d.png     optional uint8/uint16 class ids (synthetic scenes)
+    SCENE/clean_labels/label%06d.png  optional exact labels when results/ holds noisy ones
+                                    (``sgtool synth --label-noise``); evaluation scores these
     SCENE/traj.txt                  one row-major 4x4 camera-to-world per line (>= frames)
     cam_params.json                 in SCENE or a folder above it; else standard Replica values
     classes.json                    optional, in SCENE or its parent: class names and colours
@@ -148,7 +150,13 @@ def open_replica(path: Path, **options) -> ReplicaSequence:
         label_ignore = ignore or DEFAULT_LABEL_IGNORE
     if labels and set(labels) != set(ids):
         warnings.append(f"{results} has label images for {len(labels)} of {len(ids)} frames")
-    entries = numbered_entries(ids, rgbs, depths, poses, labels)
+    clean = scene / "clean_labels"  # sgtool synth --label-noise: the exact labels, for eval
+    eval_labels = _indexed(clean, _LABEL_RE) if clean.is_dir() else {}
+    if eval_labels and set(eval_labels) != set(labels):
+        warnings.append(
+            f"{clean} has {len(eval_labels)} label images for {len(labels)} in results/"
+        )
+    entries = numbered_entries(ids, rgbs, depths, poses, labels, eval_labels=eval_labels)
     seq = ReplicaSequence(
         scene, camera, entries, scale, label_ignore=label_ignore, name=scene.name, **options
     )

@@ -27,6 +27,9 @@ class Frame:
         c2w: [4, 4] float64 camera-to-world ground-truth pose, or None.
         labels: [H, W] int64 class ids, ``IGNORE_LABEL`` (-1) for void, or None.
         source_index: the frame's index in the original dataset (before start/stride), or None.
+        eval_labels: [H, W] int64 exact labels where ``labels`` are noisy supervision (e.g.
+            ``sgtool synth --label-noise``); metrics score against these. None: ``labels``
+            are the truth.
     """
 
     index: int
@@ -36,6 +39,7 @@ class Frame:
     c2w: np.ndarray | None = None
     labels: np.ndarray | None = None
     source_index: int | None = None
+    eval_labels: np.ndarray | None = None
 
 
 @dataclass

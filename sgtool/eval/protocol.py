@@ -165,8 +165,8 @@ def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, flo
         "depth_l1_cm": depth_l1_cm(view.depth, gt_depth),
         "miou": None,
     }
-    if acc.sem is not None and view.labels is not None and frame.labels is not None:
-        gl = frame.labels.numpy().copy()
+    if acc.sem is not None and view.labels is not None and frame.truth_labels is not None:
+        gl = frame.truth_labels.numpy().copy()
         gl[~valid] = -1
         rec["miou"] = acc.sem.update(view.labels, gl)
     for k, v in rec.items():
@@ -328,7 +328,7 @@ def evaluate_run(
             if (kind, i) in pick_frames:
                 gd = frame.depth.numpy()
                 err = np.where(gd > 0, np.abs(view.depth - gd) * 100.0, np.nan)
-                gl = None if frame.labels is None else frame.labels.numpy()
+                gl = None if frame.truth_labels is None else frame.truth_labels.numpy()
                 samples.append(Sample(kind, i, frame.rgb.numpy(), view.rgb, err, gl, view.labels))
         if progress is not None:
             progress(done, len(jobs))

@@ -24,6 +24,12 @@ class SlamFrame:
     depth: Tensor  # [H, W] float32 metres, 0 = invalid
     labels: Tensor | None  # [H, W] int64, -1 = ignore
     gt_c2w: np.ndarray | None  # [4, 4] float64
+    eval_labels: Tensor | None = None  # [H, W] exact labels when ``labels`` are noisy input
+
+    @property
+    def truth_labels(self) -> Tensor | None:
+        """What metrics score against: ``eval_labels`` when present, else ``labels``."""
+        return self.eval_labels if self.eval_labels is not None else self.labels
 
     @property
     def valid_fraction(self) -> float:
@@ -86,27 +92,33 @@ def prepare_frame(
     rgb = np.asarray(frame.rgb, dtype=np.float32)
     depth = np.nan_to_num(np.asarray(frame.depth_m, dtype=np.float32), nan=0.0, posinf=0.0)
     depth[depth < 0] = 0.0
-    labels = frame.labels
+    labels, eval_labels = frame.labels, frame.eval_labels
     if (rgb.shape[1], rgb.shape[0]) != size:
         rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
         depth = downscale_depth(depth, size)
         if labels is not None:
             labels = _nearest_centre(labels.astype(np.int32), size)
+        if eval_labels is not None:
+            eval_labels = _nearest_centre(eval_labels.astype(np.int32), size)
     if cfg.depth_max_m > 0:
         depth[depth > cfg.depth_max_m] = 0.0
     e = cfg.crop
     if e:
         rgb, depth = rgb[e:-e, e:-e], depth[e:-e, e:-e]
         labels = labels[e:-e, e:-e] if labels is not None else None
+        eval_labels = eval_labels[e:-e, e:-e] if eval_labels is not None else None
     return SlamFrame(
         index=index,
         timestamp=float(frame.timestamp),
         rgb=torch.from_numpy(np.ascontiguousarray(rgb)).clamp(0, 1).to(device),
         depth=torch.from_numpy(np.ascontiguousarray(depth)).to(device),
-        labels=(
-            torch.from_numpy(np.ascontiguousarray(labels).astype(np.int64)).to(device)
-            if labels is not None
-            else None
-        ),
+        labels=_label_tensor(labels, device),
         gt_c2w=None if frame.c2w is None else np.asarray(frame.c2w, dtype=np.float64),
+        eval_labels=_label_tensor(eval_labels, device),
     )
+
+
+def _label_tensor(labels: np.ndarray | None, device: torch.device) -> Tensor | None:
+    if labels is None:
+        return None
+    return torch.from_numpy(np.ascontiguousarray(labels).astype(np.int64)).to(device)

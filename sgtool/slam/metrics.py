@@ -73,9 +73,10 @@ def render_metrics(pipeline) -> dict[str, Any]:
         list(p.sequence.class_names or []) == list(p.semantics.class_names or [])
     )
     cm = ConfusionMatrix(p.semantics.num_classes) if semantic else None
-    # --semantics net: the 2D model's own labels on the same frames (miou_2d_input)
+    # the 2D labels SLAM was given, scored like the map (miou_2d_input): a model's own labels
+    # (--semantics net), or dataset labels that are noisy beside exact eval labels
     net = semantic and hasattr(p.semantics, "predict")
-    cm_2d = ConfusionMatrix(p.semantics.num_classes) if net else None
+    cm_2d = ConfusionMatrix(p.semantics.num_classes) if semantic else None
     per: dict[str, list[float]] = {"psnr_db": [], "ssim": [], "depth_l1_cm": []}
     used = []
     for i in frames:
@@ -91,13 +92,15 @@ def render_metrics(pipeline) -> dict[str, Any]:
         per["psnr_db"].append(psnr(rgb, f.rgb.cpu(), mask=valid.cpu()))
         per["ssim"].append(ssim(rgb, f.rgb.cpu(), mask=valid.cpu()))
         per["depth_l1_cm"].append(depth_l1_cm(out.depth.cpu(), f.depth.cpu()))
-        if semantic and f.labels is not None:
+        truth = f.truth_labels
+        if semantic and truth is not None:
             pred = p.classifier(out.features).argmax(-1)
-            gt = torch.where(valid, f.labels, torch.full_like(f.labels, -1))
+            gt = torch.where(valid, truth, torch.full_like(truth, -1))
             cm.update(pred.cpu().numpy(), gt.cpu().numpy())
-            if cm_2d is not None:
-                pred_2d, _ = p.semantics.predict(f.rgb, f.depth)
-                cm_2d.update(pred_2d.cpu().numpy(), gt.cpu().numpy())
+            if net:
+                cm_2d.update(p.semantics.predict(f.rgb, f.depth)[0].cpu().numpy(), gt.cpu().numpy())
+            elif f.eval_labels is not None and f.labels is not None:
+                cm_2d.update(f.labels.clamp_min(0).cpu().numpy(), gt.cpu().numpy())
         used.append(i)
     res: dict[str, Any] = {"eval_frames": used}
     for k, v in per.items():

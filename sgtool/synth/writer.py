@@ -4,7 +4,9 @@ Output folder::
 
     OUT/results/frame%06d.jpg   colour, JPEG quality 95
     OUT/results/depth%06d.png   uint16, metres = value / 6553.5
-    OUT/results/label%06d.png   uint8 class ids (classes.json), 255 = no class
+    OUT/results/label%06d.png   uint8 class ids (classes.json), 255 = no class; with
+                                --label-noise P: labels as a 2D segmenter would make them
+    OUT/clean_labels/label%06d.png  with --label-noise: the exact labels (what eval scores)
     OUT/traj.txt                one row-major 4x4 camera-to-world per line
     OUT/cam_params.json         {"camera": {w, h, fx, fy, cx, cy, scale}}
     OUT/classes.json            class ids, names, display colours, ignore value
@@ -29,6 +31,7 @@ import numpy as np
 from sgtool.errors import ConfigError, OutputError, os_error_message
 from sgtool.files import make_dirs, replace_dir_atomic, temp_dir
 from sgtool.geometry.camera import Camera
+from sgtool.synth.label_noise import noisy_labels
 from sgtool.synth.render import RoomRenderer
 from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
 from sgtool.synth.trajectory import novel_views, orbit_trajectory
@@ -37,6 +40,11 @@ log = logging.getLogger(__name__)
 
 DEPTH_SCALE = 6553.5
 JPEG_QUALITY = 95
+#: random stream of the label noise (0: path depth noise, 1: novel-view depth noise)
+LABEL_NOISE_STREAM = 2
+STRUCTURE_IDS = tuple(
+    i for i, (name, _) in enumerate(CLASSES) if name in ("floor", "wall", "ceiling")
+)
 
 
 @dataclass
@@ -47,6 +55,7 @@ class SynthConfig:
     seed: int = 0  # scene layout, textures, trajectory and noise
     depth_noise: float = 0.0  # std of Gaussian depth noise in metres (0 = off)
     novel: int = 0  # extra off-path views written to OUT/novel/
+    label_noise: float = 0.0  # strength of segmenter-like label errors in [0, 1] (0 = exact)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -57,6 +66,8 @@ class SynthConfig:
             raise ConfigError(f"--depth-noise must be >= 0 metres; got {self.depth_noise}")
         if self.novel < 0:
             raise ConfigError(f"--novel must be >= 0; got {self.novel}")
+        if not 0.0 <= self.label_noise <= 1.0:
+            raise ConfigError(f"--label-noise must be in [0, 1]; got {self.label_noise}")
 
 
 def synth_camera(width: int, height: int) -> Camera:
@@ -132,6 +143,12 @@ def _write_views(
         d16 = np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
         _imwrite(results / f"depth{i:06d}.png", d16)
         lab = np.where(labels < 0, LABEL_IGNORE_VALUE, labels).astype(np.uint8)
+        if cfg.label_noise > 0 and noise_stream == 0:  # novel views stay exact (eval only)
+            make_dirs(folder / "clean_labels")
+            _imwrite(folder / "clean_labels" / f"label{i:06d}.png", lab)
+            rng = np.random.default_rng([cfg.seed, LABEL_NOISE_STREAM, i])
+            noisy = noisy_labels(labels, cfg.label_noise, rng, len(CLASSES), STRUCTURE_IDS)
+            lab = np.where(noisy < 0, LABEL_IGNORE_VALUE, noisy).astype(np.uint8)
         _imwrite(results / f"label{i:06d}.png", lab)
         lines.append(" ".join(f"{x:.18e}" for x in c2w.ravel()))
         if progress is not None:
