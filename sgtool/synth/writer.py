@@ -9,6 +9,7 @@ Output folder::
     OUT/cam_params.json         {"camera": {w, h, fx, fy, cx, cy, scale}}
     OUT/classes.json            class ids, names, display colours, ignore value
     OUT/mesh.ply                binary ground-truth mesh, per-vertex colour and label
+    OUT/objects.json            ground-truth object instances and boxes (docs/objects.md)
     OUT/synth.json              the generator settings (seed, frames, ...)
     OUT/novel/...               with --novel N: N off-path views in the same layout (no mesh)
 """
@@ -28,6 +29,7 @@ import numpy as np
 
 from sgtool.errors import ConfigError
 from sgtool.geometry.camera import Camera
+from sgtool.synth.objects import objects_json
 from sgtool.synth.render import RoomRenderer
 from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
 from sgtool.synth.trajectory import novel_views, orbit_trajectory
@@ -192,6 +194,7 @@ def write_scene(
             room.vertex_labels,
             room.triangles,
         )
+        _write_json(tmp / "objects.json", objects_json(room))
         if cfg.novel:
             _write_views(
                 tmp / "novel",

@@ -1,0 +1,68 @@
+"""The 2D grid of a floor plan: square cells on the world xy plane (z up).
+
+Cell (i, j) covers x in [x0 + i res, x0 + (i + 1) res), y in [y0 + j res, y0 + (j + 1) res).
+Arrays are indexed ``[row, col]`` in *image* order like map.pgm: row 0 is the top (largest y),
+so cell (i, j) is ``array[height - 1 - j, i]``. ``origin`` (x0, y0) is the world position of
+the lower-left corner of the lower-left cell, which is what map_server's ``origin`` means.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Grid:
+    """``width`` x ``height`` cells of ``resolution`` metres from ``origin`` (x0, y0)."""
+
+    origin: tuple[float, float]
+    resolution: float
+    width: int
+    height: int
+
+    @classmethod
+    def around(cls, xy: np.ndarray, resolution: float, margin_cells: int = 2) -> Grid:
+        """The grid covering ``xy`` [N, 2] plus a margin, origin on a multiple of resolution."""
+        lo = np.floor(xy.min(0) / resolution) - margin_cells
+        hi = np.floor(xy.max(0) / resolution) + margin_cells + 1
+        w, h = (hi - lo).astype(int)
+        return cls((float(lo[0] * resolution), float(lo[1] * resolution)), resolution, w, h)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols) of the image-order arrays."""
+        return self.height, self.width
+
+    def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Image indices (rows [N], cols [N]) of points ``xy`` [N, 2] and an inside mask [N]."""
+        i = np.floor((xy[:, 0] - self.origin[0]) / self.resolution).astype(np.int64)
+        j = np.floor((xy[:, 1] - self.origin[1]) / self.resolution).astype(np.int64)
+        inside = (i >= 0) & (i < self.width) & (j >= 0) & (j < self.height)
+        return self.height - 1 - j, i, inside
+
+    def lattice_keys(self, xy: np.ndarray) -> np.ndarray:
+        """[N, 2] int64 (i, j) of points on this grid's infinite lattice (may be outside)."""
+        return np.floor((xy - np.asarray(self.origin)) / self.resolution).astype(np.int64)
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """World x [rows, cols] and y [rows, cols] of every cell centre (image order)."""
+        cols = np.arange(self.width)
+        rows = np.arange(self.height)
+        x = self.origin[0] + (cols + 0.5) * self.resolution
+        y = self.origin[1] + (self.height - 1 - rows + 0.5) * self.resolution
+        return np.meshgrid(x, y)
+
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) in metres (for matplotlib's imshow)."""
+        x0, y0 = self.origin
+        return (x0, x0 + self.width * self.resolution, y0, y0 + self.height * self.resolution)
+
+
+def check_resolution(resolution: float) -> None:
+    from sgtool.errors import ConfigError
+
+    if not (math.isfinite(resolution) and 0.001 <= resolution <= 10):
+        raise ConfigError(f"--resolution must be 0.001..10 metres; got {resolution}")

@@ -1,0 +1,2 @@
+"""Object instances from a semantic Gaussian map: extraction, the objects.json schema,
+queries and scoring against ground truth (docs/objects.md)."""
