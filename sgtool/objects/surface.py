@@ -12,7 +12,7 @@ rendered (silhouette-normalised) depth of the frames that see it:
     c_k + (D / z_i) (mu_i - c_k); the candidates of all views are averaged.
 
 Each moved point stands for half a pixel footprint, ``pad = z / (2 f)`` (metres); Gaussians
-no view sees keep their centre and ``pad = r``.
+no view sees keep their centre and ``pad = 0``.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def surface_positions(
         cnt[idx] += 1
     moved = cnt > 0
     pts = mu.copy()
-    pad = r.copy()
+    pad = np.zeros(n)
     pts[moved] = acc[moved] / cnt[moved, None]
     pad[moved] = foot[moved] / cnt[moved]
     return SurfacePositions(pts, pad, moved)

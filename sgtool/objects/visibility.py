@@ -16,7 +16,7 @@ from sgtool.export.meshio import MeshData
 from sgtool.geometry.camera import Camera
 from sgtool.objects.schema import ObjectInstance
 
-SEEN_FRACTION = 0.5
+SEEN_FRACTION = 0.3
 SAMPLES = 1000
 TOL_M = 0.02
 
