@@ -78,6 +78,9 @@ COMMAND_MODULES = (
     "bench",
     "train_seg",
     "seg",
+    "objects",
+    "query",
+    "floorplan",
 )
 
 app = typer.Typer(
