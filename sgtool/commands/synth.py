@@ -30,6 +30,14 @@ def synth(
             "wrong-class blobs, flicker); exact labels go to OUT/clean_labels/ for eval.",
         ),
     ] = 0.0,
+    appearance: Annotated[
+        str,
+        typer.Option(
+            "--appearance",
+            help="class (one albedo per class) or varied (per object instance, from a palette "
+            "shared by all classes, so colour does not give the class away).",
+        ),
+    ] = "class",
     overwrite: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
 ) -> None:
     """Render a synthetic room (colour, depth, labels, poses, mesh); same seed, same bytes."""
@@ -41,7 +49,7 @@ def synth(
 
     cfg = SynthConfig(
         frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel,
-        label_noise=label_noise,
+        label_noise=label_noise, appearance=appearance,
     )  # fmt: skip
     cfg.check()
     t0 = time.perf_counter()

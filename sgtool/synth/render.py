@@ -68,5 +68,6 @@ class RoomRenderer:
             n = ans["primitive_normals"].numpy()[hit]
             flip = np.einsum("nc,nc->n", n, dh) > 0
             n[flip] = -n[flip]
-            rgb[hit] = self.room.colors(pts, n, labels[hit])
+            base = None if self.room.tri_albedo is None else self.room.tri_albedo[prim]
+            rgb[hit] = self.room.colors(pts, n, labels[hit], base)
         return rgb.reshape(h, w, 3), depth.reshape(h, w).astype(np.float32), labels.reshape(h, w)

@@ -71,17 +71,27 @@ class Room:
     wave_phase: np.ndarray  # [C, N_WAVES]
     wave_amp: np.ndarray  # [C, N_WAVES, 3] per-channel amplitudes
     albedo: np.ndarray  # [C, 3]
+    #: [T, 3] per-triangle base albedo replacing the class albedo (``--appearance varied``)
+    tri_albedo: np.ndarray | None = None
 
     @property
     def class_names(self) -> list[str]:
         return [n for n, _ in CLASSES]
 
-    def colors(self, points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    def colors(
+        self,
+        points: np.ndarray,
+        normals: np.ndarray,
+        labels: np.ndarray,
+        base: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Shaded colour of surface points.
 
         Args:
             points: [N, 3] world metres. normals: [N, 3] unit, towards the viewer.
             labels: [N] class ids.
+            base: [N, 3] base albedo per point instead of the class albedo (the per-class
+                texture still modulates it).
 
         Returns:
             rgb: [N, 3] float32 in [0, 1].
@@ -95,7 +105,8 @@ class Room:
             k = (2 * np.pi * self.wave_k[c]).astype(np.float32)  # [W, 3]
             arg = np.einsum("nc,wc->nw", points[m], k) + self.wave_phase[c].astype(np.float32)
             tex = np.einsum("nw,wc->nc", np.sin(arg), self.wave_amp[c].astype(np.float32))
-            albedo[m] = self.albedo[c].astype(np.float32) * (1.0 + tex)
+            ref = self.albedo[c].astype(np.float32) if base is None else base[m].astype(np.float32)
+            albedo[m] = ref * (1.0 + tex)
         to_light = self.light.astype(np.float32)[None, :] - points
         dist2 = np.einsum("nc,nc->n", to_light, to_light)
         lam = np.clip(np.einsum("nc,nc->n", normals, to_light) / np.sqrt(dist2 + 1e-12), 0, 1)
@@ -104,7 +115,11 @@ class Room:
 
     def vertex_colors(self) -> np.ndarray:
         """[V, 3] float32 shaded colour of every vertex (what a camera sees there)."""
-        return self.colors(self.vertices, self.normals, self.vertex_labels)
+        base = None
+        if self.tri_albedo is not None:
+            base = np.zeros((len(self.vertices), 3))
+            base[self.triangles.ravel()] = np.repeat(self.tri_albedo, 3, axis=0)
+        return self.colors(self.vertices, self.normals, self.vertex_labels, base)
 
 
 def build_room(seed: int = 0) -> Room:

@@ -32,6 +32,7 @@ import numpy as np
 from sgtool.errors import ConfigError, OutputError, os_error_message
 from sgtool.files import make_dirs, replace_dir_atomic, temp_dir
 from sgtool.geometry.camera import Camera
+from sgtool.synth.appearance import APPEARANCES, vary_appearance
 from sgtool.synth.label_noise import noisy_labels
 from sgtool.synth.objects import objects_json
 from sgtool.synth.render import RoomRenderer
@@ -58,6 +59,7 @@ class SynthConfig:
     depth_noise: float = 0.0  # std of Gaussian depth noise in metres (0 = off)
     novel: int = 0  # extra off-path views written to OUT/novel/
     label_noise: float = 0.0  # strength of segmenter-like label errors in [0, 1] (0 = exact)
+    appearance: str = "class"  # class (albedo per class) | varied (per instance, shared palette)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -68,6 +70,10 @@ class SynthConfig:
             raise ConfigError(f"--depth-noise must be >= 0 metres; got {self.depth_noise}")
         if self.novel < 0:
             raise ConfigError(f"--novel must be >= 0; got {self.novel}")
+        if self.appearance not in APPEARANCES:
+            raise ConfigError(
+                f"unknown --appearance {self.appearance!r}; use {' or '.join(APPEARANCES)}"
+            )
         if not 0.0 <= self.label_noise <= 1.0:
             raise ConfigError(f"--label-noise must be in [0, 1]; got {self.label_noise}")
 
@@ -205,6 +211,8 @@ def write_scene(
         )
     make_dirs(out.parent)
     room = build_room(cfg.seed)
+    if cfg.appearance == "varied":
+        vary_appearance(room, cfg.seed)
     renderer = RoomRenderer(room)
     camera = synth_camera(cfg.width, cfg.height)
     poses = orbit_trajectory(room.size, cfg.frames, cfg.seed)
