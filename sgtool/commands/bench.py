@@ -111,3 +111,38 @@ def bench_render_cmd(
         simd = next((r["simd"] for r in rows if r.get("simd")), None)
         kernel = f"; native kernel: {simd}" if simd else ""
         console.print(f"torch threads: {torch.get_num_threads()}{kernel}")
+
+
+@bench_app.command("seg")
+def bench_seg_cmd(
+    width: Annotated[int, typer.Option("--width", help="Frame width in pixels.")] = 160,
+    height: Annotated[int, typer.Option("--height", help="Frame height in pixels.")] = 120,
+    input_height: Annotated[
+        int, typer.Option("--input-height", help="dinov2-head: backbone input height.")
+    ] = 224,
+    threads: Annotated[int, typer.Option("--threads", help="torch threads.")] = 2,
+    repeats: Annotated[int, typer.Option("--repeats", help="Timed runs (median).")] = 3,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
+) -> None:
+    """Forward seconds per frame of the 2D segmenters: cnn, DINOv2 ViT-S/14 and ViT-B/14 + head."""
+    from sgtool.semantics.bench import bench_segmenter
+
+    for name, value in (("--width", width), ("--height", height), ("--threads", threads),
+                        ("--repeats", repeats), ("--input-height", input_height)):  # fmt: skip
+        if value < 1:
+            raise ConfigError(f"{name} must be at least 1, got {value}")
+    rows = [bench_segmenter("cnn", width, height, repeats=repeats, threads=threads)]
+    for size in ("vits14", "vitb14"):
+        rows.append(
+            bench_segmenter("dinov2-head", width, height, backbone=size,
+                            input_height=input_height, repeats=repeats, threads=threads)
+        )  # fmt: skip
+    for r in rows:
+        if as_json:
+            print(json.dumps(r), flush=True)
+        else:
+            what = r["arch"] + (
+                f" {r['backbone']} at {r['input'][0]}x{r['input'][1]}" if "backbone" in r else ""
+            )
+            ms = r["seconds"] * 1000
+            console.print(f"{what}: {ms:.0f} ms per {width}x{height} frame, {r['threads']} threads")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -221,3 +223,20 @@ def test_bad_weight_files_are_one_line_errors(tmp_path):
         with pytest.raises(DataError) as info:
             load_model(err)
         assert "\n" not in str(info.value) and str(err) in str(info.value)
+
+
+def test_bench_seg_rows(capsys):
+    from typer.testing import CliRunner
+
+    from sgtool.cli import app
+
+    res = CliRunner().invoke(
+        app,
+        ["bench", "seg", "--json", "--repeats", "1", "--width", "40", "--height", "30",
+         "--input-height", "28", "--threads", "1"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rows = [json.loads(line) for line in res.output.splitlines() if line.startswith("{")]
+    assert [r.get("backbone", r["arch"]) for r in rows] == ["cnn", "vits14", "vitb14"]
+    assert rows[1]["input"] == [42, 28] and rows[2]["parameters"] > 80e6
+    assert all(r["seconds"] > 0 and r["threads"] == 1 for r in rows)
