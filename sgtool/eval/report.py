@@ -18,54 +18,26 @@ from typing import Any
 
 import numpy as np
 
+from sgtool.eval.figures import plot_trajectory as draw_trajectory
+from sgtool.eval.figures import pyplot, save_png, top_view_axes  # noqa: F401 - re-export
 from sgtool.eval.protocol import EvalResult
 from sgtool.eval.views import colorize_labels
-from sgtool.run_folder import atomic_write_bytes, atomic_write_text, json_safe
+from sgtool.run_folder import atomic_write_text, json_safe
 
 
 def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _save(fig, path: Path) -> None:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def top_view_axes(points: np.ndarray) -> tuple[int, int]:
-    """The two coordinate axes with the largest spread of ``points`` [T, 3] (sorted)."""
-    spread = points.max(0) - points.min(0) if len(points) else np.ones(3)
-    a, b = sorted(np.argsort(spread)[-2:].tolist())
-    return int(a), int(b)
+    save_png(fig, path)
 
 
 def plot_trajectory(result: EvalResult, path: Path) -> bool:
     t = result.trajectory
     if not t:
         return False
-    plt = _plt()
-    a, b = top_view_axes(t["gt"])
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    ax.plot(t["gt"][:, a], t["gt"][:, b], "-", color="0.6", lw=2, label="ground truth")
-    sc = ax.scatter(t["est"][:, a], t["est"][:, b], c=t["err_cm"], cmap="viridis", s=14,
-                    label="estimate (aligned)", zorder=3)  # fmt: skip
-    fig.colorbar(sc, ax=ax, label="ATE (cm)")
-    names = "xyz"
-    ax.set_xlabel(f"{names[a]} (m)")
-    ax.set_ylabel(f"{names[b]} (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title("trajectory, top view")
-    _save(fig, path)
-    plt.close(fig)
+    draw_trajectory(path, t["est"], t["gt"], t["err_cm"])
     return True
 
 
@@ -120,8 +92,8 @@ def plot_grid(result: EvalResult, path: Path) -> bool:
     )  # fmt: skip
     import matplotlib
 
-    cmap = matplotlib.colormaps["magma"].copy()
-    cmap.set_bad("0.6")  # grey: no ground-truth depth
+    # grey: no ground-truth depth (with_extremes: set_bad is deprecated in matplotlib 3.11)
+    cmap = matplotlib.colormaps["magma"].with_extremes(bad="0.6")
     shown: set[int] = set()
     for r, s in enumerate(result.samples):
         imgs = [s.gt_rgb, s.rgb]
@@ -141,15 +113,18 @@ def plot_grid(result: EvalResult, path: Path) -> bool:
                 axes[r, c].set_title(cols[c], fontsize=9)
     fig.subplots_adjust(wspace=0.05, hspace=0.12)
     pos = axes[-1, 2].get_position()
-    cax = fig.add_axes([pos.x0, pos.y0 - 0.025, pos.width, 0.008])
+    inch = 1.0 / fig.get_figheight()  # offsets in inches, whatever the number of rows
+    bar_y = pos.y0 - 0.2 * inch
+    cax = fig.add_axes([pos.x0, bar_y, pos.width, 0.09 * inch])
     fig.colorbar(im, cax=cax, orientation="horizontal", label="depth error (cm)")
     if sem and shown:
         from matplotlib.patches import Patch
 
         names = result.class_names or [str(i) for i in range(len(result.palette))]
         handles = [Patch(color=result.palette[i] / 255.0, label=names[i]) for i in sorted(shown)]
+        # below the colour bar's tick labels and title (~0.4 in), not over them
         fig.legend(handles=handles, loc="upper center", ncol=min(6, len(handles)), fontsize=8,
-                   bbox_to_anchor=(0.5, pos.y0 - 0.06), frameon=False)  # fmt: skip
+                   bbox_to_anchor=(0.5, bar_y - 0.45 * inch), frameon=False)  # fmt: skip
     _save(fig, path)
     plt.close(fig)
     return True

@@ -61,6 +61,10 @@ def _copy(run, tmp_path):
 def test_resume_of_a_finished_run_rewrites_nothing(monkeypatch, capsys, scene, finished_run,
                                                    tmp_path):  # fmt: skip
     run = _copy(finished_run, tmp_path)
+    # one drawing, one name: plots/trajectory.png is report/trajectory.png's drawing, and the
+    # slam-only curves have their own name (report/per_frame.png is eval's)
+    names = sorted(p.name for p in (run / "plots").iterdir())
+    assert names == ["render_metrics.png", "tracking.png", "trajectory.png"]
     m = json.loads((run / "metrics.json").read_text())
     m["lpips"] = 0.125  # as `sgtool eval` adds
     (run / "metrics.json").write_text(json.dumps(m))
