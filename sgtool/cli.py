@@ -101,6 +101,21 @@ def root(
     )
 
 
+def _hide_flag_types() -> None:
+    """typer >= 0.2x shows ``<bool>`` beside plain flags (``--json <bool>``) as if they took a
+    value; show nothing there, as older typers and click do. A no-op where the hook is absent."""
+    opt = getattr(importlib.import_module("typer.core"), "TyperOption", None)
+    show = getattr(opt, "display_type_rich", None)
+    if show is None or getattr(show, "__sgtool__", False):
+        return
+
+    def display_type_rich(self: Any, ctx: Any) -> str | None:
+        return None if getattr(self, "is_flag", False) else show(self, ctx)
+
+    display_type_rich.__sgtool__ = True  # type: ignore[attr-defined]
+    opt.display_type_rich = display_type_rich
+
+
 def _guard(callback: Any) -> Any:
     """``callback`` with Ctrl-C turned into :class:`Interrupted` before typer sees it (typer
     maps KeyboardInterrupt to a silent exit 130 or to "Aborted!" and exit 1, by version)."""
@@ -144,6 +159,7 @@ try:
             continue
         _mod.register(app)
     _guard_commands(app)
+    _hide_flag_types()
 except KeyboardInterrupt:
     _startup_interrupted()
 

@@ -254,3 +254,9 @@ def test_export_counts_are_singular_for_one():
     assert [count_phrase(1, "views"), count_phrase(1, "vertices"), count_phrase(2, "views")] == [
         "1 view", "1 vertex", "2 views",
     ]  # fmt: skip
+
+
+def test_help_shows_no_type_for_plain_flags(capsys):
+    code, out, _ = _cli(["info", "--help"], capsys)
+    assert code == 0 and "--json" in out and "--check" in out
+    assert "<bool>" not in out and "BOOLEAN" not in out
