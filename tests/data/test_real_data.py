@@ -1,4 +1,4 @@
-"""The loaders on the real data in ../shared/data (skipped when it is absent)."""
+"""The loaders on the real data in $SGTOOL_DATA (default ../shared/data; skipped when absent)."""
 
 from __future__ import annotations
 
