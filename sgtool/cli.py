@@ -34,7 +34,7 @@ import sys
 _sigint_seen = False
 
 
-def _on_sigint(signum, frame) -> None:
+def _on_sigint(signum: int, frame: object) -> None:
     global _sigint_seen
     _sigint_seen = True
     raise KeyboardInterrupt
