@@ -34,7 +34,7 @@ import sys
 _sigint_seen = False
 
 
-def _on_sigint(signum, frame) -> None:
+def _on_sigint(signum: int, frame: object) -> None:
     global _sigint_seen
     _sigint_seen = True
     raise KeyboardInterrupt
@@ -116,6 +116,21 @@ def root(
     )
 
 
+def _hide_flag_types() -> None:
+    """typer >= 0.2x shows ``<bool>`` beside plain flags (``--json <bool>``) as if they took a
+    value; show nothing there, as older typers and click do. A no-op where the hook is absent."""
+    opt = getattr(importlib.import_module("typer.core"), "TyperOption", None)
+    show = getattr(opt, "display_type_rich", None)
+    if show is None or getattr(show, "__sgtool__", False):
+        return
+
+    def display_type_rich(self: Any, ctx: Any) -> str | None:
+        return None if getattr(self, "is_flag", False) else show(self, ctx)
+
+    display_type_rich.__sgtool__ = True  # type: ignore[attr-defined]
+    opt.display_type_rich = display_type_rich
+
+
 def _guard(callback: Any) -> Any:
     """``callback`` with Ctrl-C turned into :class:`Interrupted` before typer sees it (typer
     maps KeyboardInterrupt to a silent exit 130 or to "Aborted!" and exit 1, by version)."""
@@ -159,6 +174,7 @@ try:
             continue
         _mod.register(app)
     _guard_commands(app)
+    _hide_flag_types()
 except KeyboardInterrupt:
     _startup_interrupted()
 
