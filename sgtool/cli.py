@@ -18,7 +18,9 @@ from sgtool import __version__
 from sgtool.commands.common import STATE, err_console
 from sgtool.errors import SgtoolError
 
-COMMAND_MODULES = ("demo", "synth", "info", "slam", "export", "compare", "eval", "render", "bench")
+COMMAND_MODULES = (
+    "demo", "synth", "info", "slam", "export", "compare", "eval", "render", "bench", "batch",
+)  # fmt: skip
 
 app = typer.Typer(
     name="sgtool",

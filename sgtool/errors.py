@@ -20,3 +20,9 @@ class ConfigError(SgtoolError):
 
 class RunFolderError(SgtoolError):
     """A run folder is missing files or holds an unreadable checkpoint."""
+
+
+class BatchFailedError(SgtoolError):
+    """Some sequences of `sgtool batch` failed (the others finished); exit code 1."""
+
+    exit_code = 1
