@@ -76,6 +76,22 @@ def build_job_config(spec: JobSpec, base: dict | None = None):
     return cfg
 
 
+def run_config(spec: JobSpec):
+    """The config slam runs ``spec`` with: an existing run's own ``config.toml`` plus ``--set``
+    (what ``--resume`` uses), else the recipe's (:func:`build_job_config`)."""
+    import tomllib
+
+    run_dir = Path(spec.run_dir)
+    if (run_dir / "checkpoint.pt").is_file() and (run_dir / "config.toml").is_file():
+        try:
+            base = tomllib.loads((run_dir / "config.toml").read_text())
+        except (OSError, tomllib.TOMLDecodeError):
+            base = None
+        if base:
+            return build_job_config(spec, base=base)
+    return build_job_config(spec)
+
+
 def expected_frames(seq_path: Path, cfg) -> int:
     """How many frames `sgtool slam` processes of ``seq_path`` under ``cfg`` (as the pipeline
     selects them: ``range(start, len, stride)``, at most ``max_frames``)."""
@@ -87,13 +103,13 @@ def expected_frames(seq_path: Path, cfg) -> int:
 
 
 def run_state(run_dir: Path, frames: int) -> str:
-    """``finished``: metrics.json (written last by slam) counts ``frames`` frames next to a
-    checkpoint; ``interrupted``: a checkpoint without that; ``new``: no checkpoint."""
+    """``finished``: metrics.json (written last by slam) counts at least ``frames`` frames
+    next to a checkpoint; ``interrupted``: a checkpoint without that; ``new``: no checkpoint."""
     run_dir = Path(run_dir)
     if not (run_dir / "checkpoint.pt").is_file():
         return NEW
-    m = read_metrics(run_dir)
-    return FINISHED if m.get("frames") == frames else INTERRUPTED
+    done = read_metrics(run_dir).get("frames")
+    return FINISHED if isinstance(done, int) and done >= frames else INTERRUPTED
 
 
 def export_target(run_dir: Path, fmt: str) -> Path:
@@ -115,7 +131,7 @@ def pending_steps(spec: JobSpec) -> list[str]:
     cannot be opened counts as pending, so its job reports the error."""
     run_dir = Path(spec.run_dir)
     try:
-        state = run_state(run_dir, expected_frames(Path(spec.seq), build_job_config(spec)))
+        state = run_state(run_dir, expected_frames(Path(spec.seq), run_config(spec)))
     except Exception:  # noqa: BLE001 - the job itself reports what is wrong
         return ["slam"]
     if state != FINISHED:
@@ -149,8 +165,7 @@ def _slam_step(spec: JobSpec, run_dir: Path, seq: Path) -> str | None:
     from sgtool.commands.slam import run_slam
     from sgtool.run_folder import load_checkpoint_dict
 
-    cfg = build_job_config(spec)
-    state = run_state(run_dir, expected_frames(seq, cfg))
+    state = run_state(run_dir, expected_frames(seq, run_config(spec)))
     if state == FINISHED:
         return None
     if state == INTERRUPTED:
@@ -158,7 +173,7 @@ def _slam_step(spec: JobSpec, run_dir: Path, seq: Path) -> str | None:
         cfg = build_job_config(spec, base=ck["config"])
         run_slam(seq, run_dir, cfg, resume=True, checkpoint=ck, quiet=True)
         return "slam (resumed)"
-    run_slam(seq, run_dir, cfg, quiet=True)
+    run_slam(seq, run_dir, build_job_config(spec), quiet=True)
     return "slam"
 
 
@@ -210,7 +225,10 @@ def run_job(spec: JobSpec, report: Reporter | None = None) -> JobResult:
             report(spec.name, p)
 
     with _captured(Path(spec.log_path)) as logf:
-        print(f"--- sgtool batch: {spec.name} ({seq}) at {time.strftime('%Y-%m-%d %H:%M:%S')}")
+        print(
+            f"--- sgtool batch: {spec.name} ({seq}) at {time.strftime('%Y-%m-%d %H:%M:%S')}, "
+            f"{torch.get_num_threads()} torch threads"
+        )
         try:
             from sgtool.commands.common import resolve_device
 
@@ -218,7 +236,7 @@ def run_job(spec: JobSpec, report: Reporter | None = None) -> JobResult:
             slam_label = _slam_step(spec, run_dir, seq)
             if slam_label:
                 res.steps.append(slam_label)
-            device = str(resolve_device(build_job_config(spec).device))
+            device = str(resolve_device(run_config(spec).device))
             metrics = read_metrics(run_dir)
             if spec.evaluate and (slam_label or "eval" not in metrics):
                 start("eval")

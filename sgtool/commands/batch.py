@@ -133,7 +133,6 @@ def run_batch(
     from sgtool.commands.slam import build_config
     from sgtool.errors import BatchFailedError, ConfigError
 
-    import_ray()  # a missing extra is reported before any work
     if list_file is not None:
         seqs = seqs + read_list(list_file)
     if gpus_per_run < 0:
@@ -145,6 +144,7 @@ def run_batch(
         seqs, out, recipe=recipe, overrides=overrides, device=STATE.device,
         evaluate=evaluate, exports=parse_exports(export), cpus=cpus_per_run,
     )  # fmt: skip
+    import_ray()  # a missing extra is reported before any work
     results: dict[str, jobs.JobResult] = {}
     todo = []
     for spec in specs:
