@@ -36,13 +36,39 @@ POLL_S = 0.5
 MAX_RETRIES = 2
 
 
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast (one line) when ``HOST:PORT`` / ``ray://HOST:PORT`` takes no TCP connection;
+    Ray itself retries for minutes. ``auto`` is left to Ray."""
+    import socket
+
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise SgtoolError(
+            f"could not reach the Ray cluster at {address} ({exc.strerror or exc}); start one "
+            "with `ray start --head` or check the address"
+        ) from exc
+
+
 class RayMissingError(SgtoolError):
     """Ray is not installed."""
 
 
-def import_ray():
-    """``import ray`` with usage statistics off, or a one-line :class:`RayMissingError`."""
+def import_ray(local: bool = False):
+    """``import ray`` with usage statistics off, or a one-line :class:`RayMissingError`.
+
+    ``local``: only a private local instance will be used, so Ray is told to stay on the
+    loopback address (as it does on macOS and Windows) instead of this machine's network IP.
+    Both settings only take effect if ray is not imported yet; the user's environment wins.
+    """
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if local:
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:
         import ray
     except ImportError as exc:
@@ -71,7 +97,7 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> Connecti
             this machine, or ``$RAY_ADDRESS``), ``HOST:PORT`` or ``ray://HOST:PORT``.
         num_cpus: CPUs of a local instance (default: this machine's cores).
     """
-    ray = import_ray()
+    ray = import_ray(local=address is None)
     if ray.is_initialized():
         return Connection(ray, False, ray.cluster_resources().get("CPU", 0.0))
     common = {"logging_level": logging.WARNING, "log_to_driver": False}
@@ -85,7 +111,12 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> Connecti
                 **common,
             )
         else:
+            _check_reachable(address)
             ray.init(address=address, **common)
+    except ImportError as exc:  # ray:// needs the client's grpc
+        raise SgtoolError(
+            f"--address {address} needs Ray's client extra ({exc}); pip install 'ray[client]'"
+        ) from exc
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = "a local Ray instance" if address is None else f"the Ray cluster at {address}"
         hint = "" if address is None else "; start one with `ray start --head` or check the address"

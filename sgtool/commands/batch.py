@@ -32,13 +32,13 @@ def batch(
     out: Annotated[
         Path,
         typer.Option(
-            "--out", help="Batch folder: DIR/<name>/ run folders, DIR/summary.csv and .md."
+            "--out", help="Batch folder: a run folder per sequence, summary.csv and summary.md."
         ),
     ] = ...,
     recipe: Annotated[
         str | None,
         typer.Option(
-            help="Recipe name or .toml path (default: each sequence's own, as `sgtool slam`).",
+            help="Recipe name or .toml path (default: the one matching each sequence, as slam).",
             rich_help_panel=_WORK,
         ),
     ] = None,
@@ -66,14 +66,14 @@ def batch(
         str | None,
         typer.Option(
             help="Existing Ray cluster: auto, HOST:PORT or ray://HOST:PORT "
-            "(default: a local Ray on this machine's cores).",
+            "(default: a private local Ray with all cores of this machine).",
             rich_help_panel=_RAY,
         ),
     ] = None,
     cpus_per_run: Annotated[
         int,
         typer.Option(
-            help="CPUs (torch threads) each sequence's task reserves.", rich_help_panel=_RAY
+            help="CPUs (torch threads) each sequence task reserves.", rich_help_panel=_RAY
         ),
     ] = 1,
     gpus_per_run: Annotated[
@@ -86,7 +86,7 @@ def batch(
     local_cpus: Annotated[
         int | None,
         typer.Option(
-            help="CPUs of the local Ray instance (default: this machine's cores).",
+            help="CPUs of the local Ray instance (default: all cores of this machine).",
             rich_help_panel=_RAY,
         ),
     ] = None,
@@ -144,7 +144,7 @@ def run_batch(
         seqs, out, recipe=recipe, overrides=overrides, device=STATE.device,
         evaluate=evaluate, exports=parse_exports(export), cpus=cpus_per_run,
     )  # fmt: skip
-    import_ray()  # a missing extra is reported before any work
+    import_ray(local=address is None)  # a missing extra is reported before any work
     results: dict[str, jobs.JobResult] = {}
     todo = []
     for spec in specs:
