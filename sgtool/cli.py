@@ -68,7 +68,9 @@ for _name in COMMAND_MODULES:
 def main() -> None:
     """Console-script entry point: run the app, map SgtoolError to exit code 2."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)
+        if isinstance(code, int) and code:  # in this mode typer returns Exit codes (130: Ctrl-C)
+            sys.exit(code)
     except SgtoolError as exc:
         if STATE.debug:
             raise

@@ -136,3 +136,14 @@ def test_cli_bad_input_is_one_line_exit_2_before_any_work(monkeypatch, capsys, t
         assert err.startswith("error: ") and msg in err, (args, err)
         assert len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_ctrl_c_in_a_batch_exits_130(monkeypatch, capsys, tmp_path):
+    import sgtool.commands.batch as batch_cmd
+
+    def interrupted(**_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(batch_cmd, "run_batch", interrupted)
+    code, _, _ = cli(monkeypatch, capsys, "batch", str(tmp_path), "--out", str(tmp_path / "o"))
+    assert code == 130
