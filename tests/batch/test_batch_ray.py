@@ -19,13 +19,14 @@ from .conftest import FRAMES, cli, set_args
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray instance (2 CPUs) for the module; `sgtool batch` uses it as it finds it."""
+    from sgtool.batch.scheduler import RayMissingError, connect, import_ray
+
     try:
-        import ray  # noqa: F401
-    except ImportError:
+        import_ray(local=True)  # before any `import ray`: the local instance stays on loopback
+    except RayMissingError:
         if os.environ.get("CI"):
             pytest.fail("ray is not installed in CI; `make setup` installs the ray extra")
         pytest.skip("ray is not installed (pip install -e '.[ray]')")
-    from sgtool.batch.scheduler import connect
 
     conn = connect(None, num_cpus=2)
     assert conn.owned and conn.cpus == 2
