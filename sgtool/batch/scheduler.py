@@ -168,10 +168,10 @@ def run_jobs(
     if not specs:
         return []
     cpus = max(spec.cpus for spec in specs)
-    if conn.cpus and cpus > conn.cpus:
+    if conn.owned and cpus > conn.cpus:  # a cluster may autoscale: only the local one is fixed
         raise SgtoolError(
-            f"--cpus-per-run {cpus} is more than the {conn.cpus:g} CPUs of the Ray cluster; "
-            "lower it (no task could ever start)"
+            f"--cpus-per-run {cpus} is more than the {conn.cpus:g} CPUs of the local Ray "
+            "instance; lower it or raise --local-cpus (no task could ever start)"
         )
     board = ray.remote(num_cpus=0)(_Board).remote()
     remote = ray.remote(_task)
@@ -207,5 +207,8 @@ def run_jobs(
         ray.wait(list(pending), num_returns=len(pending), timeout=30)
         raise
     finally:
-        ray.kill(board)
+        try:
+            ray.kill(board)
+        except Exception:  # noqa: BLE001 - the cluster may already be gone (Ctrl-C)
+            log.debug("could not stop the progress actor", exc_info=True)
     return [r for r in results if r is not None]

@@ -6,6 +6,7 @@ them when it runs.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -139,6 +140,11 @@ def run_batch(
         raise ConfigError(f"--gpus-per-run must be >= 0, got {gpus_per_run}")
     if local_cpus is not None and (local_cpus < 1 or address is not None):
         raise ConfigError("--local-cpus takes N >= 1 and only without --address")
+    if address is None and cpus_per_run > (local := local_cpus or os.cpu_count() or 1):
+        raise ConfigError(
+            f"--cpus-per-run {cpus_per_run} is more than the {local} CPUs of the local Ray "
+            "instance; lower it (or raise --local-cpus)"
+        )
     build_config(recipe, list(overrides))  # recipe and --set typos: exit 2 before any work
     specs = make_specs(
         seqs, out, recipe=recipe, overrides=overrides, device=STATE.device,

@@ -129,6 +129,8 @@ def test_cli_bad_input_is_one_line_exit_2_before_any_work(monkeypatch, capsys, t
         ((str(tmp_path), "--recipe", "synthtic"), "unknown recipe 'synthtic'"),
         ((str(tmp_path), "--export", "obj"), "unknown format 'obj'"),
         ((str(tmp_path), "--cpus-per-run", "0"), "--cpus-per-run must be >= 1"),
+        ((str(tmp_path), "--cpus-per-run", "3", "--local-cpus", "2"), "more than the 2 CPUs"),
+        ((str(tmp_path), "--local-cpus", "2", "--address", "auto"), "only without --address"),
         (("--list", str(tmp_path / "none.txt")), "no such file"),
     ]:
         code, _, err = cli(monkeypatch, capsys, "batch", *args, "--out", str(out))
