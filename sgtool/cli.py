@@ -81,6 +81,7 @@ COMMAND_MODULES = (
     "objects",
     "query",
     "floorplan",
+    "batch",
 )
 
 app = typer.Typer(
