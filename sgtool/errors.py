@@ -66,6 +66,8 @@ def os_error_message(exc: OSError, path: str | os.PathLike | None = None) -> str
     }.get(exc.errno or -1)
     head = f"{where}: {reason}" if where is not None else reason
     return f"{head}; {hint}" if hint else head
+
+
 class BatchFailedError(SgtoolError):
     """Some sequences of `sgtool batch` failed (the others finished); exit code 1."""
 
