@@ -192,3 +192,40 @@ def test_run_alignment_recovers_a_rigid_offset(tmp_path):
     np.testing.assert_allclose(run_alignment(run, est, "trajectory"), np.linalg.inv(E), atol=5e-3)
     assert run_alignment(run, est, "none") is None
     assert run_alignment(run, c2w_gt, "first") is None  # already in the GT frame
+
+
+def test_unwritable_outputs_are_one_line_and_leave_the_run_intact(run_dir, tmp_path, monkeypatch,
+                                                                   capsys):  # fmt: skip
+    """--out under a file, --out naming a file, a full disk: exit 2, one `error:` line naming
+    the path, the run folder and the user's file untouched (export, compare, render, eval)."""
+    from sgtool import files
+
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("mine\n")
+    gt = write_mesh_ply(tmp_path / "gt.ply", corner_gt_mesh())
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
+    cases = {
+        "export_under_file": (["export", str(run_dir), "--out", str(blocker / "g.ply")],
+                              str(blocker)),
+        "colmap_onto_file": (["export", str(run_dir), "--format", "colmap", "--out",
+                              str(blocker)], "is a file"),
+        "render_under_file": (["render", str(run_dir), "--frame", "0", "--out",
+                               str(blocker / "v")], str(blocker)),
+        "compare_under_file": (["compare", str(gt), "--gt", str(gt), "--samples", "500",
+                                "--out", str(blocker / "c")], str(blocker)),
+    }  # fmt: skip
+    for name, (args, needle) in cases.items():
+        code, err = _main(monkeypatch, capsys, args)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (name, err)
+        assert needle in lines[0] and "Traceback" not in err, (name, lines[0])
+    assert blocker.read_text() == "mine\n"
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(files.os, "fsync", full)
+    code, err = _main(monkeypatch, capsys, ["export", str(run_dir), "--out", str(tmp_path / "x")])
+    assert code == 2 and "No space left on device" in err and str(tmp_path / "x") in err
+    assert not (tmp_path / "x").exists() or not list((tmp_path / "x").iterdir())
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
