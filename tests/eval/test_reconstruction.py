@@ -198,5 +198,15 @@ def test_synthetic_room_against_itself_per_class():
     present = set(np.unique(room.vertex_labels).tolist())
     assert {v["id"] for v in met["per_class"].values()} == present
     ious = sorted(v["iou"] for v in met["per_class"].values())
-    assert ious[0] > 90 and ious[2] == 100.0 and met["miou"] > 99
+    # the lamp's base (a share s of its area) coincides with the floor: which label a tie
+    # takes is up to Open3D's closest-point query (it changed between 0.19 and 0.20), so the
+    # bound is the worst case, every tie to the floor: IoU = (1 - s) / (1 + s)
+    tri = room.vertices[room.triangles]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    lamp = room.tri_labels == scene.CLASS_ID["lamp"]
+    share = area[lamp & (tri[:, :, 2].max(1) < 1e-6)].sum() / area[lamp].sum()
+    assert 0.05 < share < 0.15
+    assert met["per_class"]["lamp"]["iou"] == ious[0]
+    assert ious[0] >= 100 * (1 - share) / (1 + share) - 0.5  # sampling noise of 50k samples
+    assert ious[2] == 100.0 and met["miou"] > 99
     assert met["label_accuracy"] > 99
