@@ -26,12 +26,15 @@ How a new command should behave:
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
 #: set by the SIGINT handler: an exception that follows a Ctrl-C is the Ctrl-C (a C extension
 #: being imported turns it into e.g. "ImportError: initialization failed")
 _sigint_seen = False
+#: non-empty once a command ended with its own SystemExit(130) (its line already printed)
+_exit_reported: list[bool] = []
 
 
 def _on_sigint(signum: int, frame: object) -> None:
@@ -142,6 +145,10 @@ def _guard(callback: Any) -> Any:
     def guarded(*args: Any, **kwargs: Any) -> Any:
         try:
             return callback(*args, **kwargs)
+        except SystemExit as exc:
+            if exc.code == 130:  # the command said its own line (e.g. `view`)
+                _exit_reported.append(True)
+            raise
         except KeyboardInterrupt as exc:
             raise Interrupted() from exc
         except (Interrupted, SgtoolError):
@@ -182,6 +189,13 @@ except KeyboardInterrupt:
 
 def _fail(message: str, code: int) -> None:
     err_console.print(message, markup=False, highlight=False, soft_wrap=True)
+    if code == 130 and _sigint_seen:
+        # after a real Ctrl-C an extension's shutdown can re-deliver SIGINT and turn exit 130
+        # into death by signal (-2, seen with open3d loaded): the finally-blocks have run, so
+        # leave without interpreter finalisation
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
     sys.exit(code)
 
 
@@ -192,7 +206,11 @@ def main() -> None:
     ``typer.Exit(code)`` into ``sys.exit(code)``; everything else that escapes lands here."""
     try:
         app()
-    except SystemExit:
+    except SystemExit as exc:
+        # typer exits 130 silently on a Ctrl-C outside a command (while it builds the
+        # command tree or parses): say the one line there too
+        if exc.code == 130 and _sigint_seen and not _exit_reported:
+            _fail("interrupted", 130)
         raise
     except Interrupted as exc:
         _fail(str(exc), exc.exit_code)
