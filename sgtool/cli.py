@@ -18,7 +18,18 @@ from sgtool import __version__
 from sgtool.commands.common import STATE, err_console
 from sgtool.errors import SgtoolError
 
-COMMAND_MODULES = ("demo", "synth", "info", "slam", "export", "compare", "eval", "render", "bench")
+COMMAND_MODULES = (
+    "demo",
+    "synth",
+    "info",
+    "slam",
+    "export",
+    "compare",
+    "eval",
+    "render",
+    "bench",
+    "view",
+)
 
 app = typer.Typer(
     name="sgtool",
