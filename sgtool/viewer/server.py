@@ -121,6 +121,8 @@ class MapViewer:
     ) -> None:
         viser = _import_viser()
         check_port_free(host, port)
+        # browsers' speculative connections end handshakes early; websockets logs each one
+        logging.getLogger("websockets.server").setLevel(logging.CRITICAL)
         with _quiet():  # viser prints its own URL box; the CLI prints one line instead
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
         if port != 0 and self.server.get_port() != port:  # lost a race for the port

@@ -1,0 +1,133 @@
+"""The viewer in a real browser: headless Chromium (software WebGL) opens the page, the map is
+drawn, and real mouse clicks on the GUI switch to semantic colours and hide a class.
+
+The scene is the test room corner: a red floor (class "floor", class colour green) and a blue
+wall (class "wall", class colour light blue), seen from behind the cameras. Screenshots are
+kept in the test's tmp folder (and copied to $SGTOOL_VIEWER_SHOTS when that is set).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sgtool.run_folder import load_run
+from sgtool.viewer.scene import scene_from_run
+
+from ..export.make_run import corner_run
+
+pytest.importorskip("viser", reason="the viewer needs viser (pip install 'sgtool[viz]')")
+
+from sgtool.viewer import browser  # noqa: E402
+from sgtool.viewer.server import MapViewer  # noqa: E402
+
+if browser.find_chromium() is None:
+    pytest.skip("no chromium on PATH (scripts/system-deps.sh installs it)", allow_module_level=True)
+
+pytestmark = pytest.mark.slow
+
+WIDTH, HEIGHT = 900, 640
+
+
+def _centre(img: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
+    """[h, w, 3] int: the middle third of the canvas in both directions."""
+    x, y, w, h = rect
+    return img[y + h // 3 : y + 2 * h // 3, x + w // 3 : x + 2 * w // 3].astype(int)
+
+
+def _fractions(patch: np.ndarray) -> dict[str, float]:
+    r, g, b = patch[..., 0], patch[..., 1], patch[..., 2]
+    return {
+        "drawn": float((np.abs(patch - 255).max(-1) > 40).mean()),  # not the white background
+        "red": float(((r > g + 60) & (r > b + 60)).mean()),  # the floor's rgb (0.8, 0.2, 0.2)
+        "green": float(((g > r + 40) & (g > b + 40)).mean()),  # the floor's class colour
+    }
+
+
+def _shot_until(page, rect, ok, what: str, timeout_s: float = 150.0, keep: Path | None = None):
+    """Take screenshots until ``ok(fractions)``; returns (image, fractions)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        png = page.screenshot()
+        img = browser.decode_png(png)
+        fr = _fractions(_centre(img, rect))
+        if ok(fr):
+            if keep is not None:
+                keep.write_bytes(png)
+            return img, fr
+        if time.monotonic() > deadline:
+            (keep or Path("/dev/null")).write_bytes(png)
+            pytest.fail(f"{what}: not seen in {timeout_s:.0f} s (centre of the canvas: {fr})")
+        time.sleep(1.0)
+
+
+def _checkbox_of(label: str) -> str:
+    """JavaScript: the checkbox in the GUI row whose label text is ``label``."""
+    return (
+        "(() => { let p = [...document.querySelectorAll('*')].find(e => e.children.length === 0"
+        f" && e.textContent.trim() === {label!r});"
+        " while (p && !p.querySelector('input[type=checkbox]')) p = p.parentElement;"
+        " return p && p.querySelector('input[type=checkbox]'); })()"
+    )
+
+
+def test_the_map_is_drawn_and_gui_clicks_change_it(tmp_path):
+    run_dir, _ = corner_run(tmp_path / "run")
+    scene = scene_from_run(load_run(run_dir))
+    viewer = MapViewer(port=0)
+    try:
+        viewer.show(scene)
+        with browser.HeadlessChromium(WIDTH, HEIGHT, timeout_s=120) as page:
+            page.open(viewer.url)
+            page.wait_for("document.querySelector('canvas') !== null", 120)
+            page.wait_for("document.body.innerText.includes('Colour by')", 120)
+            browser.dismiss_notifications(page)  # "Software WebGL rendering detected"
+            rect = browser.canvas_rect(page)
+            assert rect[2] >= WIDTH // 2 and rect[3] >= HEIGHT // 2
+            assert viewer.num_clients() == 1
+
+            # 1. the map is drawn: the floor's red Gaussians fill most of the centre
+            _, rgb = _shot_until(
+                page, rect, lambda f: f["drawn"] > 0.5 and f["red"] > 0.3, "the map in rgb",
+                keep=tmp_path / "viewer_rgb.png",
+            )  # fmt: skip
+            assert rgb["green"] < 0.02
+
+            # 2. a real click on the dropdown, then on "semantic classes"
+            browser.click_element(
+                page,
+                "[...document.querySelectorAll('input')]"
+                ".find(e => e.type === 'text' && e.value === 'colour')",
+            )
+            browser.click_element(page, browser.by_text("[role=option]", "semantic classes"))
+            page.wait_for("[...document.querySelectorAll('input')]"
+                          ".some(e => e.value === 'semantic classes')")  # fmt: skip
+            assert viewer.color_mode == "semantic"  # the click reached the server's callback
+            _, sem = _shot_until(
+                page, rect, lambda f: f["green"] > 0.3 and f["red"] < 0.05,
+                "the floor in its class colour", keep=tmp_path / "viewer_semantic.png",
+            )  # fmt: skip
+            assert sem["drawn"] > 0.5
+
+            # 3. untick "floor": its Gaussians go, the centre turns mostly background
+            browser.click_element(page, _checkbox_of("floor"))
+            deadline = time.monotonic() + 30
+            while viewer.class_visible.get(0, True) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert viewer.class_visible == {0: False, 1: True}
+            _shot_until(
+                page, rect, lambda f: f["green"] < 0.02, "the floor hidden",
+                keep=tmp_path / "viewer_no_floor.png",
+            )  # fmt: skip
+    finally:
+        viewer.stop()
+        out = os.environ.get("SGTOOL_VIEWER_SHOTS")
+        if out:
+            Path(out).mkdir(parents=True, exist_ok=True)
+            for png in tmp_path.glob("viewer_*.png"):
+                shutil.copy(png, Path(out) / png.name)
