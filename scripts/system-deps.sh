@@ -1,15 +1,26 @@
 #!/usr/bin/env bash
-# System libraries sgtool needs that pip cannot install: open3d >= 0.20 links libusb-1.0.
+# System packages sgtool needs that pip cannot install:
+#   libusb-1.0  open3d >= 0.20 links it
+#   chromium    the viewer's browser test (tests/viewer/test_browser.py) drives it headless
 set -euo pipefail
-if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+missing=()
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  missing+=(libusb-1.0-0)
+fi
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+  # fonts-dejavu-core: the GUI text in the screenshots
+  missing+=(chromium fonts-dejavu-core)
+fi
+if [ ${#missing[@]} -eq 0 ]; then
   exit 0
 fi
 if command -v apt-get >/dev/null 2>&1; then
   SUDO=""
   [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-  echo "installing libusb-1.0-0 (needed by open3d) with apt-get"
+  echo "installing ${missing[*]} with apt-get (libusb for open3d, chromium for the viewer test)"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
 else
-  echo "warning: libusb-1.0 not found; open3d may fail to import. Install it with your package manager." >&2
+  echo "warning: missing ${missing[*]}; install them with your package manager" \
+    "(open3d may fail to import without libusb; the viewer's browser test skips without chromium)." >&2
 fi
