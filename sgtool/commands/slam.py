@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -13,6 +14,7 @@ from sgtool.commands.common import STATE, console, err_console, resolve_device
 
 PANEL_RUN = "Run"
 PANEL_CFG = "Configuration"
+PANEL_VIEW = "Live viewer"
 
 SUMMARY_KEYS = (
     ("frames", "frames", "{:d}"),
@@ -71,9 +73,11 @@ def run_slam(
     checkpoint: dict | None = None,
     semantics_explicit: bool = False,
     quiet: bool = False,
+    frame_hook: Callable[[Any, Any], None] | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     """Open the sequence, run the pipeline with a progress bar, write the run folder.
 
+    ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer).
     Returns (run folder, public metrics)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
@@ -130,6 +134,8 @@ def run_slam(
                 bar.update(task, completed=p.next_frame, info=info)
                 for w in st.warnings:
                     bar.console.print(f"warning: {w}", markup=False, highlight=False)
+                if frame_hook is not None:
+                    frame_hook(p, st)
 
             pipe.run(out, on_frame=on_frame)
     except KeyboardInterrupt:
@@ -231,6 +237,27 @@ def slam(
             "--json", help="Print metrics.json instead of a table.", rich_help_panel=PANEL_RUN
         ),
     ] = False,
+    view: Annotated[
+        bool,
+        typer.Option(
+            "--view",
+            help="Show the map live in a browser (viser); it stays up after the run until Ctrl-C.",
+            rich_help_panel=PANEL_VIEW,
+        ),
+    ] = False,
+    host: Annotated[
+        str, typer.Option(help="Viewer interface (with --view).", rich_help_panel=PANEL_VIEW)
+    ] = "127.0.0.1",
+    port: Annotated[
+        int, typer.Option(help="Viewer TCP port (with --view).", rich_help_panel=PANEL_VIEW)
+    ] = 8080,
+    view_every: Annotated[
+        int,
+        typer.Option(
+            help="Redraw the map every N frames (the pose moves every frame).",
+            rich_help_panel=PANEL_VIEW,
+        ),
+    ] = 10,
 ) -> None:
     """Track and map SEQ into a semantic Gaussian map; writes the run folder (docs/outputs.md)."""
     from sgtool.errors import ConfigError
@@ -256,14 +283,55 @@ def slam(
         seed=seed,
         base=ck["config"] if ck else None,
     )
-    run_dir, metrics = run_slam(
-        seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
-        semantics_explicit=semantics is not None,
-    )  # fmt: skip
+    live = start_live_view(host, port, view_every) if view else None
+    try:
+        run_dir, metrics = run_slam(
+            seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
+            semantics_explicit=semantics is not None, frame_hook=live,
+        )  # fmt: skip
+    except BaseException:
+        if live is not None:
+            live.viewer.stop()
+        raise
     if json_out:
         console.print_json(json.dumps(metrics))
     else:
         print_summary(metrics, run_dir)
+    if live is not None:
+        linger(live, run_dir)
+
+
+def start_live_view(host: str, port: int, every: int):
+    """Start the viewer for ``--view`` and print its URL; returns the per-frame hook."""
+    from sgtool.errors import ConfigError
+    from sgtool.viewer.live import LiveView
+    from sgtool.viewer.server import MapViewer
+
+    if every < 1:
+        raise ConfigError(f"--view-every must be at least 1, got {every}")
+    viewer = MapViewer(host, port, title="sgtool slam (live)")
+    err_console.print(f"live viewer at {viewer.url}", markup=False, highlight=False)
+    return LiveView(viewer, every)
+
+
+def linger(live, run_dir: Path) -> None:
+    """Keep the live viewer up after the run until Ctrl-C (then exit 0: the run is done)."""
+    from sgtool.commands.view import serve_forever
+
+    err_console.print(
+        f"run finished ({live.updates} viewer redraws, {live.seconds:.2f} s in the viewer); "
+        f"the viewer stays at {live.viewer.url} (Ctrl-C to stop; later: sgtool view {run_dir})",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
+    try:
+        serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        live.viewer.stop()
+    err_console.print("viewer stopped", markup=False)
 
 
 def register(app: typer.Typer) -> None:
