@@ -139,6 +139,7 @@ class MapViewer:
         self._splat_nodes: dict[int, object] = {}
         self._layer_nodes: dict[str, object] = {}
         self._current = None
+        self._scale: float | None = None
         self._class_boxes: dict[int, object] = {}
         self._layer_boxes: dict[str, object] = {}
         self._frustum_names: set[str] = set()
@@ -304,9 +305,13 @@ class MapViewer:
         return node
 
     def _frustum_scale(self) -> float:
-        assert self.scene is not None
-        _, size = self.scene.centre_and_extent()
-        return float(np.clip(0.03 * size, 0.01, 0.5))
+        """Frustum size in metres: 3 % of the first scene's extent (fixed afterwards, so live
+        redraws neither recompute it nor make the cameras jump)."""
+        if self._scale is None:
+            assert self.scene is not None
+            _, size = self.scene.centre_and_extent()
+            self._scale = float(np.clip(0.03 * size, 0.01, 0.5))
+        return self._scale
 
     def _draw_trajectory(self, traj: Trajectory) -> None:
         assert self.scene is not None
