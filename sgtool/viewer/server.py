@@ -91,11 +91,14 @@ def _import_viser():
     return viser
 
 
-def fly_to(camera, c2w: np.ndarray) -> None:
-    """Move a viser client camera to the pose ``c2w`` [4, 4] (OpenCV axes, like viser's)."""
+def fly_to(camera, c2w: np.ndarray, fov_y: float | None = None) -> None:
+    """Move a viser client camera to the pose ``c2w`` [4, 4] (OpenCV axes, like viser's) and,
+    when given, to the vertical field of view ``fov_y`` (radians): the view through it."""
     wxyz, position = c2w_to_wxyz_position(c2w)
     camera.wxyz = wxyz
     camera.position = position
+    if fov_y is not None:
+        camera.fov = float(fov_y)
 
 
 class MapViewer:
@@ -353,9 +356,11 @@ class MapViewer:
         self._frustum_names |= names
 
     def _on_frustum_click(self, c2w: np.ndarray) -> Callable:
+        fov = self.scene.fov_y if self.scene is not None else None
+
         def cb(event) -> None:
             if event.client is not None:
-                fly_to(event.client.camera, c2w)
+                fly_to(event.client.camera, c2w, fov)
 
         return cb
 

@@ -1,5 +1,6 @@
 """The viewer in a real browser: headless Chromium (software WebGL) opens the page, the map is
-drawn, and real mouse clicks on the GUI switch to semantic colours and hide a class.
+drawn, and real mouse clicks switch to semantic colours, hide a class and, on a camera frustum,
+move the view to that camera.
 
 The scene is the test room corner: a red floor (class "floor", class colour green) and a blue
 wall (class "wall", class colour light blue), seen from behind the cameras. Screenshots are
@@ -15,9 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from sgtool.geometry.se3 import quaternion_to_matrix
 from sgtool.run_folder import load_run
-from sgtool.viewer.scene import scene_from_run
+from sgtool.viewer.scene import c2w_to_wxyz_position, scene_from_run
 
 from ..export.make_run import corner_run
 
@@ -40,9 +43,10 @@ def _centre(img: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
     return img[y + h // 3 : y + 2 * h // 3, x + w // 3 : x + 2 * w // 3].astype(int)
 
 
-def _fractions(patch: np.ndarray) -> dict[str, float]:
+def _fractions(patch: np.ndarray) -> dict:
     r, g, b = patch[..., 0], patch[..., 1], patch[..., 2]
     return {
+        "img": patch,
         "drawn": float((np.abs(patch - 255).max(-1) > 40).mean()),  # not the white background
         "red": float(((r > g + 60) & (r > b + 60)).mean()),  # the floor's rgb (0.8, 0.2, 0.2)
         "green": float(((g > r + 40) & (g > b + 40)).mean()),  # the floor's class colour
@@ -64,6 +68,24 @@ def _shot_until(page, rect, ok, what: str, timeout_s: float = 150.0, keep: Path 
             (keep or Path("/dev/null")).write_bytes(png)
             pytest.fail(f"{what}: not seen in {timeout_s:.0f} s (centre of the canvas: {fr})")
         time.sleep(1.0)
+
+
+def _frustum_points(camera, rect, c2w: np.ndarray, viewer) -> list[tuple[float, float]]:
+    """Viewport pixels on the wireframe of the frustum drawn at ``c2w`` (the midpoints of its
+    image-plane rectangle's edges, as viser builds it), seen by the browser's ``camera``."""
+    fov, aspect = viewer.scene.fov_y, viewer.scene.aspect
+    y = np.tan(fov / 2)
+    x, z = y * aspect, 1.0
+    vs = np.cbrt(x * y * z / 3.0)
+    s = viewer._frustum_scale() * 1.3  # keyframes are drawn 1.3x larger
+    x, y, z = x / vs * s, y / vs * s, z / vs * s
+    local = np.array([[0, -y, z], [0, y, z], [-x, 0, z], [x, 0, z]])
+    world = local @ c2w[:3, :3].T + c2w[:3, 3]
+    r_wc = quaternion_to_matrix(torch.tensor(np.asarray(camera.wxyz))).numpy()
+    pc = (world - camera.position) @ r_wc  # into the browser camera (OpenCV axes)
+    rx, ry, w, h = rect
+    f = (h / 2) / np.tan(camera.fov / 2)
+    return [(rx + w / 2 + f * p[0] / p[2], ry + h / 2 + f * p[1] / p[2]) for p in pc if p[2] > 0]
 
 
 def _checkbox_of(label: str) -> str:
@@ -120,9 +142,26 @@ def test_the_map_is_drawn_and_gui_clicks_change_it(tmp_path):
             while viewer.class_visible.get(0, True) and time.monotonic() < deadline:
                 time.sleep(0.2)
             assert viewer.class_visible == {0: False, 1: True}
-            _shot_until(
+            hidden, _ = _shot_until(
                 page, rect, lambda f: f["green"] < 0.02, "the floor hidden",
                 keep=tmp_path / "viewer_no_floor.png",
+            )  # fmt: skip
+
+            # 4. click the middle camera's frustum: the view moves to that camera
+            client = next(iter(viewer.server.get_clients().values()))
+            target = scene.trajectories[0].c2w[0]
+            for xy in _frustum_points(client.camera, rect, target, viewer):
+                page.click(*xy)
+                time.sleep(1.0)
+                if np.linalg.norm(client.camera.position - target[:3, 3]) < 1e-3:
+                    break
+            else:
+                pytest.fail("no click on the frustum of camera 0 moved the view there")
+            wxyz, _ = c2w_to_wxyz_position(target)
+            assert abs(float(np.dot(client.camera.wxyz, wxyz))) == pytest.approx(1.0, abs=1e-4)
+            _shot_until(
+                page, rect, lambda f: np.abs(f["img"] - _centre(hidden, rect)).mean() > 20,
+                "the view through camera 0", keep=tmp_path / "viewer_camera0.png",
             )  # fmt: skip
     finally:
         viewer.stop()

@@ -54,6 +54,8 @@ def test_view_serves_the_page_and_ctrl_c_exits_130(run_dir):
         stderr=subprocess.PIPE,
         stdin=subprocess.DEVNULL,
         text=True,
+        # a shell's background job (CI may be one) ignores SIGINT, and children inherit that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         line = proc.stdout.readline()  # printed once the server is up

@@ -91,15 +91,17 @@ def test_gui_callbacks_switch_colours_and_hide_classes(viewer, scene):
 def test_clicking_a_frustum_flies_the_camera_there(viewer, scene):
     viewer.show(scene)
     c2w = scene.trajectories[0].c2w[1]
-    cam = SimpleNamespace(wxyz=None, position=None)
+    cam = SimpleNamespace(wxyz=None, position=None, fov=None)
     viewer._on_frustum_click(c2w)(SimpleNamespace(client=SimpleNamespace(camera=cam)))
     wxyz, pos = c2w_to_wxyz_position(c2w)
     np.testing.assert_allclose(cam.wxyz, wxyz)
     np.testing.assert_allclose(cam.position, pos)
+    assert cam.fov == pytest.approx(2 * np.arctan(60 / 125.0))  # the run camera's vertical fov
     viewer._on_frustum_click(c2w)(SimpleNamespace(client=None))  # no client: nothing to move
-    other = SimpleNamespace(wxyz=None, position=None)
+    other = SimpleNamespace(wxyz=None, position=None, fov=0.5)
     fly_to(other, np.eye(4))
     np.testing.assert_allclose(other.wxyz, [1, 0, 0, 0])
+    assert other.fov == 0.5  # unchanged without a field of view
 
 
 def test_a_port_in_use_is_an_error_naming_it():
