@@ -85,6 +85,7 @@ COMMAND_MODULES = (
     "query",
     "floorplan",
     "batch",
+    "view",
 )
 
 app = typer.Typer(
