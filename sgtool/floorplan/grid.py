@@ -25,11 +25,12 @@ class Grid:
 
     @classmethod
     def around(cls, xy: np.ndarray, resolution: float, margin_cells: int = 2) -> Grid:
-        """The grid covering ``xy`` [N, 2] plus a margin, origin on a multiple of resolution."""
-        lo = np.floor(xy.min(0) / resolution) - margin_cells
-        hi = np.floor(xy.max(0) / resolution) + margin_cells + 1
-        w, h = (hi - lo).astype(int)
-        return cls((float(lo[0] * resolution), float(lo[1] * resolution)), resolution, w, h)
+        """The grid covering ``xy`` [N, 2] plus ``margin_cells``; it starts half a cell
+        outside the margin, so the outermost points (usually a wall) lie mid-cell rather than
+        on a cell border, where a millimetre of noise would split them over two cells."""
+        origin = xy.min(0) - (margin_cells + 0.5) * resolution
+        w, h = (np.floor((xy.max(0) - origin) / resolution) + margin_cells + 1).astype(int)
+        return cls((float(origin[0]), float(origin[1])), resolution, int(w), int(h))
 
     @property
     def shape(self) -> tuple[int, int]:

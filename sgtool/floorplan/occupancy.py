@@ -2,12 +2,15 @@
 
 1. Surface points: the map is rendered at the run's frames (estimated poses, at most
    ``max_views`` of them, at the run's resolution): pixels with silhouette > 0.5 give a point
-   at the normalised depth D / S and a label (classifier of the rendered feature E / S).
-   With ``occupied_from = "gaussians"`` the occupied cells come from the Gaussian centres
+   at the normalised depth D / S and a label (classifier of the rendered feature E / S);
+   pixels at depth edges (a 4-neighbour more than ``edge_jump`` x the depth away) are
+   dropped: they blend foreground and background ("flying pixels"). With
+   ``occupied_from = "gaussians"`` the occupied cells come from the Gaussian centres
    (opacity >= ``min_opacity``) and their classifier labels instead.
 2. Floor height: the median z of the points labelled ``floor`` (else the 2nd percentile of
    all points' z). ``band`` is measured from it.
-3. Occupied: a cell holding at least ``min_hits`` points with z in the band.
+3. Occupied: a cell holding at least ``min_hits`` points with z in the band (points labelled
+   ``floor`` do not count: they are blends at the floor's edges).
    Free: not occupied, and crossed by a camera ray (every ``ray_stride``-th pixel, sampled
    every resolution / 2 from the camera to one cell short of the surface, below the band's
    top) or holding points below the band (observed floor). Unknown: the rest.
@@ -41,6 +44,7 @@ class FloorplanOptions:
     min_opacity: float = 0.1  # Gaussians below this opacity are ignored
     max_views: int = 100  # frames rendered (evenly spread over the run)
     ray_stride: int = 2  # every n-th pixel row and column casts a free-space ray
+    edge_jump: float = 0.05  # drop pixels whose depth jumps by more than this share to a neighbour
     backend: str = "auto"  # render backend
 
     def check(self) -> None:
@@ -111,7 +115,7 @@ def render_surface(run: Run, options: FloorplanOptions, device: str = "cpu") -> 
             sil = out.silhouette
             keep = (sil > 0.5).cpu().numpy()
             depth = (out.depth / sil.clamp_min(1e-6)).cpu().numpy().astype(np.float64)
-            keep &= depth > 0
+            keep &= (depth > 0) & ~depth_edges(depth, options.edge_jump)
             if clf is not None:
                 e = out.features / sil.clamp_min(1e-6)[..., None]
                 lab = clf(e.float()).argmax(-1).cpu().numpy()
@@ -128,6 +132,17 @@ def render_surface(run: Run, options: FloorplanOptions, device: str = "cpu") -> 
     return SurfacePoints(
         cat(pts, 3), cat(labs, 0).astype(np.int64).reshape(-1), cat(ro, 3), cat(re, 3)
     )
+
+
+def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
+    """[H, W] bool: pixels whose depth differs from a 4-neighbour's by more than ``jump`` x
+    their depth (mixed foreground / background pixels at silhouettes: "flying pixels")."""
+    d = np.pad(depth, 1, mode="edge")
+    c = d[1:-1, 1:-1]
+    diff = np.zeros_like(c)
+    for n in (d[:-2, 1:-1], d[2:, 1:-1], d[1:-1, :-2], d[1:-1, 2:]):
+        diff = np.maximum(diff, np.where(n > 0, np.abs(n - c), 0.0))
+    return diff > jump * c
 
 
 def gaussian_points(run: Run, min_opacity: float) -> tuple[np.ndarray, np.ndarray]:
@@ -209,7 +224,10 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
         )
     grid = Grid.around(np.concatenate([pts[:, :2], g_pts[:, :2]]), options.resolution)
     rows, cols, inside = grid.cells(pts[:, :2])
-    in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi)
+    names = [n.lower() for n in (run.class_names or [])]
+    floor_id = names.index("floor") if "floor" in names and run.classifier is not None else -1
+    # points labelled floor never block (they are blends at the floor's edges)
+    in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
     below = inside & (pts[:, 2] < lo)
     hits = np.zeros(grid.shape, dtype=np.int64)
     np.add.at(hits, (rows[in_band], cols[in_band]), 1)
@@ -223,10 +241,6 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
     codes[occupied] = CODE_OCCUPIED
     sem_occ = _majority(rows[in_band], cols[in_band], lab[in_band], grid.shape)
     sem_free = _majority(rows[below], cols[below], lab[below], grid.shape)
-    names = [n.lower() for n in (run.class_names or [])]
-    floor_id = names.index("floor") if "floor" in names else -1
-    if run.classifier is None:
-        floor_id = -1
     semantic = np.full(grid.shape, -1, dtype=np.int64)
     semantic[free] = np.where(sem_free[free] >= 0, sem_free[free], floor_id)
     semantic[occupied] = sem_occ[occupied]

@@ -1,0 +1,87 @@
+"""`sgtool floorplan` on the built room of tests/objects/make_room.py."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sgtool.cli import app
+from sgtool.floorplan.rosmap import CODE_FREE, CODE_OCCUPIED, CODE_UNKNOWN, read_ros_map
+
+from ..objects.make_room import ROOM, room_run
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    base = tmp_path_factory.mktemp("fp")
+    return room_run(base / "run", with_gt=base / "scene")
+
+
+def _cell(m, x, y):
+    i = int(np.floor((x - m.origin[0]) / m.resolution))
+    j = int(np.floor((y - m.origin[1]) / m.resolution))
+    return m.codes[m.codes.shape[0] - 1 - j, i]
+
+
+def test_floorplan_files_layers_and_score(room):
+    res = CliRunner().invoke(app, ["floorplan", str(room.run_dir), "--resolution", "0.05"])
+    assert res.exit_code == 0, res.output
+    folder = room.run_dir / "floorplan"
+    m = read_ros_map(folder / "map.yaml")
+    assert m.resolution == pytest.approx(0.05)
+    # walls and furniture occupied, the open middle free, beyond the walls unknown
+    assert _cell(m, 0.01, 1.5) == CODE_OCCUPIED and _cell(m, 2.99, 1.5) == CODE_OCCUPIED
+    assert _cell(m, 0.7, 0.7) == CODE_OCCUPIED and _cell(m, 1.5, 2.1) == CODE_OCCUPIED
+    assert _cell(m, 1.5, 1.3) == CODE_FREE and _cell(m, 1.2, 0.9) == CODE_FREE
+    assert _cell(m, -0.06, 1.5) == CODE_UNKNOWN and _cell(m, 1.5, 3.07) == CODE_UNKNOWN
+    sem = np.load(folder / "semantic.npy")
+    assert sem.shape == m.codes.shape and sem.dtype == np.int64
+    assert np.all(sem[m.codes == CODE_UNKNOWN] == -1)
+    rows, cols = np.nonzero(m.codes == CODE_OCCUPIED)
+    assert set(np.unique(sem[rows, cols])) == {1, 3, 4}  # wall, chair, table
+    assert (sem[m.codes == CODE_FREE] == 0).mean() > 0.95  # floor (wall bases aside)
+    png = (folder / "semantic.png").read_bytes()
+    assert png.startswith(b"\x89PNG")
+    meta = json.loads((folder / "floorplan.json").read_text())
+    assert meta["floor_z_m"] == pytest.approx(0.0, abs=0.01)
+    res = CliRunner().invoke(
+        app,
+        [
+            "floorplan",
+            str(room.run_dir),
+            "--gt",
+            str(room.run_dir.parent / "scene/mesh.ply"),
+            "--json",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    score = json.loads(res.output.strip().splitlines()[-1])
+    assert set(score) == {"occupancy_iou", "cells", "resolution_m"}
+    assert score["occupancy_iou"] > 0.85 and score["resolution_m"] == 0.05
+    # the room's wall cells alone: 4 walls of 3 m at 5 cm, so at least ~240 occupied cells
+    assert score["cells"] > 4 * ROOM[0] / 0.05
+
+
+def test_height_band_without_gaussians_is_a_one_line_error(room, monkeypatch, capsys):
+    from sgtool.cli import main
+
+    before = sorted(p.name for p in room.run_dir.iterdir())
+    monkeypatch.setattr(
+        sys, "argv", ["sgtool", "floorplan", str(room.run_dir), "--height-band", "2.5,3.0"]
+    )
+    with pytest.raises(SystemExit) as exc:
+        main()
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith("error: ") and "no Gaussians" in err
+    assert len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in room.run_dir.iterdir()) == before
+    monkeypatch.setattr(
+        sys, "argv", ["sgtool", "floorplan", str(room.run_dir), "--height-band", "1"]
+    )
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code == 2 and "--height-band" in capsys.readouterr().err
