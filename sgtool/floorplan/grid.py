@@ -28,7 +28,8 @@ class Grid:
         """The grid covering ``xy`` [N, 2] plus ``margin_cells``; it starts half a cell
         outside the margin, so the outermost points (usually a wall) lie mid-cell rather than
         on a cell border, where a millimetre of noise would split them over two cells."""
-        origin = xy.min(0) - (margin_cells + 0.5) * resolution
+        # rounded to the micrometre that map.yaml carries, so the files agree exactly
+        origin = np.round(xy.min(0) - (margin_cells + 0.5) * resolution, 6)
         w, h = (np.floor((xy.max(0) - origin) / resolution) + margin_cells + 1).astype(int)
         return cls((float(origin[0]), float(origin[1])), resolution, int(w), int(h))
 

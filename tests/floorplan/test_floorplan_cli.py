@@ -28,8 +28,15 @@ def _cell(m, x, y):
 
 
 def test_floorplan_files_layers_and_score(room):
-    res = CliRunner().invoke(app, ["floorplan", str(room.run_dir), "--resolution", "0.05"])
+    gt = room.run_dir.parent / "scene" / "mesh.ply"
+    args = ["floorplan", str(room.run_dir), "--resolution", "0.05", "--gt", str(gt), "--json"]
+    res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
+    score = json.loads(res.output.strip().splitlines()[-1])
+    assert set(score) == {"occupancy_iou", "cells", "resolution_m"}
+    assert score["occupancy_iou"] > 0.9 and score["resolution_m"] == 0.05
+    # the walls alone: 4 walls of 3 m at 5 cm, so at least 240 occupied cells
+    assert score["cells"] > 4 * ROOM[0] / 0.05
     folder = room.run_dir / "floorplan"
     m = read_ros_map(folder / "map.yaml")
     assert m.resolution == pytest.approx(0.05)
@@ -44,26 +51,10 @@ def test_floorplan_files_layers_and_score(room):
     rows, cols = np.nonzero(m.codes == CODE_OCCUPIED)
     assert set(np.unique(sem[rows, cols])) == {1, 3, 4}  # wall, chair, table
     assert (sem[m.codes == CODE_FREE] == 0).mean() > 0.95  # floor (wall bases aside)
-    png = (folder / "semantic.png").read_bytes()
-    assert png.startswith(b"\x89PNG")
+    assert (folder / "semantic.png").read_bytes().startswith(b"\x89PNG")
     meta = json.loads((folder / "floorplan.json").read_text())
     assert meta["floor_z_m"] == pytest.approx(0.0, abs=0.01)
-    res = CliRunner().invoke(
-        app,
-        [
-            "floorplan",
-            str(room.run_dir),
-            "--gt",
-            str(room.run_dir.parent / "scene/mesh.ply"),
-            "--json",
-        ],
-    )
-    assert res.exit_code == 0, res.output
-    score = json.loads(res.output.strip().splitlines()[-1])
-    assert set(score) == {"occupancy_iou", "cells", "resolution_m"}
-    assert score["occupancy_iou"] > 0.85 and score["resolution_m"] == 0.05
-    # the room's wall cells alone: 4 walls of 3 m at 5 cm, so at least ~240 occupied cells
-    assert score["cells"] > 4 * ROOM[0] / 0.05
+    assert meta["origin"] == pytest.approx(list(m.origin[:2]))
 
 
 def test_height_band_without_gaussians_is_a_one_line_error(room, monkeypatch, capsys):
