@@ -59,7 +59,7 @@ def floorplan(
     if mesh is not None:
         from sgtool.floorplan.scoring import occupancy_iou
 
-        score = occupancy_iou(plan, mesh)
+        score = occupancy_iou(plan, mesh, camera=loaded.camera, c2w=_gt_poses(loaded))
     if json_out:
         if score is not None:
             keys = ("occupancy_iou", "cells", "resolution_m")
@@ -81,9 +81,18 @@ def floorplan(
     if score is not None:
         console.print(
             f"occupancy IoU vs {gt}: {100 * score['occupancy_iou']:.1f} % over "
-            f"{score['cells']} cells",
+            f"{score['cells']} cells the run observed "
+            f"({100 * score['occupancy_iou_whole']:.1f} % against the whole GT slice)",
             markup=False,
         )
+
+
+def _gt_poses(loaded):
+    """RUN/trajectory_gt.txt when present (GT poses see the GT mesh), else the estimates."""
+    from sgtool.run_folder import read_tum_trajectory
+
+    path = loaded.path / "trajectory_gt.txt"
+    return read_tum_trajectory(path)[1] if path.is_file() else loaded.c2w
 
 
 def register(app: typer.Typer) -> None:

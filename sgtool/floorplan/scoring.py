@@ -3,7 +3,10 @@
 The GT mesh is sampled uniformly over its area (``SAMPLES_PER_CELL`` samples per cell area,
 seeded); its floor is the 2nd percentile of the sample heights; a cell is GT-occupied when a
 sample with height in the same band (above the GT floor) falls in it. Both sets live on the
-floor plan's lattice (GT cells outside the plan's grid count as missed).
+floor plan's lattice (GT cells outside the plan's grid count as missed). With the run's
+camera and poses given, G keeps only the cells with a sample the run observed (in some view's
+image, not occluded: :func:`sgtool.objects.visibility.observed_mask`), as the object scores
+keep only the objects the run saw; ``whole`` is the IoU against every GT cell.
 
     occupancy_iou  |P and G| / |P or G| over occupied cells P (plan) and G (GT), 0..1
     cells          |P or G|
@@ -20,8 +23,11 @@ from sgtool.floorplan.rosmap import CODE_OCCUPIED
 SAMPLES_PER_CELL = 16
 
 
-def gt_occupied_keys(mesh: MeshData, plan: Floorplan, seed: int = 0) -> tuple[np.ndarray, float]:
-    """Unique lattice (i, j) [K, 2] of GT-occupied cells, and the GT floor height (metres)."""
+def gt_occupied_keys(
+    mesh: MeshData, plan: Floorplan, seed: int = 0, camera=None, c2w=None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Unique lattice (i, j) [K, 2] of GT-occupied cells, [K] bool observed by the views
+    ``c2w`` (all True without them), and the GT floor height (metres)."""
     from sgtool.eval.reconstruction import sample_surface
     from sgtool.export.meshio import triangle_areas
 
@@ -31,23 +37,43 @@ def gt_occupied_keys(mesh: MeshData, plan: Floorplan, seed: int = 0) -> tuple[np
     floor_z = float(np.percentile(pts[:, 2], 2))
     lo, hi = floor_z + plan.band[0], floor_z + plan.band[1]
     sel = pts[(pts[:, 2] >= lo) & (pts[:, 2] <= hi)]
-    return np.unique(plan.grid.lattice_keys(sel[:, :2]), axis=0), floor_z
+    keys, inv = np.unique(plan.grid.lattice_keys(sel[:, :2]), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    observed = np.ones(len(keys), dtype=bool)
+    if camera is not None and c2w is not None:
+        from sgtool.objects.visibility import observed_mask
+
+        # up to 4 samples per cell are tested
+        order = np.argsort(inv, kind="stable")
+        first = np.searchsorted(inv[order], np.arange(len(keys)))
+        rank = np.arange(len(order)) - first[inv[order]]
+        test = order[rank < 4]
+        seen = observed_mask(sel[test], mesh, camera, c2w)
+        observed = np.zeros(len(keys), dtype=bool)
+        observed[inv[test[seen]]] = True
+    return keys, observed, floor_z
 
 
-def occupancy_iou(plan: Floorplan, mesh: MeshData, seed: int = 0) -> dict:
-    """``{"occupancy_iou", "cells", "resolution_m"}`` (plus the counts behind them)."""
+def occupancy_iou(plan: Floorplan, mesh: MeshData, seed: int = 0, camera=None, c2w=None) -> dict:
+    """``{"occupancy_iou", "cells", "resolution_m"}`` (plus the counts behind them and
+    ``occupancy_iou_whole``, against every GT cell, observed or not)."""
     g = plan.grid
-    gt_keys, gt_floor = gt_occupied_keys(mesh, plan, seed)
+    gt_keys, observed, gt_floor = gt_occupied_keys(mesh, plan, seed, camera, c2w)
     rows, cols = np.nonzero(plan.codes == CODE_OCCUPIED)
     pred_keys = np.stack([cols, g.height - 1 - rows], 1)
     enc = lambda k: k[:, 0] * (1 << 32) + k[:, 1]  # noqa: E731
-    p, q = set(enc(pred_keys).tolist()), set(enc(gt_keys).tolist())
+    p = set(enc(pred_keys).tolist())
+    q = set(enc(gt_keys[observed]).tolist())
+    q_all = set(enc(gt_keys).tolist())
     inter, union = len(p & q), len(p | q)
+    whole = len(p | q_all)
     return {
         "occupancy_iou": inter / union if union else float("nan"),
         "cells": union,
         "resolution_m": g.resolution,
+        "occupancy_iou_whole": len(p & q_all) / whole if whole else float("nan"),
         "predicted_occupied": len(p),
         "gt_occupied": len(q),
+        "gt_occupied_whole": len(q_all),
         "gt_floor_z": gt_floor,
     }

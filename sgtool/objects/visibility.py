@@ -49,17 +49,15 @@ def surface_samples(
     return np.einsum("nk,nkc->nc", w, v[pick])
 
 
-def observed_fractions(
-    objects: list[ObjectInstance],
+def observed_mask(
+    points: np.ndarray,  # [S, 3] metres, on the surface of ``mesh``
     mesh: MeshData,
     camera: Camera,
     c2w: np.ndarray,  # [T, 4, 4]
-    *,
-    samples: int = SAMPLES,
     tol_m: float = TOL_M,
-    seed: int = 0,
 ) -> np.ndarray:
-    """[G] share (0..1) of each object's surface samples observed by the views ``c2w``."""
+    """[S] bool: the point is inside some view's image, in front of it, and the first surface
+    of ``mesh`` on the ray from that camera centre to it lies within ``tol_m`` of it."""
     import open3d as o3d
     import open3d.core as o3c
 
@@ -67,10 +65,7 @@ def observed_fractions(
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(to_open3d_tensor(mesh))
-    rng = np.random.default_rng(seed)
-    pts = [surface_samples(mesh, object_triangles(mesh, o), samples, rng) for o in objects]
-    owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(pts)]).astype(np.int64)
-    allp = np.concatenate(pts) if pts else np.zeros((0, 3))
+    allp = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     seen = np.zeros(len(allp), dtype=bool)
     for pose in np.asarray(c2w, dtype=np.float64).reshape(-1, 4, 4):
         w2c = np.linalg.inv(pose)
@@ -90,6 +85,25 @@ def observed_fractions(
         rays = np.concatenate([np.broadcast_to(origin, d.shape), d / dist[:, None]], 1)
         hit = scene.cast_rays(o3c.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
         seen[idx[hit >= dist - tol_m]] = True
+    return seen
+
+
+def observed_fractions(
+    objects: list[ObjectInstance],
+    mesh: MeshData,
+    camera: Camera,
+    c2w: np.ndarray,  # [T, 4, 4]
+    *,
+    samples: int = SAMPLES,
+    tol_m: float = TOL_M,
+    seed: int = 0,
+) -> np.ndarray:
+    """[G] share (0..1) of each object's surface samples observed by the views ``c2w``."""
+    rng = np.random.default_rng(seed)
+    pts = [surface_samples(mesh, object_triangles(mesh, o), samples, rng) for o in objects]
+    owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(pts)]).astype(np.int64)
+    allp = np.concatenate(pts) if pts else np.zeros((0, 3))
+    seen = observed_mask(allp, mesh, camera, c2w, tol_m)
     out = np.zeros(len(objects))
     for i in range(len(objects)):
         m = owner == i
