@@ -43,10 +43,9 @@ def _centre(img: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
     return img[y + h // 3 : y + 2 * h // 3, x + w // 3 : x + 2 * w // 3].astype(int)
 
 
-def _fractions(patch: np.ndarray) -> dict:
+def _fractions(patch: np.ndarray) -> dict[str, float]:
     r, g, b = patch[..., 0], patch[..., 1], patch[..., 2]
     return {
-        "img": patch,
         "drawn": float((np.abs(patch - 255).max(-1) > 40).mean()),  # not the white background
         "red": float(((r > g + 60) & (r > b + 60)).mean()),  # the floor's rgb (0.8, 0.2, 0.2)
         "green": float(((g > r + 40) & (g > b + 40)).mean()),  # the floor's class colour
@@ -159,10 +158,15 @@ def test_the_map_is_drawn_and_gui_clicks_change_it(tmp_path):
                 pytest.fail("no click on the frustum of camera 0 moved the view there")
             wxyz, _ = c2w_to_wxyz_position(target)
             assert abs(float(np.dot(client.camera.wxyz, wxyz))) == pytest.approx(1.0, abs=1e-4)
-            _shot_until(
-                page, rect, lambda f: np.abs(f["img"] - _centre(hidden, rect)).mean() > 20,
-                "the view through camera 0", keep=tmp_path / "viewer_camera0.png",
-            )  # fmt: skip
+            deadline = time.monotonic() + 150
+            while True:  # the picture changes: the wall now fills the top of the view
+                png = page.screenshot()
+                moved = np.abs(browser.decode_png(png).astype(int) - hidden).max(-1) > 40
+                if moved.mean() > 0.05:
+                    break
+                assert time.monotonic() < deadline, f"the view did not change ({moved.mean()})"
+                time.sleep(1.0)
+            (tmp_path / "viewer_camera0.png").write_bytes(png)
     finally:
         viewer.stop()
         out = os.environ.get("SGTOOL_VIEWER_SHOTS")
