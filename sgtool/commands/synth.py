@@ -22,6 +22,13 @@ def synth(
     novel: Annotated[
         int, typer.Option(help="Extra off-path views with ground truth, written to OUT/novel/.")
     ] = 0,
+    speed: Annotated[
+        float, typer.Option(help="Per-frame motion multiplier along the path (1 = default).")
+    ] = 1.0,
+    shake: Annotated[
+        float,
+        typer.Option(help="Hand-held jitter amplitude in metres (and shake / 1 m radians)."),
+    ] = 0.0,
     overwrite: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
 ) -> None:
     """Render a synthetic room (colour, depth, labels, poses, mesh); same seed, same bytes."""
@@ -32,7 +39,14 @@ def synth(
     from sgtool.synth import SynthConfig, write_scene
 
     cfg = SynthConfig(
-        frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel
+        frames=frames,
+        width=width,
+        height=height,
+        seed=seed,
+        depth_noise=depth_noise,
+        novel=novel,
+        speed=speed,
+        shake=shake,
     )
     cfg.check()
     t0 = time.perf_counter()

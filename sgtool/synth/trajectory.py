@@ -17,10 +17,20 @@ def look_rotation(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
     return np.stack([right, down, f], 1)
 
 
-def orbit_trajectory(room_size: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
+def orbit_trajectory(
+    room_size: np.ndarray, frames: int, seed: int = 0, speed: float = 1.0, shake: float = 0.0
+) -> np.ndarray:
     """A slow look-around: the camera circles the room centre (radius ~0.45 m, ~2 cm per
     frame) at eye height with a little bobbing, turning ~1.3 degrees per frame while pitching
     gently. Frame k's pose depends only on (seed, k), so longer paths extend shorter ones.
+
+    Args:
+        speed: the path is sampled at times ``speed x k``: 2 moves twice as far per frame
+            along the same curve (1 = the default path, bit for bit).
+        shake: hand-held jitter amplitude in metres: every frame's centre is moved by
+            ``shake x u`` and its orientation turned by ``shake / 1 m`` radians about an axis
+            ``v``, with u, v independent per frame from N(0, I) clipped to [-2, 2] per
+            component (seeded by ``(seed, k)``; 0 = off, no random draws).
 
     Returns:
         c2w: [frames, 4, 4] float64.
@@ -32,7 +42,7 @@ def orbit_trajectory(room_size: np.ndarray, frames: int, seed: int = 0) -> np.nd
     yaw_rate = np.deg2rad(rng.uniform(1.1, 1.5)) * rng.choice([-1.0, 1.0])
     ph = rng.uniform(0, 2 * np.pi, size=6)
     height = rng.uniform(1.3, 1.5)
-    k = np.arange(frames, dtype=np.float64)
+    k = np.arange(frames, dtype=np.float64) * speed
     pos = np.stack(
         [
             centre[0] + rx * np.cos(w_orbit * k + ph[0]),
@@ -48,6 +58,24 @@ def orbit_trajectory(room_size: np.ndarray, frames: int, seed: int = 0) -> np.nd
     for i in range(frames):
         out[i, :3, :3] = look_rotation(yaw[i], pitch[i], roll[i])
         out[i, :3, 3] = pos[i]
+    if shake > 0:
+        for i in range(frames):
+            out[i] = out[i] @ _jitter(seed, i, shake)
+    return out
+
+
+def _jitter(seed: int, k: int, shake: float) -> np.ndarray:
+    """[4, 4] hand-held jitter of frame ``k`` in the camera frame (see ``orbit_trajectory``)."""
+    r = np.random.default_rng([seed, 43, k])
+    u = np.clip(r.standard_normal(3), -2.0, 2.0) * shake  # metres
+    v = np.clip(r.standard_normal(3), -2.0, 2.0) * shake  # radians (shake / 1 m)
+    theta = float(np.linalg.norm(v))
+    out = np.eye(4)
+    if theta > 0:
+        a = v / theta
+        kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        out[:3, :3] = np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
+    out[:3, 3] = u
     return out
 
 

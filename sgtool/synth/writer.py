@@ -46,6 +46,8 @@ class SynthConfig:
     seed: int = 0  # scene layout, textures, trajectory and noise
     depth_noise: float = 0.0  # std of Gaussian depth noise in metres (0 = off)
     novel: int = 0  # extra off-path views written to OUT/novel/
+    speed: float = 1.0  # per-frame motion multiplier along the path (1 = the default path)
+    shake: float = 0.0  # hand-held jitter amplitude, metres (0 = off)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -56,6 +58,10 @@ class SynthConfig:
             raise ConfigError(f"--depth-noise must be >= 0 metres; got {self.depth_noise}")
         if self.novel < 0:
             raise ConfigError(f"--novel must be >= 0; got {self.novel}")
+        if not 0 < self.speed <= 20:
+            raise ConfigError(f"--speed must be in (0, 20]; got {self.speed}")
+        if not 0 <= self.shake <= 0.2:
+            raise ConfigError(f"--shake must be 0..0.2 metres; got {self.shake}")
 
 
 def synth_camera(width: int, height: int) -> Camera:
@@ -181,7 +187,7 @@ def write_scene(
     room = build_room(cfg.seed)
     renderer = RoomRenderer(room)
     camera = synth_camera(cfg.width, cfg.height)
-    poses = orbit_trajectory(room.size, cfg.frames, cfg.seed)
+    poses = orbit_trajectory(room.size, cfg.frames, cfg.seed, cfg.speed, cfg.shake)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         _write_views(tmp, renderer, camera, poses, cfg, 0, progress)

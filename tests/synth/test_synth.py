@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sgtool.data import open_sequence
+from sgtool.errors import ConfigError
 from sgtool.synth import CLASSES, SynthConfig, build_room, orbit_trajectory, write_scene
 
 
@@ -126,3 +127,54 @@ def test_trajectory_is_smooth_and_inside_the_room():
         assert np.linalg.det(r) == pytest.approx(1.0)
     # the first frames of a longer path are the shorter path
     np.testing.assert_allclose(orbit_trajectory(room.size, 10, seed=0), c2w[:10])
+
+
+def _steps(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame camera-centre steps (metres) and rotation angles (degrees)."""
+    step = np.linalg.norm(np.diff(c2w[:, :3, 3], axis=0), axis=1)
+    rel = np.einsum("nji,njk->nik", c2w[:-1, :3, :3], c2w[1:, :3, :3])
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    return step, np.degrees(np.arccos(cos))
+
+
+@pytest.mark.parametrize("speed", [0.5, 2.0, 3.0])
+def test_speed_scales_the_per_frame_motion(speed):
+    room = build_room(3)
+    base = orbit_trajectory(room.size, 100, seed=3)
+    fast = orbit_trajectory(room.size, 31, seed=3, speed=speed)
+    s1, a1 = _steps(base)
+    s2, a2 = _steps(fast)
+    # same curve sampled at speed x k: over short steps the motion per frame scales ~linearly
+    assert s2.mean() == pytest.approx(speed * s1[: int(30 * speed)].mean(), rel=0.05)
+    assert a2.mean() == pytest.approx(speed * a1[: int(30 * speed)].mean(), rel=0.05)
+    if speed == 2.0:  # frame k of the fast path is frame 2k of the default one
+        np.testing.assert_allclose(fast, base[:62:2], atol=1e-12)
+    np.testing.assert_array_equal(orbit_trajectory(room.size, 31, seed=3, speed=1.0), base[:31])
+
+
+def test_shake_adds_seeded_jitter_of_the_given_amplitude():
+    room = build_room(1)
+    base = orbit_trajectory(room.size, 200, seed=1)
+    shaky = orbit_trajectory(room.size, 200, seed=1, shake=0.01)
+    again = orbit_trajectory(room.size, 200, seed=1, shake=0.01)
+    np.testing.assert_array_equal(shaky, again)  # deterministic per seed
+    other = orbit_trajectory(room.size, 200, seed=2, shake=0.01)
+    assert not np.allclose(other[:, :3, 3] - orbit_trajectory(room.size, 200, seed=2)[:, :3, 3],
+                           shaky[:, :3, 3] - base[:, :3, 3])  # fmt: skip
+    off = np.linalg.norm(shaky[:, :3, 3] - base[:, :3, 3], axis=1)
+    # |u| for u ~ N(0, I) clipped: mean ~1.6 x the amplitude, never above 2 sqrt(3)
+    assert 0.013 < off.mean() < 0.019 and off.max() <= 0.01 * 2 * np.sqrt(3) + 1e-12
+    rel = np.einsum("nji,njk->nik", base[:, :3, :3], shaky[:, :3, :3])
+    ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))  # radians
+    assert 0.013 < ang.mean() < 0.019
+    for r in shaky[:, :3, :3]:
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-9)
+    # the jitter of frame k does not depend on the path length
+    np.testing.assert_array_equal(orbit_trajectory(room.size, 10, seed=1, shake=0.01), shaky[:10])
+
+
+def test_speed_and_shake_are_checked():
+    with pytest.raises(ConfigError, match="--speed"):
+        SynthConfig(speed=0).check()
+    with pytest.raises(ConfigError, match="--shake"):
+        SynthConfig(shake=-0.1).check()
