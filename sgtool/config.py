@@ -74,6 +74,18 @@ class TrackingConfig:
     max_jump_deg: float = 20.0  # rotation farther than this from the guess = failure
     explode_factor: float = 20.0  # loss above this x the running median = failure
     use_gt_first_pose: bool = True  # anchor frame 0 at its ground-truth pose when known
+    odometry: str = "off"  # second initial guess: "off" or "previous" (Open3D RGB-D odometry
+    # of the frame against the last well-tracked frame, at the SLAM resolution)
+    odometry_method: str = "point_to_plane"  # hybrid | point_to_plane | intensity
+    odometry_min_fitness: float = 0.3  # odometry with fewer matched pixels is not a guess
+    backtrack: float = 0.0  # a step that raises the loss is undone and the learning rates
+    # multiplied by this (0 = off: plain Adam with the exponential decay)
+    converge_patience: int = 0  # stop when the best loss improved < converge_rel (relative)
+    converge_rel: float = 1e-3  # over this many iterations (0 = always run all iterations)
+    inlier_depth_m: float = 0.05  # a tracked pixel is an inlier when |depth error| < this
+    min_inlier_share: float = 0.0  # fewer inliers among the tracked pixels = failure (0 = off)
+    fail_factor: float = 0.0  # final loss above this x the running median = failure and a
+    # retry from the other guess (0 = off; explode_factor is the last-resort bound)
 
 
 @dataclass
@@ -357,6 +369,20 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.render.backend in BACKENDS, f"render.backend must be one of {', '.join(BACKENDS)}"),
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
         (cfg.tracking.no_velocity_passes >= 1, "tracking.no_velocity_passes must be >= 1"),
+        (
+            cfg.tracking.odometry in ("off", "previous"),
+            "tracking.odometry must be off or previous",
+        ),
+        (
+            cfg.tracking.odometry_method in ("hybrid", "point_to_plane", "intensity"),
+            "tracking.odometry_method must be hybrid, point_to_plane or intensity",
+        ),
+        (0.0 <= cfg.tracking.backtrack < 1.0, "tracking.backtrack must be in [0, 1)"),
+        (cfg.tracking.converge_patience >= 0, "tracking.converge_patience must be >= 0"),
+        (
+            0.0 <= cfg.tracking.min_inlier_share <= 1.0,
+            "tracking.min_inlier_share must be in [0, 1]",
+        ),
         (cfg.mapping.every >= 1, "mapping.every must be >= 1"),
         (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
         (cfg.keyframes.every >= 1, "keyframes.every must be >= 1"),

@@ -6,6 +6,7 @@ A typer sub-app, so later benchmarks are added as ``@bench_app.command("<thing>"
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -111,3 +112,69 @@ def bench_render_cmd(
         simd = next((r["simd"] for r in rows if r.get("simd")), None)
         kernel = f"; native kernel: {simd}" if simd else ""
         console.print(f"torch threads: {torch.get_num_threads()}{kernel}")
+
+
+@bench_app.command("slam")
+def bench_slam_cmd(
+    seq: Annotated[Path, typer.Argument(help="RGB-D sequence folder (any supported format).")],
+    peer: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--peer", help="Also run this system on the same frames (repeatable): open3d."
+        ),
+    ] = None,
+    recipe: Annotated[
+        str | None, typer.Option(help="Recipe name or .toml path (default: as sgtool slam).")
+    ] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a recipe key (key=value).")
+    ] = None,
+    max_frames: Annotated[int | None, typer.Option(help="Use at most N frames.")] = None,
+    format_: Annotated[
+        str | None, typer.Option("--format", help="Dataset format (default: detected).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
+) -> None:
+    """sgtool SLAM and, with --peer open3d, Open3D's frame-to-frame RGB-D odometry on the same
+    frames (the peer at full resolution), in one call: wall seconds and ATE per system.
+
+    The format and the ratios are in docs/results.md.
+    """
+    from sgtool.commands.slam import build_config, default_recipe
+    from sgtool.data import open_sequence
+    from sgtool.run_folder import json_safe
+    from sgtool.slam.bench import PEERS, bench_slam
+
+    for p in peer or []:
+        if p not in PEERS:
+            raise ConfigError(f"--peer {p!r} is not known; use one of: {', '.join(PEERS)}")
+    if max_frames is not None and max_frames < 3:
+        raise ConfigError(f"--max-frames must be at least 3 (ATE needs 3 poses), got {max_frames}")
+    if recipe is None:
+        recipe = default_recipe(seq, format_)
+    cfg = build_config(recipe, list(set_ or []), max_frames=max_frames)
+    resolve_device(cfg.device)
+    sequence = open_sequence(seq, format_)
+    if not sequence.has_poses:
+        raise ConfigError(f"{seq} has no ground-truth poses; bench slam needs them for the ATE")
+    rows = bench_slam(cfg, sequence, list(peer or []))
+    if as_json:
+        for r in rows:
+            print(json.dumps(json_safe(r)), flush=True)
+        return
+    from rich.table import Table
+
+    table = Table(title=f"bench slam: {sequence.name}")
+    cols = ("system", "frames", "resolution", "s/frame", "ATE RMSE cm", "ATE max cm")
+    for col in cols:
+        table.add_column(col, justify="left" if col == "system" else "right")
+    for r in rows:
+        res = "x".join(str(v) for v in r.get("resolution", []))
+        table.add_row(
+            r["system"], str(r["frames"]), res, f"{r['seconds_per_frame']:.3f}",
+            f"{r['ate_rmse_cm']:.3f}", f"{r['ate_max_cm']:.3f}",
+        )  # fmt: skip
+    console.print(table)
+    for k, v in rows[0].items():
+        if "_ratio_vs_" in k:
+            console.print(f"sgtool / {k.split('_vs_')[1]}: {k.split('_ratio')[0]} x{v:.3f}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,13 @@ def write_trajectories(run_dir: Path, pipeline) -> None:
         )
 
 
+def write_frames(run_dir: Path, pipeline) -> None:
+    """``frames.jsonl``: one JSON object per processed frame (the pipeline's FrameStats:
+    tracking loss, start, failure / recovery and its reason, mapping, Gaussian counts)."""
+    lines = [json.dumps(json_safe(vars(s))) for s in pipeline.stats]
+    atomic_write_text(Path(run_dir) / "frames.jsonl", "\n".join(lines) + ("\n" if lines else ""))
+
+
 def write_outputs(run_dir: Path, pipeline, metrics: dict[str, Any]) -> dict[str, Any]:
     """config.toml, trajectory*.txt, metrics.json and plots/*.png; returns the public metrics."""
     run_dir = Path(run_dir)
@@ -36,6 +44,7 @@ def write_outputs(run_dir: Path, pipeline, metrics: dict[str, Any]) -> dict[str,
     write_trajectories(run_dir, pipeline)
     public = json_safe({k: v for k, v in metrics.items() if not k.startswith("_")})
     write_json(run_dir / "metrics.json", public)
+    write_frames(run_dir, pipeline)
     try:
         from sgtool.slam.plots import write_plots
 

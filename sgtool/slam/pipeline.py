@@ -68,6 +68,12 @@ class FrameStats:
     track_loss: float = math.nan
     track_initial_loss: float = math.nan
     track_failed: bool = False
+    track_recovered: bool = False  # the best-loss start failed, a retry from another worked
+    track_reason: str = ""  # why tracking failed (or why the first start failed)
+    track_start: str = ""  # initial guess the kept track started from: velocity / odometry
+    track_iterations: int = 0
+    track_inlier_share: float = math.nan  # tracked pixels within inlier_depth_m in depth
+    odometry_fitness: float = math.nan  # share of pixels Open3D's odometry matched
     skipped: bool = False
     mapped: bool = False
     keyframe: bool = False
@@ -138,6 +144,7 @@ class SlamPipeline:
         self.ba_seconds = 0.0
         self.elapsed = 0.0
         self.next_frame = 0
+        self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry cache
 
     # frames -----------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -210,9 +217,18 @@ class SlamPipeline:
             st.mapped = st.keyframe = True
         else:
             ref = float(np.median(self.track_losses[-10:])) if len(self.track_losses) >= 3 else None
-            res = self.tracker.track(
-                self.gmap, frame.rgb, frame.depth, torch.from_numpy(guess), reference_loss=ref
-            )
+            guesses = [("velocity", torch.from_numpy(guess))]
+            if self.cfg.tracking.odometry != "off":
+                odo = self._odometry_guess(frame, guess, st)
+                if odo is not None:
+                    guesses.append(("odometry", torch.from_numpy(odo)))
+            if len(guesses) == 1:
+                res = self.tracker.track(
+                    self.gmap, frame.rgb, frame.depth, guesses[0][1], reference_loss=ref
+                )
+                res.start = "velocity"
+            else:
+                res = self.tracker.track_from(self.gmap, frame.rgb, frame.depth, guesses, ref)
             passes = self.cfg.tracking.no_velocity_passes if len(self.poses) < 2 else 1
             for _ in range(passes - 1):  # the static guess may be far: re-pick the pixels
                 if res.failed:
@@ -220,25 +236,35 @@ class SlamPipeline:
                 again = self.tracker.track(self.gmap, frame.rgb, frame.depth, res.c2w, ref)
                 if again.failed:
                     break
-                again.initial_loss = res.initial_loss
+                again.initial_loss, again.start = res.initial_loss, res.start
+                again.recovered, again.first_reason = res.recovered, res.first_reason
                 res = again
             st.track_loss, st.track_initial_loss = res.loss, res.initial_loss
+            st.track_start, st.track_iterations = res.start, res.iterations
+            st.track_inlier_share = res.inlier_share
             if res.failed:
-                msg = (
-                    f"frame {i}: tracking failed ({res.reason}); "
-                    "re-initialised from constant velocity"
-                )
+                st.track_reason = res.reason if len(guesses) == 1 else res.first_reason
+                if len(guesses) > 1 and res.reason != st.track_reason:
+                    st.track_reason += f"; {res.start}: {res.reason}"
+                msg = f"frame {i}: tracking failed ({st.track_reason}); not mapped"
                 log.warning(msg)
                 st.warnings.append(msg)
                 st.track_failed = True
             else:
+                if res.recovered:
+                    st.track_recovered = True
+                    st.track_reason = res.first_reason
+                    msg = f"frame {i}: tracking recovered from {res.start} ({res.first_reason})"
+                    log.info(msg)
                 self.track_losses.append(res.loss)
             pose = res.c2w.cpu().numpy().astype(np.float64)
+        if self.cfg.tracking.odometry != "off" and not bad and not st.track_failed:
+            self._odo_ref = (i, frame.rgb.cpu().numpy(), frame.depth.cpu().numpy())
         self.poses.append(pose)
         self.timestamps.append(frame.timestamp)
         self.gt_poses.append(frame.gt_c2w)
 
-        if not bad and not st.mapped and not st.held_out:
+        if not bad and not st.mapped and not st.held_out and not st.track_failed:
             if i % self.cfg.mapping.every == 0:
                 st.added, st.removed = self._map(frame, pose, rng, self.cfg.mapping.iterations)
                 st.mapped = True
@@ -246,7 +272,10 @@ class SlamPipeline:
                 self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
         bc = self.cfg.ba
-        if bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe and not st.held_out:
+        if (
+            bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe
+            and not st.held_out and not st.track_failed
+        ):  # fmt: skip
             self.ba_frames.append(self._keyframe_of(frame, pose))
         due = i % bc.every == 0 or (bc.final and i == len(self) - 1)
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
@@ -257,6 +286,33 @@ class SlamPipeline:
         self.elapsed += st.seconds
         self.stats.append(st)
         return st
+
+    def _odometry_guess(
+        self, frame: SlamFrame, guess: np.ndarray, st: FrameStats
+    ) -> np.ndarray | None:
+        """[4, 4] c2w from Open3D RGB-D odometry of ``frame`` against the last frame that was
+        tracked (or initialised) without failure, started at the constant-velocity ``guess``;
+        None when the odometry fails or matches fewer than ``odometry_min_fitness`` pixels."""
+        from sgtool.slam.odometry import rgbd_odometry
+
+        good = [s.index for s in self.stats if not (s.skipped or s.track_failed)]
+        if not good:
+            return None
+        j = good[-1]
+        if self._odo_ref is None or self._odo_ref[0] != j:
+            ref = self.load_frame(j)
+            self._odo_ref = (j, ref.rgb.cpu().numpy(), ref.depth.cpu().numpy())
+        _, ref_rgb, ref_depth = self._odo_ref
+        tc = self.cfg.tracking
+        res = rgbd_odometry(
+            frame.rgb.cpu().numpy(), frame.depth.cpu().numpy(), ref_rgb, ref_depth,
+            self.camera, init=np.linalg.inv(self.poses[j]) @ guess,
+            depth_max_m=float(frame.depth.max()) + 0.01, method=tc.odometry_method,
+        )  # fmt: skip
+        st.odometry_fitness = res.fitness
+        if not res.ok or res.fitness < tc.odometry_min_fitness:
+            return None
+        return self.poses[j] @ res.source_to_target
 
     def _initialise(self, frame: SlamFrame, pose: np.ndarray) -> None:
         labels, feat = self._targets(frame)

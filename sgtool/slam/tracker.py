@@ -3,9 +3,18 @@
 The pose is parametrised as the world-to-camera rotation (an unnormalised quaternion,
 re-normalised inside :func:`~sgtool.geometry.se3.quaternion_to_matrix`) and translation; Adam
 minimises ``0.5 L1(rgb) + 1.0 L1(depth)`` over pixels with silhouette > 0.99 and valid depth,
-and the best pose seen (lowest loss) is returned. A result is flagged ``failed`` when the loss is
-not finite, or the pose moved further from the initial guess than the configured bounds; the
-caller then keeps the initial (constant-velocity) guess.
+and the best pose seen (lowest loss) is returned. With ``backtrack`` = f in (0, 1) a step that
+raises the loss is undone (back to the best pose, its gradient reused) and both learning
+rates are multiplied by f, so a start close to the optimum is not thrown out by Adam's first
+full-size steps; with ``converge_patience`` > 0 the loop stops
+once the best loss has improved by less than ``converge_rel`` (relative) over that many steps.
+A result is flagged ``failed`` when the loss is not finite, the pose moved further from the
+initial guess than the configured bounds, the loss exploded against the recent median, or too
+few tracked pixels are depth inliers.
+
+:meth:`Tracker.track_from` is the robust entry point: given several initial guesses (constant
+velocity, RGB-D odometry) it starts from the one with the lowest rendered loss and, when that
+track fails, retries from the others; ``recovered`` says a retry saved the frame.
 """
 
 from __future__ import annotations
@@ -36,6 +45,10 @@ class TrackResult:
     iterations: int
     failed: bool = False
     reason: str = ""
+    inlier_share: float = math.nan  # tracked pixels with |depth error| < inlier_depth_m
+    start: str = ""  # name of the initial guess the result started from
+    recovered: bool = False  # the first start failed, a retry from another guess did not
+    first_reason: str = ""  # why the first start failed (when recovered or failed)
 
 
 class Tracker:
@@ -46,6 +59,7 @@ class Tracker:
         self.camera = camera
         self.backend = backend
         self.near = near
+        self.last_inlier_share = math.nan
 
     def loss_at(
         self, gmap, rgb, depth, w2c: Tensor, mask: Tensor | None = None
@@ -53,7 +67,9 @@ class Tracker:
         """Tracking loss and the pixel mask used, for a (differentiable) w2c.
 
         Without ``mask`` the pixels are those with silhouette > threshold and valid depth at
-        this pose (fallback: silhouette > 0.5 when fewer than ``min_pixels``)."""
+        this pose (fallback: silhouette > 0.5 when fewer than ``min_pixels``).
+        ``self.last_inlier_share`` is set to the share of masked pixels whose rendered depth is
+        within ``inlier_depth_m`` of the observation."""
         means, radii, colors, opacity, _ = gmap.render_inputs()
         out = render(
             means, radii, colors, opacity, None, self.camera, w2c, backend=self.backend,
@@ -71,6 +87,10 @@ class Tracker:
         loss = tracking_loss(
             out.rgb, rdepth, rgb, depth, mask, self.cfg.rgb_weight, self.cfg.depth_weight
         )
+        with torch.no_grad():
+            n = int(mask.sum())
+            close = ((rdepth.detach() - depth).abs() < self.cfg.inlier_depth_m) & mask
+            self.last_inlier_share = float(close.sum()) / n if n else 0.0
         return loss, mask
 
     def track(
@@ -93,8 +113,12 @@ class Tracker:
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
         best = (math.inf, q.detach().clone(), t.detach().clone())
         initial = math.nan
+        share = math.nan
         it = 0
         mask = None  # fixed after the first render, so the optimiser cannot pick its pixels
+        history: list[float] = []  # best loss after each iteration (convergence test)
+        patience = cfg.converge_patience
+        best_grad: tuple[Tensor, Tensor] | None = None  # gradient at the best pose (backtrack)
         for it in range(cfg.iterations + 1):
             w2c = pose_from_quaternion_translation(q, t)
             loss, mask = self.loss_at(frozen, rgb, depth, w2c, mask)
@@ -102,18 +126,36 @@ class Tracker:
             val = float(loss.detach())
             if it == 0:
                 initial = val
-            if math.isfinite(val) and n > 0 and val < best[0]:
+            improved = math.isfinite(val) and n > 0 and val < best[0]
+            if improved:
                 best = (val, q.detach().clone(), t.detach().clone())
-            if it == cfg.iterations or not math.isfinite(val):
+                share = self.last_inlier_share
+            if it == cfg.iterations or (not math.isfinite(val) and best_grad is None):
                 break
+            history.append(best[0])
+            if patience and len(history) > patience:
+                old = history[-1 - patience]
+                if old - best[0] <= cfg.converge_rel * old:
+                    break
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if best_grad is not None and not improved:
+                # the step made the loss worse: back to the best pose, shorter steps from there
+                with torch.no_grad():
+                    q.copy_(best[1])
+                    t.copy_(best[2])
+                for group in opt.param_groups:
+                    group["lr"] *= cfg.backtrack
+                q.grad, t.grad = best_grad[0].clone(), best_grad[1].clone()
+            else:
+                loss.backward()
+                if cfg.backtrack and improved:
+                    best_grad = (q.grad.detach().clone(), t.grad.detach().clone())
             opt.step()
             sched.step()
         best_loss, bq, bt = best
         w2c = pose_from_quaternion_translation(bq.double(), bt.double())
         c2w = torch.linalg.inv(w2c)
-        result = TrackResult(c2w, best_loss, initial, it)
+        result = TrackResult(c2w, best_loss, initial, it, inlier_share=share)
         if not math.isfinite(best_loss):
             result.failed, result.reason = True, "tracking loss is not finite"
         else:
@@ -128,6 +170,67 @@ class Tracker:
                 result.reason = (
                     f"loss {best_loss:.4g} exploded (recent median {reference_loss:.4g})"
                 )
+            elif (
+                cfg.fail_factor and reference_loss and best_loss > cfg.fail_factor * reference_loss
+            ):
+                result.failed = True
+                result.reason = (
+                    f"loss {best_loss:.4g} > {cfg.fail_factor:g} x recent median "
+                    f"{reference_loss:.4g}"
+                )
+            elif cfg.min_inlier_share and not share >= cfg.min_inlier_share:
+                result.failed = True
+                result.reason = (
+                    f"{share:.0%} depth inliers (< {cfg.min_inlier_share:.0%} within "
+                    f"{cfg.inlier_depth_m * 100:g} cm)"
+                )
         if result.failed:
             result.c2w = init_c2w.double().clone()
         return result
+
+    def initial_loss(self, gmap: GaussianMap, rgb: Tensor, depth: Tensor, c2w: Tensor) -> float:
+        """Tracking loss at a pose (its own pixel set), inf when no pixel qualifies."""
+        with torch.no_grad():
+            w2c = torch.linalg.inv(c2w.double()).to(rgb.dtype)
+            loss, mask = self.loss_at(gmap.detached(), rgb, depth, w2c)
+        val = float(loss)
+        return val if int(mask.sum()) > 0 and math.isfinite(val) else math.inf
+
+    def track_from(
+        self,
+        gmap: GaussianMap,
+        rgb: Tensor,  # [H, W, 3]
+        depth: Tensor,  # [H, W] metres
+        guesses: list[tuple[str, Tensor]],  # (name, [4, 4] float64 c2w), first = default
+        reference_loss: float | None = None,
+    ) -> TrackResult:
+        """Track from the guess with the lowest rendered loss; on failure retry from the
+        others (in order of their loss). The returned result is the first success or, when
+        every start failed, the last failure (``c2w`` = the best-loss guess).
+
+        A guess closer than 1 mm and 0.05 deg to an earlier one counts as the same start."""
+        starts: list[tuple[float, int, str, Tensor]] = []
+        for k, (name, c2w) in enumerate(guesses):
+            c2w = c2w.double()
+            if any(_close(c2w, s[3]) for s in starts):
+                continue
+            starts.append((self.initial_loss(gmap, rgb, depth, c2w), k, name, c2w))
+        starts.sort(key=lambda s: (s[0], s[1]))
+        first: TrackResult | None = None
+        res = None
+        for _, _, name, c2w in starts:
+            res = self.track(gmap, rgb, depth, c2w, reference_loss)
+            res.start = name
+            if not res.failed:
+                if first is not None:
+                    res.recovered, res.first_reason = True, f"{first.start}: {first.reason}"
+                return res
+            first = first or res
+        assert res is not None and first is not None
+        res.first_reason = f"{first.start}: {first.reason}"
+        res.c2w = starts[0][3].clone()
+        return res
+
+
+def _close(a: Tensor, b: Tensor, tol_m: float = 1e-3, tol_deg: float = 0.05) -> bool:
+    return float((a[:3, 3] - b[:3, 3]).norm()) < tol_m and rotation_angle_deg(a, b) < tol_deg

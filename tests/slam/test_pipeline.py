@@ -88,14 +88,22 @@ def test_holdout_frames_are_never_mapped_or_keyframes(tmp_path):
 
 
 BA_RESUME = ["ba.enabled=true", "ba.every=4", "ba.min_gain=0", "ba.iterations=3"]
+ROBUST_RESUME = [  # odometry guess (its reference frame is reloaded on resume), early stop
+    "tracking.odometry=previous",
+    "tracking.converge_patience=3",
+    "tracking.fail_factor=5",
+    "tracking.min_inlier_share=0.3",
+]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("extra", [[], BA_RESUME], ids=["no-ba", "ba"])
+@pytest.mark.parametrize(
+    "extra", [[], BA_RESUME, ROBUST_RESUME], ids=["no-ba", "ba", "robust-tracking"]
+)
 def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread, extra):
     # with BA the checkpoint at frame 3 also holds the kept non-keyframe frame 1, which the
     # BA call at frame 4 refines
-    n = 6 if extra else 5
+    n = 6 if extra == BA_RESUME else 5
     ref = _pipeline(n=n, extra=extra)
     ref.run()
 
@@ -114,7 +122,7 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_
         p.run(tmp_path)
     ck = load_checkpoint_dict(tmp_path)
     assert ck["next_frame"] == 3 and np.asarray(ck["c2w"]).shape == (3, 4, 4)
-    assert ck["extra"]["ba_frames"] == ([1] if extra else [])
+    assert ck["extra"]["ba_frames"] == ([1] if extra == BA_RESUME else [])
 
     q = _pipeline(n=n, extra=extra)
     q.load_checkpoint(ck)

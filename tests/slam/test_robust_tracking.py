@@ -1,0 +1,180 @@
+"""Robust tracking: the odometry initial guess widens the basin, failed frames are flagged and
+never mapped, recovery from the other guess is counted (docs/slam.md, "Tracking")."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sgtool.config import load_config
+from sgtool.data.types import Frame, Sequence
+from sgtool.slam.metrics import run_metrics
+from sgtool.slam.pipeline import SlamPipeline
+
+if "box_scene" not in sys.modules:
+    _spec = importlib.util.spec_from_file_location(
+        "box_scene", Path(__file__).with_name("box_scene.py")
+    )
+    _mod = importlib.util.module_from_spec(_spec)
+    sys.modules["box_scene"] = _mod
+    _spec.loader.exec_module(_mod)
+box_scene = sys.modules["box_scene"]
+
+ROBUST = [
+    "device=cpu",
+    "semantics.source=none",
+    "data.downscale=1.0",
+    "tracking.iterations=30",
+    "tracking.odometry=previous",
+    "tracking.converge_patience=5",
+    "tracking.min_inlier_share=0.5",
+    "tracking.fail_factor=5",
+    "mapping.iterations=5",
+    "mapping.first_iterations=30",
+    "keyframes.every=2",
+    "checkpoint.every=0",
+]
+
+
+def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def _turn_y(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    r = np.eye(4)
+    r[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    return r
+
+
+class RoomSequence(Sequence):
+    """Views of the ``sgtool synth`` room (seed 5) at given c2w poses, ray-cast at 80x60."""
+
+    def __init__(self, poses: list[np.ndarray], width: int = 80, height: int = 60):
+        from sgtool.synth.render import RoomRenderer
+        from sgtool.synth.scene import build_room
+        from sgtool.synth.writer import synth_camera
+
+        super().__init__(Path("room"), synth_camera(width, height), name="room")
+        self.renderer = RoomRenderer(build_room(5))
+        self.poses = poses
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    @property
+    def has_poses(self) -> bool:
+        return True
+
+    def load(self, i: int) -> Frame:
+        rgb, depth, _ = self.renderer.render(self.camera, self.poses[i])
+        return Frame(i, i / 30.0, rgb, depth, self.poses[i].copy())
+
+
+def _moved(c2w: np.ndarray, dist_m: float, deg: float) -> np.ndarray:
+    """``c2w`` moved ``dist_m`` along a fixed oblique camera-frame direction and turned ``deg``
+    about the camera-frame axis (1, 2, 0.5)."""
+    axis = np.array([1.0, 2.0, 0.5]) / np.linalg.norm([1.0, 2.0, 0.5])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = np.radians(deg)
+    rel = np.eye(4)
+    rel[:3, :3] = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+    rel[:3, 3] = np.array([3.0, 2.0, 2.0]) / np.sqrt(17.0) * dist_m
+    return c2w @ rel
+
+
+def _pose_error(p: SlamPipeline, i: int) -> tuple[float, float]:
+    est, gt = p.poses[i], p.gt_poses[i]
+    return float(np.linalg.norm(est[:3, 3] - gt[:3, 3])), rotation_angle_deg(est, gt)
+
+
+@pytest.mark.slow
+def test_odometry_guess_recovers_a_pair_5cm_5deg_apart():
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    c2w0 = orbit_trajectory(build_room(5).size, 1, 5)[0]
+    seq = RoomSequence([c2w0, _moved(c2w0, 0.05, 5.0)], 160, 120)
+    gt = seq[1].c2w
+    assert np.linalg.norm(gt[:3, 3] - c2w0[:3, 3]) == pytest.approx(0.05)
+    assert rotation_angle_deg(gt, c2w0) == pytest.approx(5.0)
+    p = SlamPipeline(load_config(None, ROBUST), seq)
+    p.run()
+    err_m, err_deg = _pose_error(p, 1)
+    assert err_m < 0.002 and err_deg < 0.1, (err_m, err_deg)
+    assert p.stats[1].track_start == "odometry" and not p.stats[1].track_failed
+    # without the odometry guess the photometric tracker alone ends far from the pose
+    q = SlamPipeline(load_config(None, ROBUST + ["tracking.odometry=off"]), seq)
+    q.run()
+    assert _pose_error(q, 1)[0] > 0.01
+
+
+class ForeignFrameSequence(box_scene.BoxSequence):
+    """The box walk, with frame ``foreign`` replaced by a view of another room (the synthetic
+    room of ``sgtool synth``, resized to the box camera)."""
+
+    def __init__(self, foreign_rgb, foreign_depth, foreign: int, **kw):
+        super().__init__(**kw)
+        self.foreign, self.f_rgb, self.f_depth = foreign, foreign_rgb, foreign_depth
+
+    def load(self, i):
+        f = super().load(i)
+        if i == self.foreign:
+            f.rgb, f.depth_m, f.labels = self.f_rgb, self.f_depth, np.zeros_like(f.labels)
+        return f
+
+
+@pytest.fixture(scope="module")
+def foreign_view():
+    import cv2
+
+    from sgtool.synth.render import RoomRenderer
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+    from sgtool.synth.writer import synth_camera
+
+    room = build_room(5)
+    cam = synth_camera(64, 48)
+    view = RoomRenderer(room).render(cam, orbit_trajectory(room.size, 1, 5)[0])
+    rgb, depth = view[0], view[1]
+    rgb = cv2.resize(rgb, (48, 36), interpolation=cv2.INTER_AREA).astype(np.float32)
+    depth = cv2.resize(depth, (48, 36), interpolation=cv2.INTER_NEAREST).astype(np.float32)
+    return rgb, depth
+
+
+@pytest.mark.slow
+def test_foreign_frame_is_flagged_failed_not_mapped_and_the_run_goes_on(foreign_view, tmp_path):
+    seq = ForeignFrameSequence(*foreign_view, foreign=4, n=8, width=48, height=36)
+    p = SlamPipeline(load_config(None, ROBUST), seq)
+    n_before = {}
+
+    def watch(pipe, st):
+        n_before[st.index] = st.num_gaussians
+
+    p.run(tmp_path, on_frame=watch)
+    st = p.stats[4]
+    assert st.track_failed and not st.mapped and not st.keyframe and st.added == 0
+    assert st.track_reason and "tracking failed" in st.warnings[0]
+    assert n_before[4] == n_before[3]  # nothing was added or optimised for frame 4
+    assert 4 not in [kf.frame_index for kf in p.keyframes]
+    assert [s.index for s in p.stats if s.track_failed] == [4]
+    for i in (5, 6, 7):  # the run goes on (bound as in test_pipeline's box test: 48x36 px)
+        assert p.stats[i].mapped and not p.stats[i].track_failed
+        assert _pose_error(p, i)[0] < 0.03, (i, _pose_error(p, i))
+    m = run_metrics(p)
+    assert m["track_failures"] == 1 and m["tracking_failures"] == [4]
+    assert m["track_recovered"] == len(m["track_recovered_frames"])
+
+    from sgtool.slam.outputs import write_outputs
+
+    write_outputs(tmp_path, p, m)
+    import json
+
+    rows = [json.loads(x) for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
+    assert len(rows) == 8 and rows[4]["track_failed"] and rows[4]["track_reason"]
+    assert json.loads((tmp_path / "metrics.json").read_text())["track_failures"] == 1
