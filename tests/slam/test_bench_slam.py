@@ -1,0 +1,53 @@
+"""`sgtool bench slam`: sgtool and the Open3D odometry peer on the same frames, one row each."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from sgtool.cli import app
+
+KEYS = {"system", "sequence", "frames", "seconds", "seconds_per_frame", "ate_rmse_cm"}
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from sgtool.synth import SynthConfig, write_scene
+
+    return write_scene(
+        tmp_path_factory.mktemp("bench") / "S", SynthConfig(frames=4, width=160, height=120)
+    )
+
+
+@pytest.mark.slow
+def test_bench_slam_runs_sgtool_and_the_peer_on_the_same_frames(scene):
+    args = ["bench", "slam", str(scene), "--peer", "open3d", "--max-frames", "4", "--json",
+            "--set", "mapping.first_iterations=10", "--set", "mapping.iterations=3",
+            "--set", "tracking.iterations=8"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in result.output.strip().splitlines()]
+    assert [r["system"] for r in rows] == ["sgtool", "open3d"]
+    ours, peer = rows
+    for r in rows:
+        assert KEYS <= set(r) and r["frames"] == 4 and r["sequence"] == "S"
+        assert r["seconds"] > 0
+        assert r["seconds_per_frame"] == pytest.approx(r["seconds"] / 4, rel=1e-3, abs=1e-4)
+        assert 0 <= r["ate_rmse_cm"] <= r["ate_max_cm"]
+    assert ours["resolution"] == [80, 60] and peer["resolution"] == [160, 120]
+    assert peer["ate_rmse_cm"] < 0.5  # exact depth: frame-to-frame odometry within mm
+    assert ours["ate_ratio_vs_open3d"] == pytest.approx(
+        ours["ate_rmse_cm"] / peer["ate_rmse_cm"], rel=2e-3
+    )
+    assert ours["time_ratio_vs_open3d"] == pytest.approx(
+        ours["seconds_per_frame"] / peer["seconds_per_frame"], rel=5e-3
+    )
+
+
+def test_bench_slam_rejects_an_unknown_peer_in_one_line(scene):
+    result = CliRunner().invoke(app, ["bench", "slam", str(scene), "--peer", "orbslam"])
+    assert result.exit_code == 2
+    assert "--peer 'orbslam' is not known" in result.output
+    assert "Traceback" not in result.output
