@@ -32,7 +32,7 @@ def test_bench_slam_runs_sgtool_and_the_peer_on_the_same_frames(scene):
     assert [r["system"] for r in rows] == ["sgtool", "open3d"]
     ours, peer = rows
     for r in rows:
-        assert KEYS <= set(r) and r["frames"] == 4 and r["sequence"] == "S"
+        assert set(r) >= KEYS and r["frames"] == 4 and r["sequence"] == "S"
         assert r["seconds"] > 0
         assert r["seconds_per_frame"] == pytest.approx(r["seconds"] / 4, rel=1e-3, abs=1e-4)
         assert 0 <= r["ate_rmse_cm"] <= r["ate_max_cm"]
