@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import pytest
 from typer.testing import CliRunner
@@ -46,8 +47,13 @@ def test_bench_slam_runs_sgtool_and_the_peer_on_the_same_frames(scene):
     )
 
 
-def test_bench_slam_rejects_an_unknown_peer_in_one_line(scene):
-    result = CliRunner().invoke(app, ["bench", "slam", str(scene), "--peer", "orbslam"])
-    assert result.exit_code == 2
-    assert "--peer 'orbslam' is not known" in result.output
-    assert "Traceback" not in result.output
+def test_bench_slam_rejects_an_unknown_peer_in_one_line(scene, capsys, monkeypatch):
+    from sgtool.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["sgtool", "bench", "slam", str(scene), "--peer", "orb"])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert exc.value.code == 2 and len(lines) == 1, err
+    assert lines[0].startswith("error: --peer 'orb' is not known") and "Traceback" not in err
