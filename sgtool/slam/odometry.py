@@ -36,7 +36,9 @@ def rgbd_odometry(
     method: str = "hybrid",  # hybrid | point_to_plane | intensity
 ) -> OdometryResult:
     """Multi-scale RGB-D odometry, Open3D tensor API
-    (``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale``). Deterministic on CPU.
+    (``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale``), run on one thread: with
+    several, its float32 reductions differ run to run (~1e-7 m), which would break the bitwise
+    determinism of SLAM runs; single-threaded it is bitwise repeatable.
     Coarse pyramid levels whose image would be under 16 pixels high are dropped.
 
     ``ok`` is False when Open3D raises (too few correspondences) or returns a non-finite
@@ -64,6 +66,8 @@ def rgbd_odometry(
     while len(levels) > 1 and min(src_depth_m.shape) / 2 ** (len(levels) - 1) < 16:
         levels = levels[1:]
     crit = [odo.OdometryConvergenceCriteria(int(n)) for n in levels]
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)  # its parallel float32 reductions vary run to run
     try:
         res = odo.rgbd_odometry_multi_scale(
             rgbd(src_rgb, src_depth_m), rgbd(dst_rgb, dst_depth_m),
@@ -72,6 +76,8 @@ def rgbd_odometry(
         )  # fmt: skip
     except RuntimeError:
         return OdometryResult(False, init.copy())
+    finally:
+        o3d.utility.set_max_threads(threads)
     t = res.transformation.numpy().astype(np.float64)
     if not np.isfinite(t).all():
         return OdometryResult(False, init.copy())

@@ -178,3 +178,25 @@ def test_foreign_frame_is_flagged_failed_not_mapped_and_the_run_goes_on(foreign_
     rows = [json.loads(x) for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
     assert len(rows) == 8 and rows[4]["track_failed"] and rows[4]["track_reason"]
     assert json.loads((tmp_path / "metrics.json").read_text())["track_failures"] == 1
+
+
+def test_odometry_guess_is_bitwise_repeatable_and_accurate():
+    """The tracker's odometry runs Open3D on one thread: multi-threaded, its float32 reductions
+    gave a different transform on every call (breaking bitwise-deterministic SLAM runs)."""
+    from sgtool.slam.odometry import rgbd_odometry
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    c2w0 = orbit_trajectory(build_room(5).size, 1, 5)[0]
+    seq = RoomSequence([c2w0, _moved(c2w0, 0.02, 2.0)], 160, 120)
+    a, b = seq[0], seq[1]
+    runs = [
+        rgbd_odometry(b.rgb, b.depth_m, a.rgb, a.depth_m, seq.camera, method="point_to_plane")
+        for _ in range(4)
+    ]
+    assert all(r.ok and 0.5 < r.fitness <= 1 for r in runs)
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r.source_to_target, runs[0].source_to_target)
+    gt = np.linalg.inv(a.c2w) @ b.c2w  # source (frame 1) to target (frame 0) camera
+    err = np.linalg.inv(gt) @ runs[0].source_to_target
+    assert np.linalg.norm(err[:3, 3]) < 0.001 and rotation_angle_deg(err, np.eye(4)) < 0.05
