@@ -38,6 +38,13 @@ def synth(
             "shared by all classes, so colour does not give the class away).",
         ),
     ] = "class",
+    speed: Annotated[
+        float, typer.Option(help="Per-frame motion multiplier along the path (1 = default).")
+    ] = 1.0,
+    shake: Annotated[
+        float,
+        typer.Option(help="Hand-held jitter amplitude in metres (and shake / 1 m radians)."),
+    ] = 0.0,
     overwrite: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
 ) -> None:
     """Render a synthetic room (colour, depth, labels, poses, mesh); same seed, same bytes."""
@@ -49,7 +56,7 @@ def synth(
 
     cfg = SynthConfig(
         frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel,
-        label_noise=label_noise, appearance=appearance,
+        label_noise=label_noise, appearance=appearance, speed=speed, shake=shake,
     )  # fmt: skip
     cfg.check()
     t0 = time.perf_counter()

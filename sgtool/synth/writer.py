@@ -60,6 +60,8 @@ class SynthConfig:
     novel: int = 0  # extra off-path views written to OUT/novel/
     label_noise: float = 0.0  # strength of segmenter-like label errors in [0, 1] (0 = exact)
     appearance: str = "class"  # class (albedo per class) | varied (per instance, shared palette)
+    speed: float = 1.0  # per-frame motion multiplier along the path (1 = the default path)
+    shake: float = 0.0  # hand-held jitter amplitude, metres (0 = off)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -76,6 +78,10 @@ class SynthConfig:
             )
         if not 0.0 <= self.label_noise <= 1.0:
             raise ConfigError(f"--label-noise must be in [0, 1]; got {self.label_noise}")
+        if not 0 < self.speed <= 20:
+            raise ConfigError(f"--speed must be in (0, 20]; got {self.speed}")
+        if not 0 <= self.shake <= 0.2:
+            raise ConfigError(f"--shake must be 0..0.2 metres; got {self.shake}")
 
 
 def synth_camera(width: int, height: int) -> Camera:
@@ -215,7 +221,7 @@ def write_scene(
         vary_appearance(room, cfg.seed)
     renderer = RoomRenderer(room)
     camera = synth_camera(cfg.width, cfg.height)
-    poses = orbit_trajectory(room.size, cfg.frames, cfg.seed)
+    poses = orbit_trajectory(room.size, cfg.frames, cfg.seed, cfg.speed, cfg.shake)
     tmp = temp_dir(out.parent, prefix=f".{out.name}.")
     try:
         _write_views(tmp, renderer, camera, poses, cfg, 0, progress)
