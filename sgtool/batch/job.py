@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from sgtool.batch.plan import JobSpec
+from sgtool.errors import Interrupted
 
 log = logging.getLogger(__name__)
 
@@ -247,6 +248,8 @@ def run_job(spec: JobSpec, report: Reporter | None = None) -> JobResult:
                     start(fmt)
                     _export_step(run_dir, fmt, device)
                     res.steps.append(fmt)
+        except Interrupted:  # Ctrl-C (slam saved its checkpoint): not a failure of the sequence
+            raise
         except Exception as exc:  # noqa: BLE001 - isolate the failure, keep the others going
             res.status = FAILED
             res.error = f"{phase}: {one_line(exc)}"

@@ -28,7 +28,9 @@ def test_interrupted_run_is_resumed_then_skipped_then_evaluated(tiny_seqs, tmp_p
         return step(self, frame)
 
     monkeypatch.setattr(SlamPipeline, "step", interrupted_step)
-    with pytest.raises(KeyboardInterrupt):
+    from sgtool.errors import Interrupted
+
+    with pytest.raises(Interrupted):  # slam turns Ctrl-C into its one resume line
         run_job(spec)
     monkeypatch.setattr(SlamPipeline, "step", step)
     assert (run / "checkpoint.pt").is_file() and not (run / "metrics.json").exists()
@@ -69,7 +71,8 @@ def test_corrupt_sequence_fails_alone_with_one_line(tiny_seqs, tmp_path):
     res = run_job(spec)
     assert res.status == "failed" and res.steps == []
     assert res.error.startswith("slam: cannot read depth image ")
-    assert res.error.endswith("depth000002.png; the file is corrupt or not an image")
+    assert "depth000002.png; the file is corrupt or not an image" in res.error
+    assert res.error.endswith("--resume)")  # slam's hint: the frames done are checkpointed
     assert "\n" not in res.error
     log = Path(spec.log_path).read_text()
     assert "Traceback" in log and "DataError" in log

@@ -55,7 +55,8 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     c = write_scene(tmp_path / "c", SynthConfig(frames=4, width=96, height=72, seed=6))
     files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
-    assert files_a == files_b and len(files_a) == 4 * 3 + 5 + 3 + 3  # frames, top files, novel
+    # frames, top files (cam_params, classes, mesh, objects, synth, traj), novel
+    assert files_a == files_b and len(files_a) == 4 * 3 + 6 + 3 + 3
     for rel in files_a:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
     assert (a / "mesh.ply").read_bytes() != (c / "mesh.ply").read_bytes()
