@@ -264,8 +264,11 @@ def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
     write_scene(tmp_path / "S", SynthConfig(frames=20, width=64, height=48, seed=7,
                                             depth_noise=0.01))  # fmt: skip
     seq = open_sequence(tmp_path / "S", None)
+    # photometric tracking alone (no odometry guess, no early stop): the synthetic recipe's
+    # odometry start removes this drift (0.37 cm, nothing left for BA to cut)
     drift = ["device=cpu", "data.downscale=1.0", "tracking.iterations=8", "mapping.iterations=10",
-             "mapping.first_iterations=60", "checkpoint.every=0", "eval.every=100"]  # fmt: skip
+             "mapping.first_iterations=60", "checkpoint.every=0", "eval.every=100",
+             "tracking.odometry=off", "tracking.converge_patience=0"]  # fmt: skip
 
     def ate_cm(extra: list[str]) -> float:
         p = SlamPipeline(load_config("synthetic", drift + extra), seq)
