@@ -35,7 +35,8 @@ def test_bench_slam_runs_sgtool_and_the_peer_on_the_same_frames(scene):
     for r in rows:
         assert set(r) >= KEYS and r["frames"] == 4 and r["sequence"] == "S"
         assert r["seconds"] > 0
-        assert r["seconds_per_frame"] == pytest.approx(r["seconds"] / 4, rel=1e-3, abs=1e-4)
+        # seconds is rounded to 1 ms and seconds_per_frame to 0.1 ms, each from the raw time
+        assert abs(r["seconds_per_frame"] - r["seconds"] / 4) <= 0.0005 / 4 + 0.00005 + 1e-9
         assert 0 <= r["ate_rmse_cm"] <= r["ate_max_cm"]
     assert ours["resolution"] == [80, 60] and peer["resolution"] == [160, 120]
     assert peer["ate_rmse_cm"] < 0.5  # exact depth: frame-to-frame odometry within mm
