@@ -11,7 +11,15 @@ A recipe is a TOML file whose tables mirror the dataclasses below::
 Resolution order: dataclass defaults < recipe < ``--set`` overrides (dotted keys such as
 ``tracking.iterations=60``). Unknown keys raise :class:`~sgtool.errors.ConfigError` naming the
 key and the closest valid names; values are coerced to the field's type (``int``, ``float``,
-``bool``, ``str``, ``list[str]``).
+``bool``, ``str``, ``list[str]``; a ``Literal`` field takes a string, checked by
+:func:`validate`). Keys that existed once and were removed (:data:`REMOVED_KEYS`) raise a
+ConfigError saying so in a recipe or ``--set``; in a stored config (a checkpoint's, read by
+:meth:`SlamConfig.from_dict`) they are dropped, so old run folders still resume.
+
+Each part of the SLAM gets its own section (``TrackingConfig`` to the tracker,
+``MappingConfig`` to the mapper, ``BAConfig`` + ``MappingConfig`` to bundle adjustment,
+:meth:`DensifyConfig.strategy` / :meth:`PruneConfig.strategy` build the map strategies), and
+``RenderConfig`` becomes one :class:`~sgtool.render.renderer.Renderer`.
 
 Example:
     >>> cfg = load_config("synthetic", ["tracking.iterations=10"])
@@ -23,16 +31,38 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import logging
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import tomllib
 
 from sgtool.errors import ConfigError
 
+if TYPE_CHECKING:
+    from sgtool.map.densify import DensifyStrategy
+    from sgtool.map.prune import PruneStrategy
+
+log = logging.getLogger(__name__)
+
 RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
+
+
+# string choices (``typing.get_args`` lists them; :func:`validate` checks them) ------------
+BackendName = Literal["auto", "reference", "native", "gsplat", "dense"]
+OdometryMode = Literal["off", "previous"]
+OdometryMethod = Literal["hybrid", "point_to_plane", "intensity"]
+SemanticsSource = Literal["gt", "none", "net"]
+BASelection = Literal["covisible", "recent"]
+BATerm = Literal["sem", "rgb", "depth"]
+
+#: dotted keys that were removed -> why; a recipe or ``--set`` naming one is an error
+REMOVED_KEYS = {
+    "tracking.first_iterations": "frame 0 is never tracked (its pose is the identity / GT anchor)",
+    "prune.min_age": "opacity pruning never looked at a Gaussian's age",
+}
 
 
 @dataclass
@@ -49,7 +79,7 @@ class DataConfig:
 
 @dataclass
 class RenderConfig:
-    backend: str = "auto"  # auto | native | reference | gsplat | dense
+    backend: BackendName = "auto"  # auto | native | reference | gsplat | dense
     near: float = 0.01  # metres
 
 
@@ -58,7 +88,6 @@ class TrackingConfig:
     """Per-frame camera pose optimisation (Gaussians frozen)."""
 
     iterations: int = 40  # Adam steps per frame
-    first_iterations: int = 0  # unused for frame 0 (its pose is the identity / GT anchor)
     lr_quat: float = 0.002  # learning rate of the unnormalised w2c quaternion
     lr_trans: float = 0.002  # learning rate of the w2c translation, metres
     lr_decay: float = 0.1  # learning rates decay exponentially to this fraction at the end
@@ -74,9 +103,9 @@ class TrackingConfig:
     max_jump_deg: float = 20.0  # rotation farther than this from the guess = failure
     explode_factor: float = 20.0  # loss above this x the running median = failure
     use_gt_first_pose: bool = True  # anchor frame 0 at its ground-truth pose when known
-    odometry: str = "off"  # second initial guess: "off" or "previous" (Open3D RGB-D odometry
-    # of the frame against the last well-tracked frame, at the SLAM resolution)
-    odometry_method: str = "point_to_plane"  # hybrid | point_to_plane | intensity
+    odometry: OdometryMode = "off"  # second initial guess: "off" or "previous" (Open3D
+    # RGB-D odometry of the frame against the last well-tracked frame, at the SLAM resolution)
+    odometry_method: OdometryMethod = "point_to_plane"  # hybrid | point_to_plane | intensity
     odometry_min_fitness: float = 0.3  # odometry with fewer matched pixels is not a guess
     backtrack: float = 0.0  # a step that raises the loss is undone and the learning rates
     # multiplied by this (0 = off: plain Adam with the exponential decay)
@@ -109,6 +138,16 @@ class MappingConfig:
     depth_weight: float = 1.0
     current_frame_share: float = 0.5  # probability that an iteration uses the current frame
 
+    def param_lrs(self) -> dict[str, float]:
+        """Learning rate per GaussianMap parameter (the one table mapping and BA use)."""
+        return {
+            "means": self.lr_means,
+            "log_radii": self.lr_log_radii,
+            "rgb": self.lr_rgb,
+            "opacity_logits": self.lr_opacity,
+            "embeddings": self.lr_embeddings,
+        }
+
 
 @dataclass
 class KeyframeConfig:
@@ -124,8 +163,17 @@ class DensifyConfig:
     sil_threshold: float = 0.5  # add where silhouette is below this
     depth_error_factor: float = 50.0  # ... or rendered depth behind by > factor x median error
     subsample: int = 1  # use every k-th candidate pixel along rows and columns
-    init_opacity: float = 0.99
+    init_opacity: float = 0.99  # opacity of new Gaussians (also the first frame's)
     radius_factor: float = 0.8  # radius = factor x depth / focal length
+
+    def strategy(self) -> DensifyStrategy:
+        """The :class:`~sgtool.map.densify.DensifyStrategy` with these settings."""
+        from sgtool.map.densify import DensifyStrategy
+
+        return DensifyStrategy(
+            self.sil_threshold, self.depth_error_factor, self.subsample, self.init_opacity,
+            self.radius_factor,
+        )  # fmt: skip
 
 
 @dataclass
@@ -133,12 +181,17 @@ class PruneConfig:
     enabled: bool = True
     min_opacity: float = 0.005
     max_radius_fraction: float = 0.1  # of the scene radius
-    min_age: int = 0  # mapping calls a Gaussian survives before opacity pruning applies
+
+    def strategy(self) -> PruneStrategy:
+        """The :class:`~sgtool.map.prune.PruneStrategy` with these settings."""
+        from sgtool.map.prune import PruneStrategy
+
+        return PruneStrategy(self.min_opacity, self.max_radius_fraction)
 
 
 @dataclass
 class SemanticsConfig:
-    source: str = "gt"  # gt (dataset labels) | none | net (a 2D model, see seg_model)
+    source: SemanticsSource = "gt"  # gt (dataset labels) | none | net (a 2D model, see seg_model)
     num_features: int = 16  # embedding channels per Gaussian
     seg_model: str = ""  # net: model file from `sgtool train-seg` (or the authors' checkpoint)
     backbone_weights: str = ""  # net with a dinov2-head model: local DINOv2 weights
@@ -158,9 +211,10 @@ class BAConfig:
     enabled: bool = False
     every: int = 16  # run after mapping on every k-th frame
     window: int = 8  # keyframes per call
-    selection: str = "covisible"  # covisible: newest + those seeing it most | recent: last k
+    selection: BASelection = "covisible"  # covisible: newest + those seeing it most
+    # | recent: last k
     iterations: int = 15  # Adam steps per call
-    terms: list[str] = field(default_factory=lambda: ["sem", "rgb", "depth"])  # warp terms used
+    terms: list[BATerm] = field(default_factory=lambda: ["sem", "rgb", "depth"])  # warp terms used
     sem_weight: float = 0.004  # L_BA = sem_weight L_sem + rgb_weight L_rgb + depth_weight L_depth
     rgb_weight: float = 0.5
     depth_weight: float = 1.0
@@ -210,8 +264,10 @@ class SlamConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "config") -> SlamConfig:
+        """A stored config (``to_dict`` of an earlier run): keys of :data:`REMOVED_KEYS` are
+        dropped (they had no effect), unknown keys are errors."""
         cfg = cls()
-        _apply_table(cfg, d, prefix="", source=source)
+        _apply_table(cfg, d, prefix="", source=source, drop_removed=True)
         validate(cfg)
         return cfg
 
@@ -264,6 +320,7 @@ def apply_override(cfg: SlamConfig, text: str) -> None:
         raise ConfigError(f"override {text!r} is not key=value; write e.g. tracking.iterations=60")
     key, raw = (s.strip() for s in text.split("=", 1))
     parts = key.split(".")
+    _check_removed(key, "--set")
     obj: Any = cfg
     for i, part in enumerate(parts):
         names = [f.name for f in dataclasses.fields(obj)]
@@ -303,18 +360,29 @@ def _unknown(full: str, part: str, obj: Any, prefix: str, source: str) -> None:
     raise ConfigError(f"{source}: unknown key {full!r}; {hint}")
 
 
-def _apply_table(obj: Any, table: dict[str, Any], prefix: str, source: str) -> None:
+def _check_removed(full: str, source: str) -> None:
+    if full in REMOVED_KEYS:
+        raise ConfigError(f"{source}: key {full!r} was removed ({REMOVED_KEYS[full]}); delete it")
+
+
+def _apply_table(
+    obj: Any, table: dict[str, Any], prefix: str, source: str, drop_removed: bool = False
+) -> None:
     hints = _hints(type(obj))
     names = {f.name for f in dataclasses.fields(obj)}
     for key, value in table.items():
         full = f"{prefix}.{key}" if prefix else key
+        if full in REMOVED_KEYS and drop_removed:
+            log.debug("%s: dropped removed key %s", source, full)
+            continue
+        _check_removed(full, source)
         if key not in names:
             _unknown(full, key, obj, prefix, source)
         cur = getattr(obj, key)
         if dataclasses.is_dataclass(cur):
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}: {full} must be a table [{full}], not a value")
-            _apply_table(cur, value, full, source)
+            _apply_table(cur, value, full, source, drop_removed)
         else:
             setattr(obj, key, _coerce(value, hints[key], full, source))
 
@@ -340,7 +408,7 @@ def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
             if isinstance(value, bool):
                 raise ValueError
             return float(value)
-        if hint is str:
+        if hint is str or origin is Literal:  # a Literal's choices are checked by validate
             if isinstance(value, dict | list):
                 raise ValueError
             return str(value)
@@ -359,25 +427,31 @@ def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
     raise ConfigError(f"{source}: {key} = {value!r} is not a valid {tname}; fix the value")
 
 
-def validate(cfg: SlamConfig) -> None:
-    """Range checks that a type check cannot do."""
-    from sgtool.render import BACKENDS
+def _choices(hint: Any) -> str:
+    names = typing.get_args(hint)
+    return ", ".join(names[:-1]) + f" or {names[-1]}" if len(names) > 1 else names[0]
 
+
+def validate(cfg: SlamConfig) -> None:
+    """Choices of the ``Literal`` fields and range checks that a type check cannot do."""
+    backends = typing.get_args(BackendName)
+    terms = typing.get_args(BATerm)
+    bad_terms = [t for t in cfg.ba.terms if t not in terms]
     checks = [
         (cfg.data.downscale > 0, "data.downscale must be > 0"),
         (cfg.data.crop >= 0, "data.crop must be >= 0"),
         (cfg.data.stride >= 1, "data.stride must be >= 1"),
         (cfg.data.max_frames >= 0, "data.max_frames must be >= 0 (0 = all)"),
-        (cfg.render.backend in BACKENDS, f"render.backend must be one of {', '.join(BACKENDS)}"),
+        (cfg.render.backend in backends, f"render.backend must be one of {', '.join(backends)}"),
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
         (cfg.tracking.no_velocity_passes >= 1, "tracking.no_velocity_passes must be >= 1"),
         (
-            cfg.tracking.odometry in ("off", "previous"),
-            "tracking.odometry must be off or previous",
+            cfg.tracking.odometry in typing.get_args(OdometryMode),
+            f"tracking.odometry must be {_choices(OdometryMode)}",
         ),
         (
-            cfg.tracking.odometry_method in ("hybrid", "point_to_plane", "intensity"),
-            "tracking.odometry_method must be hybrid, point_to_plane or intensity",
+            cfg.tracking.odometry_method in typing.get_args(OdometryMethod),
+            f"tracking.odometry_method must be {_choices(OdometryMethod)}",
         ),
         (0.0 <= cfg.tracking.backtrack < 1.0, "tracking.backtrack must be in [0, 1)"),
         (cfg.tracking.converge_patience >= 0, "tracking.converge_patience must be >= 0"),
@@ -389,7 +463,10 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
         (cfg.keyframes.every >= 1, "keyframes.every must be >= 1"),
         (cfg.keyframes.window >= 0, "keyframes.window must be >= 0"),
-        (cfg.semantics.source in ("gt", "none", "net"), "semantics.source must be gt, none or net"),
+        (
+            cfg.semantics.source in typing.get_args(SemanticsSource),
+            f"semantics.source must be {_choices(SemanticsSource)}",
+        ),
         (
             cfg.semantics.source != "net" or bool(cfg.semantics.seg_model),
             "semantics.source=net needs semantics.seg_model (--seg-model FILE)",
@@ -402,6 +479,14 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.ba.every >= 1, "ba.every must be >= 1"),
         (cfg.ba.recent_frames >= 0, "ba.recent_frames must be >= 0 (0 = keyframes only)"),
         (0 <= cfg.ba.min_gain < 1, "ba.min_gain must be in [0, 1)"),
+        (
+            not bad_terms,
+            f"ba.terms has unknown entries {bad_terms}; use any of {', '.join(terms)}",
+        ),
+        (
+            cfg.ba.selection in typing.get_args(BASelection),
+            f"ba.selection = {cfg.ba.selection!r}; use {_choices(BASelection)}",
+        ),
         (cfg.device in ("auto", "cpu") or cfg.device.startswith("cuda"), "device: auto|cpu|cuda"),
     ]
     for ok, msg in checks:

@@ -19,11 +19,17 @@ The checkpoint is a dict (torch.save) with these keys:
     next_frame     index of the next frame to process (== T when finished)
     config         resolved config as a plain dict
     sequence       {"path": str, "format": str, "start", "stride", "downscale", "crop"}
-    extra          dict for module-specific state (optimiser state, rng, velocities ...)
+    extra          the SLAM loop's own state (:class:`SlamRecord`: per-frame stats, held-out
+                   frames, recorded ground truth, keyframe poses, ...)
+
+:class:`Checkpoint` and :class:`SlamRecord` are the typed view of that dict
+(``Checkpoint.from_dict(d).to_dict()`` gives ``d``'s layout back); checkpoints of earlier
+versions that lack newer ``extra`` keys load with their defaults.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -40,6 +46,110 @@ from sgtool.geometry.camera import Camera
 from sgtool.map.gaussian_map import GaussianMap
 
 CHECKPOINT = "checkpoint.pt"
+
+#: ``extra`` keys a run can only be resumed with (older or foreign checkpoints lacking them
+#: cannot continue exactly)
+RESUME_KEYS = (
+    "gt_c2w", "frame_stats", "track_losses", "scene_radius", "ba_seconds", "elapsed_s",
+    "initialised",
+)  # fmt: skip
+
+
+@dataclass
+class SlamRecord:
+    """The checkpoint's ``extra``: what the SLAM loop keeps beyond the map and poses.
+
+    T processed frames; K keyframes.
+    """
+
+    holdout: list[int] = field(default_factory=list)  # held-out frames among 0..T-1
+    frame_stats: list[dict[str, Any]] = field(default_factory=list)  # T FrameStats as dicts
+    track_losses: list[float] = field(default_factory=list)  # final loss of each good track
+    gt_c2w: list[np.ndarray | None] = field(default_factory=list)  # T [4, 4] or None
+    scene_radius: float = 0.0  # metres (max first-frame depth / 3)
+    ba_seconds: float = 0.0
+    elapsed_s: float = 0.0
+    initialised: bool = False
+    backend: str = ""  # resolved render backend
+    semantics: str = ""  # semantics.source
+    prototypes: torch.Tensor | None = None  # [C, F] class prototypes (gt source)
+    rng: dict[str, Any] = field(default_factory=dict)  # how randomness was seeded
+    keyframe_c2w: list[torch.Tensor] | None = None  # K [4, 4] float32 (None: use c2w)
+    ba_frames: list[int] = field(default_factory=list)  # frames kept for the next BA call
+
+    def skipped_frames(self) -> set[int]:
+        """Frames without valid depth (never tracked nor mapped)."""
+        return {int(s["index"]) for s in self.frame_stats if s.get("skipped")}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], require: tuple[str, ...] = ()) -> SlamRecord:
+        """From a checkpoint's ``extra``; missing keys take their defaults, except those in
+        ``require`` (KeyError); unknown keys are ignored."""
+        for key in require:
+            if key not in d:
+                raise KeyError(key)
+        out = cls()
+        for f in dataclasses.fields(cls):
+            if d.get(f.name) is not None:
+                setattr(out, f.name, d[f.name])
+        out.holdout = [int(i) for i in out.holdout]
+        out.track_losses = [float(x) for x in out.track_losses]
+        out.gt_c2w = [None if g is None else np.asarray(g) for g in out.gt_c2w]
+        out.scene_radius, out.ba_seconds = float(out.scene_radius), float(out.ba_seconds)
+        out.elapsed_s, out.initialised = float(out.elapsed_s), bool(out.initialised)
+        out.ba_frames = [int(i) for i in out.ba_frames]
+        return out
+
+
+@dataclass
+class Checkpoint:
+    """RUN/checkpoint.pt, typed (keys as in the module docstring). T frames."""
+
+    version: str
+    map: dict[str, torch.Tensor]  # GaussianMap.state_dict()
+    c2w: np.ndarray  # [T, 4, 4] float64
+    timestamps: list[float]
+    keyframes: list[int]
+    classifier: dict[str, torch.Tensor] | None
+    class_names: list[str] | None
+    class_colors: list[tuple[int, int, int]] | None
+    camera: dict[str, Any]  # Camera.to_dict()
+    next_frame: int
+    config: dict[str, Any]
+    sequence: dict[str, Any]
+    extra: SlamRecord = field(default_factory=SlamRecord)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The dict that is saved (``extra`` as a plain dict)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["extra"] = self.extra.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, ck: dict[str, Any], require: tuple[str, ...] = ()) -> Checkpoint:
+        """From a loaded checkpoint dict; ``require``: ``extra`` keys that must be present.
+
+        Raises:
+            KeyError, TypeError, ValueError: not an sgtool checkpoint (callers word the error).
+        """
+        return cls(
+            version=str(ck.get("version", "")),
+            map=ck["map"],
+            c2w=np.asarray(ck["c2w"], dtype=np.float64).reshape(-1, 4, 4),
+            timestamps=[float(t) for t in ck["timestamps"]],
+            keyframes=[int(k) for k in ck.get("keyframes", [])],
+            classifier=ck.get("classifier"),
+            class_names=ck.get("class_names"),
+            class_colors=ck.get("class_colors"),
+            camera=ck["camera"],
+            next_frame=int(ck.get("next_frame", len(ck["timestamps"]))),
+            config=ck.get("config", {}),
+            sequence=ck.get("sequence", {}),
+            extra=SlamRecord.from_dict(ck.get("extra") or {}, require),
+        )
 
 
 @dataclass
@@ -58,7 +168,8 @@ class Run:
     config: dict
     sequence: dict
     next_frame: int
-    extra: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)  # the checkpoint's raw ``extra``
+    record: SlamRecord = field(default_factory=SlamRecord)  # ``extra``, typed
 
     def labels_of_gaussians(self) -> np.ndarray | None:
         """[N] int64 argmax of the classifier on each Gaussian's embedding, or None."""
@@ -72,11 +183,13 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
+def save_checkpoint(run_dir: Path, state: Checkpoint | dict[str, Any]) -> Path:
     """Atomically write ``state`` (keys as in the module docstring) to RUN/checkpoint.pt.
 
     Serialised in memory first, so a full disk or a read-only folder raises OutputError (with
     the OS reason) and leaves the previous checkpoint valid."""
+    if isinstance(state, Checkpoint):
+        state = state.to_dict()
     buf = io.BytesIO()
     torch.save(state, buf)
     target = Path(run_dir) / CHECKPOINT
@@ -103,29 +216,31 @@ def load_checkpoint_dict(run_dir: Path) -> dict[str, Any]:
 def load_run(run_dir: str | Path) -> Run:
     """Load RUN/checkpoint.pt into a :class:`Run` (CPU tensors)."""
     run_dir = Path(run_dir)
-    ck = load_checkpoint_dict(run_dir)
+    raw = load_checkpoint_dict(run_dir)
     try:
-        gmap = GaussianMap.from_state_dict(ck["map"])
+        ck = Checkpoint.from_dict(raw)
+        gmap = GaussianMap.from_state_dict(ck.map)
         classifier = None
-        if ck.get("classifier") is not None:
-            w = ck["classifier"]["weight"]
+        if ck.classifier is not None:
+            w = ck.classifier["weight"]
             classifier = torch.nn.Linear(w.shape[1], w.shape[0])
-            classifier.load_state_dict(ck["classifier"])
-        colors = ck.get("class_colors")
+            classifier.load_state_dict(ck.classifier)
+        colors = ck.class_colors
         return Run(
             path=run_dir,
             map=gmap,
-            c2w=np.asarray(ck["c2w"], dtype=np.float64).reshape(-1, 4, 4),
-            timestamps=[float(t) for t in ck["timestamps"]],
-            keyframes=[int(k) for k in ck.get("keyframes", [])],
-            camera=Camera.from_dict(ck["camera"]),
+            c2w=ck.c2w,
+            timestamps=ck.timestamps,
+            keyframes=ck.keyframes,
+            camera=Camera.from_dict(ck.camera),
             classifier=classifier,
-            class_names=ck.get("class_names"),
+            class_names=ck.class_names,
             class_colors=[tuple(int(x) for x in c) for c in colors] if colors else None,
-            config=ck.get("config", {}),
-            sequence=ck.get("sequence", {}),
-            next_frame=int(ck.get("next_frame", len(ck["timestamps"]))),
-            extra=ck.get("extra", {}),
+            config=ck.config,
+            sequence=ck.sequence,
+            next_frame=ck.next_frame,
+            extra=raw.get("extra", {}),
+            record=ck.extra,
         )
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise RunFolderError(

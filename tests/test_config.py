@@ -93,3 +93,63 @@ def test_toml_round_trip():
         "a": 1,
         "t": {"x": [1.5, 2.0], "s": 'q"'},
     }
+
+
+def test_removed_keys_are_errors_in_recipes_but_dropped_from_stored_configs(tmp_path):
+    from sgtool.config import REMOVED_KEYS
+
+    assert set(REMOVED_KEYS) == {"tracking.first_iterations", "prune.min_age"}
+    with pytest.raises(ConfigError, match=r"--set: key 'prune.min_age' was removed .*delete it"):
+        load_config("synthetic", ["prune.min_age=2"])
+    bad = tmp_path / "old.toml"
+    bad.write_text("[tracking]\nfirst_iterations = 10\n")
+    with pytest.raises(ConfigError, match=r"old\.toml: key 'tracking\.first_iterations' was rem"):
+        load_config(bad)
+    # a checkpoint's config written before the removal still resumes, unchanged otherwise
+    stored = SlamConfig().to_dict()
+    stored["tracking"]["first_iterations"] = 0
+    stored["prune"]["min_age"] = 0
+    stored["tracking"]["iterations"] = 9
+    cfg = SlamConfig.from_dict(stored)
+    assert cfg.tracking.iterations == 9
+    assert cfg.to_dict() == SlamConfig.from_dict(cfg.to_dict()).to_dict()
+    assert "min_age" not in cfg.to_dict()["prune"]
+
+
+def test_choice_fields_are_literals_checked_by_validate():
+    import typing
+
+    from sgtool.config import BackendName, BAConfig, validate
+    from sgtool.render import BACKENDS
+
+    assert typing.get_args(BackendName) == BACKENDS
+    assert BACKENDS == ("auto", "reference", "native", "gsplat", "dense")
+    hints = typing.get_type_hints(BAConfig)
+    assert typing.get_args(hints["selection"]) == ("covisible", "recent")
+    for key, value, msg in [
+        ("tracking.odometry", "always", "tracking.odometry must be off or previous"),
+        ("tracking.odometry_method", "icp", "hybrid, point_to_plane or intensity"),
+        ("semantics.source", "labels", "semantics.source must be gt, none or net"),
+        ("ba.selection", "newest", "ba.selection = 'newest'; use covisible or recent"),
+        ("ba.terms", "sem,colour", r"ba.terms has unknown entries \['colour'\]"),
+    ]:
+        with pytest.raises(ConfigError, match=msg):
+            load_config("synthetic", [f"{key}={value}"])
+    cfg = load_config("synthetic", ["ba.terms=depth", "tracking.odometry=off"])
+    validate(cfg)
+    assert cfg.ba.terms == ["depth"] and cfg.tracking.odometry == "off"
+
+
+def test_densify_and_prune_strategies_and_learning_rates_come_from_the_config():
+    from sgtool.map.densify import DensifyStrategy
+    from sgtool.map.prune import PruneStrategy
+
+    cfg = load_config("synthetic", ["densify.init_opacity=0.7", "prune.min_opacity=0.02"])
+    d, p = cfg.densify.strategy(), cfg.prune.strategy()
+    assert d == DensifyStrategy(0.5, 50.0, 1, 0.7, 0.8)
+    assert p == PruneStrategy(min_opacity=0.02, max_radius_fraction=0.1)
+    # the values runs used before the strategies were built from the config
+    assert SlamConfig().densify.strategy() == DensifyStrategy(init_opacity=0.99, radius_factor=0.8)
+    lrs = cfg.mapping.param_lrs()
+    assert list(lrs) == ["means", "log_radii", "rgb", "opacity_logits", "embeddings"]
+    assert lrs["means"] == 0.0005 and lrs["opacity_logits"] == cfg.mapping.lr_opacity == 0.05

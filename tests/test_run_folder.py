@@ -87,3 +87,39 @@ def test_checkpoint_save_load_and_errors(tmp_path):
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(RunFolderError, match="unreadable checkpoint"):
         load_run(run_dir)
+
+
+def test_typed_checkpoint_round_trip_and_old_extra():
+    from sgtool.run_folder import RESUME_KEYS, Checkpoint, SlamRecord
+
+    c2w = _poses(3)
+    gt = [c2w[0], None, c2w[2]]
+    extra = {
+        "holdout": [2], "frame_stats": [{"index": 0}, {"index": 1, "skipped": True}, {"index": 2}],
+        "track_losses": [0.5], "gt_c2w": gt, "scene_radius": 1.5, "ba_seconds": 0.25,
+        "elapsed_s": 3.0, "initialised": True, "backend": "native", "semantics": "gt",
+        "prototypes": torch.eye(3), "rng": {"seed": 4}, "keyframe_c2w": [torch.eye(4)],
+        "ba_frames": [1],
+    }  # fmt: skip
+    d = {
+        "version": "0.1.0", "map": {"means": torch.zeros(1, 3)}, "c2w": c2w,
+        "timestamps": [0.0, 0.5, 1.0], "keyframes": [0], "classifier": None,
+        "class_names": None, "class_colors": None, "camera": {"width": 4}, "next_frame": 3,
+        "config": {"seed": 4}, "sequence": {"path": "x"}, "extra": extra,
+    }  # fmt: skip
+    ck = Checkpoint.from_dict(d, require=RESUME_KEYS)
+    assert ck.extra.holdout == [2] and ck.extra.skipped_frames() == {1}
+    assert ck.extra.scene_radius == 1.5 and ck.extra.ba_frames == [1]
+    back = ck.to_dict()
+    assert list(back) == list(d) and list(back["extra"]) == list(extra)  # the saved layout
+    np.testing.assert_array_equal(back["c2w"], c2w)
+    assert back["extra"]["gt_c2w"][1] is None
+    np.testing.assert_array_equal(back["extra"]["gt_c2w"][2], c2w[2])
+    # a checkpoint from before keyframe_c2w / ba_frames existed still loads (defaults) ...
+    old = {k: v for k, v in extra.items() if k not in ("keyframe_c2w", "ba_frames")}
+    rec = SlamRecord.from_dict(old, require=RESUME_KEYS)
+    assert rec.keyframe_c2w is None and rec.ba_frames == [] and rec.holdout == [2]
+    # ... but one without the loop's state cannot be resumed
+    with pytest.raises(KeyError, match="track_losses"):
+        SlamRecord.from_dict({k: v for k, v in old.items() if k != "track_losses"}, RESUME_KEYS)
+    assert SlamRecord.from_dict({}).skipped_frames() == set()  # enough to evaluate a run

@@ -5,8 +5,9 @@ Three frame sets, each rendered from the run's final map:
 - ``tracked``: every ``every``-th processed frame (held-out and skipped frames excluded),
   rendered at its *estimated* pose (what SplaTAM / SemGauss-SLAM evaluate);
 - ``holdout``: frames kept out of keyframes and mapping (``sgtool slam --set
-  eval.holdout_every=K``; indices in the checkpoint's ``extra["holdout"]``), rendered at their
-  *ground-truth* pose moved into the estimate's world frame;
+  eval.holdout_every=K``; indices in ``run.record.holdout``, the checkpoint's
+  ``extra["holdout"]``), rendered at their *ground-truth* pose moved into the estimate's
+  world frame;
 - ``novel``: the extra views of ``sgtool synth --novel N`` (``SEQ/novel``), likewise at their
   ground-truth poses aligned to the estimate.
 
@@ -46,6 +47,7 @@ from sgtool.eval.views import (
     load_frame,
     open_run_sequence,
     render_view,
+    run_renderer,
 )
 from sgtool.run_folder import Run, json_safe, load_run
 
@@ -114,8 +116,8 @@ def align_for_views(est_c2w: np.ndarray, gt_c2w: np.ndarray) -> np.ndarray:
 
 def _gt_poses(run: Run, sequence, src: list[int]) -> list[np.ndarray | None]:
     """Ground-truth c2w of each processed frame: from the checkpoint, else from the sequence."""
-    rec = run.extra.get("gt_c2w")
-    if rec is not None and len(rec) >= len(run.c2w):
+    rec = run.record.gt_c2w
+    if len(rec) >= len(run.c2w):
         return [None if g is None else np.asarray(g, dtype=np.float64) for g in rec[: len(run.c2w)]]
     return [sequence[i].c2w for i in src]
 
@@ -209,60 +211,122 @@ def evaluate_run(
     if every < 1:
         raise ConfigError(f"--every must be >= 1, got {every}")
     run = load_run(run_dir)
-    n = len(run.c2w)
-    if n == 0:
+    if len(run.c2w) == 0:
         raise DataError(
             f"{Path(run_dir) / 'checkpoint.pt'} holds no frames; run `sgtool slam` longer"
         )
     sequence, dc, src = open_run_sequence(run, seq, fmt)
-    warnings: list[str] = []
     names = run.class_names
     num_classes = run.classifier.out_features if run.classifier is not None else 0
     if names and len(names) != num_classes:
         names = None
-    metrics: dict[str, Any] = {}
-    per_frame: dict[str, Any] = {}
-    traj: dict[str, np.ndarray] = {}
-
-    # trajectory ---------------------------------------------------------------------------
     gt = _gt_poses(run, sequence, src)
+    traj = _trajectory_part(run, gt)
+    warnings = list(traj.warnings)
+    plan = _plan_frames(run, gt, traj.aligned, every, novel, seq, fmt, dc, warnings)
+    lp_path = lpips_weights_path(lpips_weights)
+    lp_model = load_lpips(lp_path) if lp_path is not None else None
+    renderer = run_renderer(run, backend, device)
+    scored = _score_frames(
+        run, plan, sequence, src, dc, gt, traj.view_align, renderer, num_classes, lp_model,
+        _sample_picks(plan, num_samples), progress,
+    )  # fmt: skip
+
+    metrics = dict(traj.metrics)
+    for kind, prefix in SETS.items():
+        if kind != "tracked" and not scored.accs[kind].frames:
+            continue
+        metrics.update(scored.accs[kind].summary(prefix, names))
+    if plan.novel_seq is not None:
+        metrics["novel_views"] = len(plan.novel_seq)
+    if not scored.accs["tracked"].frames:
+        warnings.append("no tracked frame with ground-truth depth to evaluate")
+    metrics["eval"] = {
+        "every": every,
+        "sequence": str(sequence.path),
+        "backend": backend,
+        "lpips": str(lp_path) if lp_path is not None else NO_LPIPS,
+        "holdout_frames": plan.holdout,
+        "ms_ssim_scales": ms_ssim_levels(run.camera.height, run.camera.width),
+        "warnings": warnings,
+    }
+    per_frame = dict(traj.per_frame)
+    per_frame["frames"] = {k: {str(i): r for i, r in v.items()} for k, v in scored.records.items()}
+    palette = class_palette(run, num_classes) if num_classes else None
+    return EvalResult(metrics, per_frame, scored.samples, names, palette, traj.traj, warnings)
+
+
+# the steps of evaluate_run --------------------------------------------------------------------
+@dataclass
+class _TrajectoryPart:
+    """ATE / RPE of the run against ground truth and the world alignment used for views."""
+
+    metrics: dict[str, Any] = field(default_factory=dict)
+    per_frame: dict[str, Any] = field(default_factory=dict)  # "ate_cm": {frame: cm}
+    traj: dict[str, np.ndarray] = field(default_factory=dict)  # for the trajectory plot
+    view_align: np.ndarray = field(default_factory=lambda: np.eye(4))  # [4, 4] est ~ S gt
+    aligned: bool = False  # at least 3 frames with ground truth
+    warnings: list[str] = field(default_factory=list)
+
+
+def _trajectory_part(run: Run, gt: list[np.ndarray | None]) -> _TrajectoryPart:
+    """ATE and RPE over the frames with ground truth (needs three); see docs/metrics.md."""
+    out = _TrajectoryPart()
     idx = [i for i, g in enumerate(gt) if g is not None]
-    view_align = np.eye(4)
-    if len(idx) >= 3:
-        est_g = run.c2w[idx]
-        gt_g = np.stack([gt[i] for i in idx])
-        a = ate(est_g, gt_g)
-        errs = ate_errors(est_g, gt_g) * 100.0
-        metrics.update({f"ate_{k}": v for k, v in a.items() if k != "frames"})
-        metrics["ate_frames"] = a["frames"]
-        consecutive = idx == list(range(idx[0], idx[0] + len(idx)))
-        if not consecutive:
-            warnings.append("RPE uses consecutive frames that have ground truth (gaps skipped)")
-        r = rpe(est_g, gt_g, delta=1)
-        metrics.update({f"rpe_{k}": r[k] for k in ("trans_rmse_cm", "trans_mean_cm",
-                                                   "rot_rmse_deg", "rot_mean_deg")})  # fmt: skip
-        per_frame["ate_cm"] = dict(zip(idx, errs.tolist(), strict=True))
-        from sgtool.eval.trajectory import align_trajectory
+    if len(idx) < 3:
+        out.warnings.append("fewer than 3 frames with ground-truth poses: no ATE/RPE")
+        return out
+    est_g = run.c2w[idx]
+    gt_g = np.stack([gt[i] for i in idx])
+    a = ate(est_g, gt_g)
+    errs = ate_errors(est_g, gt_g) * 100.0
+    metrics = out.metrics
+    metrics.update({f"ate_{k}": v for k, v in a.items() if k != "frames"})
+    metrics["ate_frames"] = a["frames"]
+    consecutive = idx == list(range(idx[0], idx[0] + len(idx)))
+    if not consecutive:
+        out.warnings.append("RPE uses consecutive frames that have ground truth (gaps skipped)")
+    r = rpe(est_g, gt_g, delta=1)
+    metrics.update({f"rpe_{k}": r[k] for k in ("trans_rmse_cm", "trans_mean_cm",
+                                               "rot_rmse_deg", "rot_mean_deg")})  # fmt: skip
+    out.per_frame["ate_cm"] = dict(zip(idx, errs.tolist(), strict=True))
+    from sgtool.eval.trajectory import align_trajectory
 
-        aligned, _ = align_trajectory(est_g, gt_g)
-        traj = {
-            "index": np.asarray(idx),
-            "est": aligned[:, :3, 3],
-            "gt": gt_g[:, :3, 3],
-            "err_cm": errs,
-        }
-        view_align = align_for_views(est_g, gt_g)
-    else:
-        warnings.append("fewer than 3 frames with ground-truth poses: no ATE/RPE")
+    aligned, _ = align_trajectory(est_g, gt_g)
+    out.traj = {
+        "index": np.asarray(idx),
+        "est": aligned[:, :3, 3],
+        "gt": gt_g[:, :3, 3],
+        "err_cm": errs,
+    }
+    out.view_align = align_for_views(est_g, gt_g)
+    out.aligned = True
+    return out
 
-    # frame sets ---------------------------------------------------------------------------
-    stats = run.extra.get("frame_stats") or []
-    skipped = {int(s["index"]) for s in stats if s.get("skipped")}
-    holdout = sorted(int(i) for i in run.extra.get("holdout", []) if int(i) < n)
+
+@dataclass
+class _FramePlan:
+    """Which frames are rendered: (set, index) jobs, in order."""
+
+    tracked: list[int]
+    holdout: list[int]
+    jobs: list[tuple[str, int]]
+    novel_seq: Any = None  # the SEQ/novel sequence, when evaluated
+
+
+def _plan_frames(
+    run: Run, gt, aligned: bool, every: int, novel: bool, seq, fmt, dc, warnings: list[str]
+) -> _FramePlan:
+    """The tracked, held-out and novel frames to evaluate (appends to ``warnings``)."""
+    from sgtool.errors import DataError
+
+    n = len(run.c2w)
+    skipped = run.record.skipped_frames()
+    holdout = sorted(i for i in run.record.holdout if i < n)
     hset = set(holdout)
     tracked = [i for i in range(0, n, every) if i not in hset and i not in skipped]
     jobs: list[tuple[str, int]] = [("tracked", i) for i in tracked]
-    if holdout and len(idx) < 3:
+    if holdout and not aligned:
         warnings.append("held-out frames need ground-truth poses; not evaluated")
     else:
         jobs += [("holdout", i) for i in holdout if gt[i] is not None]
@@ -284,25 +348,45 @@ def evaluate_run(
                 f"{npath}: the novel views' camera at the SLAM resolution differs from the run's; "
                 "write them with the same `sgtool synth` settings as the sequence"
             )
-        if len(idx) < 3:
+        if not aligned:
             warnings.append("novel views are placed with the ground-truth world frame unaligned")
         jobs += [("novel", j) for j in range(len(novel_seq))]
+    return _FramePlan(tracked, holdout, jobs, novel_seq)
 
-    lp_path = lpips_weights_path(lpips_weights)
-    lp_model = load_lpips(lp_path) if lp_path is not None else None
+
+def _sample_picks(plan: _FramePlan, num_samples: int) -> set[tuple[str, int]]:
+    """The (set, index) frames kept as images for the report grid."""
+    picks: set[tuple[str, int]] = set()
+    if plan.tracked and num_samples > 0:
+        spots = np.linspace(0, len(plan.tracked) - 1, num_samples).round().astype(int)
+        picks = {("tracked", plan.tracked[int(p)]) for p in spots}
+    if plan.holdout:
+        picks.add(("holdout", plan.holdout[len(plan.holdout) // 2]))
+    if plan.novel_seq is not None and len(plan.novel_seq):
+        picks.add(("novel", 0))
+    return picks
+
+
+@dataclass
+class _Scored:
+    accs: dict[str, _SetAccumulator]
+    records: dict[str, dict[int, dict]]
+    samples: list[Sample]
+
+
+def _score_frames(
+    run: Run, plan: _FramePlan, sequence, src: list[int], dc, gt, view_align: np.ndarray,
+    renderer, num_classes: int, lp_model, picks: set[tuple[str, int]], progress,
+) -> _Scored:  # fmt: skip
+    """Render every planned frame and score it against its observation."""
+    from sgtool.errors import DataError
+
+    novel_seq = plan.novel_seq
     accs = {k: _SetAccumulator(num_classes) for k in SETS}
-    pick_frames: set[tuple[str, int]] = set()
-    if tracked and num_samples > 0:
-        spots = np.linspace(0, len(tracked) - 1, num_samples).round().astype(int)
-        pick_frames = {("tracked", tracked[int(p)]) for p in spots}
-    if holdout:
-        pick_frames.add(("holdout", holdout[len(holdout) // 2]))
-    if novel_seq is not None and len(novel_seq):
-        pick_frames.add(("novel", 0))
     samples: list[Sample] = []
     records: dict[str, dict[int, dict]] = {k: {} for k in SETS}
     cache: dict = {}
-    for done, (kind, i) in enumerate(jobs, 1):
+    for done, (kind, i) in enumerate(plan.jobs, 1):
         if kind == "tracked":
             frame = load_frame(sequence, src[i], sequence.camera, dc)
             pose = run.c2w[i]
@@ -320,39 +404,19 @@ def evaluate_run(
                 f"{frame.rgb.shape[1]}x{frame.rgb.shape[0]}, the run's camera is "
                 f"{run.camera.width}x{run.camera.height}; pass the sequence the run used with --seq"
             )
-        view = render_view(run, pose, backend=backend, device=device, _cache=cache)
+        view = render_view(run, pose, renderer=renderer, _cache=cache)
         rec = _frame_metrics(view, frame, accs[kind], lp_model)
         if rec is not None:
             accs[kind].frames.append(i)
             records[kind][i] = rec
-            if (kind, i) in pick_frames:
+            if (kind, i) in picks:
                 gd = frame.depth.numpy()
                 err = np.where(gd > 0, np.abs(view.depth - gd) * 100.0, np.nan)
                 gl = None if frame.truth_labels is None else frame.truth_labels.numpy()
                 samples.append(Sample(kind, i, frame.rgb.numpy(), view.rgb, err, gl, view.labels))
         if progress is not None:
-            progress(done, len(jobs))
-
-    for kind, prefix in SETS.items():
-        if kind != "tracked" and not accs[kind].frames:
-            continue
-        metrics.update(accs[kind].summary(prefix, names))
-    if novel_seq is not None:
-        metrics["novel_views"] = len(novel_seq)
-    if not accs["tracked"].frames:
-        warnings.append("no tracked frame with ground-truth depth to evaluate")
-    metrics["eval"] = {
-        "every": every,
-        "sequence": str(sequence.path),
-        "backend": backend,
-        "lpips": str(lp_path) if lp_path is not None else NO_LPIPS,
-        "holdout_frames": holdout,
-        "ms_ssim_scales": ms_ssim_levels(run.camera.height, run.camera.width),
-        "warnings": warnings,
-    }
-    per_frame["frames"] = {k: {str(i): r for i, r in v.items()} for k, v in records.items()}
-    palette = class_palette(run, num_classes) if num_classes else None
-    return EvalResult(metrics, per_frame, samples, names, palette, traj, warnings)
+            progress(done, len(plan.jobs))
+    return _Scored(accs, records, samples)
 
 
 def write_metrics(run_dir: str | Path, result: EvalResult) -> Path:

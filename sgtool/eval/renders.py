@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from sgtool.eval.views import class_palette, colorize_labels, render_view
+from sgtool.eval.views import class_palette, colorize_labels, render_view, run_renderer
 from sgtool.geometry.camera import Camera
 from sgtool.run_folder import Run, atomic_write_bytes, write_tum_trajectory
 
@@ -146,8 +146,9 @@ def write_views(
         (out / d).mkdir(parents=True, exist_ok=True)
     videos: dict[str, list[np.ndarray]] = {"rgb": [], "depth_vis": [], "labels": []}
     cache: dict = {}
+    renderer = run_renderer(run, backend, device)
     for k, pose in enumerate(poses):
-        v = render_view(run, pose, camera=camera, backend=backend, device=device, _cache=cache)
+        v = render_view(run, pose, camera=camera, renderer=renderer, _cache=cache)
         name = f"{k:05d}.png"
         rgb8 = cv2.cvtColor((v.rgb * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
         d16 = depth_to_png16(v.depth, v.silhouette, depth_scale)

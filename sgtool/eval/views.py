@@ -18,6 +18,8 @@ import torch
 from sgtool.config import DataConfig, SlamConfig
 from sgtool.errors import DataError, RunFolderError
 from sgtool.geometry.camera import Camera
+from sgtool.map.gaussian_map import GaussianMap
+from sgtool.render.renderer import Renderer
 from sgtool.run_folder import Run
 
 log = logging.getLogger(__name__)
@@ -40,38 +42,45 @@ class View:
     labels: np.ndarray | None
 
 
+def run_renderer(run: Run, backend: str = "auto", device: torch.device | str = "cpu") -> Renderer:
+    """The :class:`~sgtool.render.renderer.Renderer` for ``run``'s map: ``backend`` on
+    ``device`` with the run's near plane (``render.near`` of its config, else 0.01 m)."""
+    from sgtool.render.renderer import DEFAULT_NEAR_M
+
+    near = float(run.config.get("render", {}).get("near", DEFAULT_NEAR_M))
+    return Renderer.resolve(backend, device, near)
+
+
 @torch.no_grad()
 def render_view(
     run: Run,
     c2w: np.ndarray,  # [4, 4] camera-to-world in the run's (estimated) world frame
     *,
     camera: Camera | None = None,
+    renderer: Renderer | None = None,
     backend: str = "auto",
     device: torch.device | str = "cpu",
-    near: float | None = None,
     _cache: dict | None = None,
 ) -> View:
-    """Render ``run.map`` (colour, depth, silhouette, classifier labels) at ``c2w``."""
-    from sgtool.geometry.se3 import c2w_to_w2c
-    from sgtool.render import render
+    """Render ``run.map`` (colour, depth, silhouette, classifier labels) at ``c2w``.
 
-    device = torch.device(device)
+    ``renderer`` (resolve it once for many views: :func:`run_renderer`); without it
+    ``run_renderer(run, backend, device)`` is used."""
+    from sgtool.geometry.se3 import c2w_to_w2c
+
+    renderer = renderer or run_renderer(run, backend, device)
+    device = renderer.device
     camera = camera or run.camera
-    if near is None:
-        near = float(run.config.get("render", {}).get("near", 0.01))
     key = ("inputs", str(device))
     if _cache is not None and key in _cache:
-        m, r, c, o, e, clf = _cache[key]
+        g, clf = _cache[key]
     else:
-        g = run.map.to(device)
-        m, r, c, o, e = (t.detach().float() for t in g.render_inputs())
+        g = GaussianMap({k: v.detach().float() for k, v in run.map.to(device).params.items()})
         clf = run.classifier.to(device) if run.classifier is not None else None
         if _cache is not None:
-            _cache[key] = (m, r, c, o, e, clf)
+            _cache[key] = (g, clf)
     w2c = c2w_to_w2c(torch.as_tensor(np.asarray(c2w), dtype=torch.float64)).float().to(device)
-    out = render(
-        m, r, c, o, e if clf is not None else None, camera, w2c, backend=backend, near=near
-    )
+    out = renderer.render_map(g, camera, w2c, features=clf is not None)
     labels = None
     if clf is not None:
         labels = clf(out.features.float()).argmax(-1).cpu().numpy().astype(np.int64)

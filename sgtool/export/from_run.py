@@ -111,6 +111,7 @@ def export_mesh(
     from sgtool.export.common import CLASSES_JSON, write_classes_json
     from sgtool.export.mesh import mesh_from_map, semantic_mesh
     from sgtool.export.meshio import write_mesh_ply
+    from sgtool.render import Renderer
 
     if not render_scale > 0:
         raise ConfigError(f"--render-scale must be > 0, got {render_scale}")
@@ -119,7 +120,8 @@ def export_mesh(
     camera = run.camera if render_scale == 1.0 else run.camera.scaled(render_scale)
     _, poses = view_poses(run)
     gmap = run.map.to(device)
-    mesh = mesh_from_map(gmap, camera, poses, options, backend=backend, progress=progress)
+    renderer = Renderer.resolve(backend, gmap.device)
+    mesh = mesh_from_map(gmap, camera, poses, options, renderer=renderer, progress=progress)
     labels = run.labels_of_gaussians()
     sem = None
     if labels is not None:

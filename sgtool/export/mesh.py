@@ -32,6 +32,7 @@ from sgtool.export.common import label_colors
 from sgtool.export.meshio import MeshData
 from sgtool.geometry.camera import Camera
 from sgtool.map.gaussian_map import GaussianMap
+from sgtool.render.renderer import Renderer
 
 log = logging.getLogger(__name__)
 
@@ -162,15 +163,16 @@ def render_view(
     camera: Camera,
     w2c: np.ndarray,  # [4, 4]
     *,
-    backend: str = "auto",
+    renderer: Renderer | None = None,
     silhouette_min: float = DEFAULT_SILHOUETTE_MIN,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Render normalised depth [H, W] (0 where silhouette <= min) and colour [H, W, 3]."""
-    from sgtool.render import render
+    """Render normalised depth [H, W] (0 where silhouette <= min) and colour [H, W, 3].
 
-    means, radii, rgb, opacity, _ = gmap.render_inputs()
+    ``renderer``: default ``Renderer.resolve("auto", gmap.device)``."""
+    renderer = renderer or Renderer.resolve("auto", gmap.device)
+    means = gmap.means
     w2c_t = torch.as_tensor(np.asarray(w2c), dtype=means.dtype, device=means.device)
-    out = render(means, radii, rgb, opacity, None, camera, w2c_t, backend=backend)
+    out = renderer.render_map(gmap, camera, w2c_t, features=False)
     sil = out.silhouette
     keep = sil > silhouette_min
     s = torch.where(keep, sil, torch.ones_like(sil))
@@ -185,23 +187,26 @@ def mesh_from_map(
     c2w: np.ndarray,  # [K, 4, 4] view poses
     options: TSDFOptions | None = None,
     *,
-    backend: str = "auto",
+    renderer: Renderer | None = None,
     silhouette_min: float = DEFAULT_SILHOUETTE_MIN,
     progress: Callable[[int, int], None] | None = None,
 ) -> MeshData:
     """Render the map at the ``c2w`` poses and TSDF-fuse the views (see module docstring).
+
+    ``renderer``: default ``Renderer.resolve("auto", gmap.device)``.
 
     Raises:
         DataError: the map is empty or the fusion produced no triangles.
     """
     if len(gmap) == 0:
         raise DataError("the map has no Gaussians, so there is no surface to mesh")
+    renderer = renderer or Renderer.resolve("auto", gmap.device)
     fusion = TSDFFusion(camera, options)
     c2w = np.asarray(c2w, dtype=np.float64).reshape(-1, 4, 4)
     for i, pose in enumerate(c2w):
         w2c = np.linalg.inv(pose)
         depth, color = render_view(
-            gmap, camera, w2c, backend=backend, silhouette_min=silhouette_min
+            gmap, camera, w2c, renderer=renderer, silhouette_min=silhouette_min
         )
         fusion.integrate(depth, color, w2c)
         if progress is not None:

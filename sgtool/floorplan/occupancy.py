@@ -95,12 +95,12 @@ def render_surface(run: Run, options: FloorplanOptions, device: str = "cpu") -> 
     """Render the run's map at its frames -> surface points, labels and rays (step 1)."""
     import torch
 
-    from sgtool.render import render
+    from sgtool.render import Renderer
 
     gmap = run.map.to(device)
     cam = run.camera
-    means, radii, rgb, opacity, emb = gmap.render_inputs()
-    feats = emb if run.classifier is not None else None
+    renderer = Renderer.resolve(options.backend, gmap.device)
+    means = gmap.means
     clf = run.classifier.to(device) if run.classifier is not None else None
     v, u = np.mgrid[0 : cam.height, 0 : cam.width]
     dirs = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1)
@@ -111,7 +111,7 @@ def render_surface(run: Run, options: FloorplanOptions, device: str = "cpu") -> 
         for k in view_indices(len(run.c2w), options.max_views):
             c2w = run.c2w[k]
             w2c = torch.as_tensor(np.linalg.inv(c2w), dtype=means.dtype, device=means.device)
-            out = render(means, radii, rgb, opacity, feats, cam, w2c, backend=options.backend)
+            out = renderer.render_map(gmap, cam, w2c, features=run.classifier is not None)
             sil = out.silhouette
             keep = (sil > 0.5).cpu().numpy()
             depth = (out.depth / sil.clamp_min(1e-6)).cpu().numpy().astype(np.float64)

@@ -44,6 +44,7 @@ def surface_positions(
     """Move every Gaussian of ``run`` onto the rendered surface (see the module docstring)."""
     from sgtool.export.mesh import render_view
     from sgtool.floorplan.occupancy import view_indices
+    from sgtool.render import Renderer
 
     cam = run.camera
     mu = run.map.means.detach().cpu().numpy().astype(np.float64)
@@ -53,10 +54,11 @@ def surface_positions(
     foot = np.zeros(n)
     cnt = np.zeros(n)
     gmap = run.map.to(device)
+    renderer = Renderer.resolve(backend, gmap.device)
     for k in view_indices(len(run.c2w), max_views):
         c2w = run.c2w[k]
         w2c = np.linalg.inv(c2w)
-        depth, _ = render_view(gmap, cam, w2c, backend=backend)
+        depth, _ = render_view(gmap, cam, w2c, renderer=renderer)
         pc = mu @ w2c[:3, :3].T + w2c[:3, 3]
         z = pc[:, 2]
         ok = z > 0.05

@@ -1,26 +1,39 @@
 """Differentiable rendering of isotropic semantic Gaussians.
 
-One entry point, :func:`render`; backends ("reference" pure torch, "native" C++/OpenMP,
-"gsplat" CUDA, "dense" brute force for tiny tests) share the math contract written down in
-:mod:`sgtool.render.types` and never change results beyond float tolerance.
+One entry point, :func:`render`, and :class:`Renderer`, a backend resolved once that renders
+a whole :class:`~sgtool.map.gaussian_map.GaussianMap` (``render_map``). Backends ("reference"
+pure torch, "native" C++/OpenMP, "gsplat" CUDA, "dense" brute force for tiny tests)
+share the math contract written down in :mod:`sgtool.render.types` and never change results
+beyond float tolerance.
 """
 
 from __future__ import annotations
 
 import logging
+import typing
 
 import torch
 from torch import Tensor
 
 from sgtool.errors import ConfigError
 from sgtool.geometry.camera import Camera
+from sgtool.render.renderer import Renderer
 from sgtool.render.types import RenderOutput
 
-__all__ = ["BACKENDS", "RenderOutput", "available_backends", "render", "resolve_backend"]
+__all__ = [
+    "BACKENDS",
+    "RenderOutput",
+    "Renderer",
+    "available_backends",
+    "render",
+    "resolve_backend",
+]
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("auto", "reference", "native", "gsplat", "dense")
+from sgtool.config import BackendName  # noqa: E402 - the choices live with the config
+
+BACKENDS: tuple[str, ...] = typing.get_args(BackendName)
 
 
 def _native_available() -> bool:

@@ -35,17 +35,20 @@ decrease is bought by trading map error for pose error.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
 import time
+import typing
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import torch
 from torch import Tensor
 
-from sgtool.config import BAConfig, MappingConfig
-from sgtool.errors import ConfigError
+from sgtool.config import BAConfig, BATerm, MappingConfig
 from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import (
     c2w_to_w2c,
@@ -54,14 +57,14 @@ from sgtool.geometry.se3 import (
 )
 from sgtool.geometry.warp import backproject, warp_to
 from sgtool.map.gaussian_map import GaussianMap
-from sgtool.render import render
+from sgtool.render import Renderer
 from sgtool.slam.losses import cross_entropy_loss, l1_loss
 
 __all__ = ["bundle_adjust", "covisibility", "select_keyframes", "select_pairs"]
 
 log = logging.getLogger(__name__)
 
-TERMS = ("sem", "rgb", "depth")
+TERMS = typing.get_args(BATerm)  # warp terms (ba.terms; checked by config.validate)
 
 
 class KeyframeLike(Protocol):
@@ -174,29 +177,15 @@ def _delta_pose(q: Tensor, t: Tensor) -> Tensor:
     return pose_from_quaternion_translation(q, t)
 
 
-def _settings(cfg: Any) -> tuple[BAConfig, MappingConfig, str, float]:
-    ba = getattr(cfg, "ba", cfg)
-    mapping = getattr(cfg, "mapping", MappingConfig())
-    render_cfg = getattr(cfg, "render", None)
-    near = float(getattr(render_cfg, "near", 0.01))
-    backend = str(getattr(render_cfg, "backend", "auto"))
-    bad = [t for t in ba.terms if t not in TERMS]
-    if bad:
-        raise ConfigError(f"ba.terms has unknown entries {bad}; use any of {', '.join(TERMS)}")
-    if ba.selection not in ("covisible", "recent"):
-        raise ConfigError(f"ba.selection = {ba.selection!r}; use covisible or recent")
-    return ba, mapping, backend, near
-
-
 def bundle_adjust(
     gmap: GaussianMap,
     keyframes: list[KeyframeLike],
     camera: Camera,
-    cfg: Any,
+    ba: BAConfig,
+    mapping: MappingConfig,
+    renderer: Renderer,
     *,
     classifier: torch.nn.Module | None = None,
-    backend: str | None = None,
-    device: str | torch.device = "cpu",
     frames: list[KeyframeLike] | None = None,
 ) -> dict[str, Any]:
     """Jointly refine a window of keyframe poses (and ``frames``) and the map (in place).
@@ -207,12 +196,12 @@ def bundle_adjust(
             (:func:`select_keyframes`). Their ``c2w`` [4, 4] tensors are overwritten in place
             with the refined poses.
         camera: SLAM-resolution intrinsics (keyframe images are camera.height x camera.width).
-        cfg: a SlamConfig (uses ``.ba``, ``.mapping`` weights/learning rates, ``.render``) or a
-            bare BAConfig (then mapping defaults and render backend "auto" apply).
+        ba: the ``[ba]`` settings (checked by :func:`sgtool.config.validate`).
+        mapping: the ``[mapping]`` settings: observation-loss weights and the map's learning
+            rates (:meth:`~sgtool.config.MappingConfig.param_lrs`, x ``ba.map_lr_scale``).
+        renderer: backend, near plane and device (the optimisation runs on its device).
         classifier: frozen head F -> C for the cross-entropy part of the observation loss, or
             None (no CE term).
-        backend: render backend; None = ``cfg.render.backend`` (or "auto").
-        device: where the optimisation runs.
         frames: extra non-keyframe frames (``ba.recent_frames``; same fields as a keyframe)
             whose poses join the optimisation, free, with their own observation loss and
             warp pairs; their ``c2w`` tensors are overwritten in place too. The gauge stays
@@ -227,13 +216,43 @@ def bundle_adjust(
         ``skipped`` (a reason string, or "" when BA ran).
     """
     t0 = time.perf_counter()
-    ba, mapping, cfg_backend, near = _settings(cfg)
-    backend = backend or cfg_backend
-    device = torch.device(device)
+    device = renderer.device
     window = select_keyframes(keyframes, camera, ba, device)
     if window and frames:
         window = window + list(frames)  # keyframes first: window[0] holds the gauge
-    stats: dict[str, Any] = {
+    stats = _new_stats(window)
+    pairs, reason = _pairs_or_skip(gmap, window, camera, ba, device)
+    if reason:
+        return _finish(stats, t0, reason)
+    stats["pairs"] = len(pairs)
+    problem = _Problem.build(gmap, window, pairs, camera, ba, mapping, renderer, classifier)
+    with _frozen(classifier):
+        loss_before, best = _optimise(problem, stats)
+    stats["loss_before"], stats["ba_loss_before"] = loss_before
+    if best is None:
+        stats["reverted"] = True
+        return _finish(stats, t0)
+    stats["loss_after"], stats["ba_loss_after"] = best[0], best[1]
+    # no iterate improved on the start, or too little to trust the pose moves: change nothing
+    if not best[0] < (1.0 - ba.min_gain) * loss_before[0] or not best[0] < loss_before[0]:
+        stats["reverted"] = True
+        log.info(
+            "bundle adjustment reverted: loss %.4f -> best %.4f, less than ba.min_gain = %g",
+            loss_before[0], best[0], ba.min_gain,
+        )  # fmt: skip
+        return _finish(stats, t0)
+    _write_back(problem, best[2], gmap, stats)
+    log.info(
+        "bundle adjustment: %d keyframes, %d pairs, loss %.4f -> %.4f, max pose change %.2f cm",
+        len(window), len(pairs), loss_before[0], best[0], stats["max_pose_change_cm"],
+    )  # fmt: skip
+    return _finish(stats, t0)
+
+
+# the steps of bundle_adjust -------------------------------------------------------------------
+def _new_stats(window: list[KeyframeLike]) -> dict[str, Any]:
+    """The stats dict of a call that has not run yet (see :func:`bundle_adjust`)."""
+    return {
         "seconds": 0.0,
         "iterations": 0,
         "loss_before": float("nan"),
@@ -248,71 +267,114 @@ def bundle_adjust(
         "skipped": "",
     }
 
-    def done(reason: str = "") -> dict[str, Any]:
-        stats["skipped"] = reason
-        stats["seconds"] = time.perf_counter() - t0
-        if reason:
-            log.info("bundle adjustment skipped: %s", reason)
-        return stats
 
+def _finish(stats: dict[str, Any], t0: float, reason: str = "") -> dict[str, Any]:
+    stats["skipped"] = reason
+    stats["seconds"] = time.perf_counter() - t0
+    if reason:
+        log.info("bundle adjustment skipped: %s", reason)
+    return stats
+
+
+def _pairs_or_skip(
+    gmap: GaussianMap, window: list[KeyframeLike], camera: Camera, ba: BAConfig, device
+) -> tuple[list[tuple[int, int]], str]:
+    """(co-visible directed pairs of the window, "") or ([], why BA cannot run)."""
     if len(window) < 2:
-        return done("fewer than two keyframes in the window")
+        return [], "fewer than two keyframes in the window"
     if len(gmap) == 0:
-        return done("the map is empty")
+        return [], "the map is empty"
     overlap = covisibility(window, camera, ba.overlap_samples, device)
     pairs = select_pairs(overlap, ba.min_overlap, ba.max_pairs)
     if not pairs:
-        return done(f"no keyframe pair in the window overlaps by >= {ba.min_overlap}")
-    stats["pairs"] = len(pairs)
-    # keyframes rendered each iteration: those in a pair, plus all when L_obs anchors the map
-    used = sorted(
-        {k for p in pairs for k in p} | (set(range(len(window))) if ba.obs_weight > 0 else set())
-    )
+        return [], f"no keyframe pair in the window overlaps by >= {ba.min_overlap}"
+    return pairs, ""
 
-    K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
-    obs = [_observation(kf, device) for kf in window]
-    c2w0 = [kf.c2w.detach().to(device=device, dtype=torch.float32).clone() for kf in window]
-    fixed = 0  # the oldest keyframe of the window anchors the gauge
-    quats = [torch.tensor([1.0, 0, 0, 0], device=device, requires_grad=True) for _ in window]
-    trans = [torch.zeros(3, device=device, requires_grad=True) for _ in window]
 
-    # optimise copies of the map parameters; written back into gmap's tensors at the end
-    map_params = {k: v.detach().to(device).clone() for k, v in gmap.params.items()}
-    lrs = {
-        "means": mapping.lr_means,
-        "log_radii": mapping.lr_log_radii,
-        "rgb": mapping.lr_rgb,
-        "opacity_logits": mapping.lr_opacity,
-        "embeddings": mapping.lr_embeddings,
-    }
-    groups = []
-    groups_map = ba.map_lr_scale > 0
-    if groups_map:
-        for k, v in map_params.items():
-            v.requires_grad_(True)
-            groups.append({"params": [v], "lr": lrs[k] * ba.map_lr_scale})
-    movable = [k for k in range(len(window)) if k != fixed]
-    groups.append({"params": [quats[k] for k in movable], "lr": ba.lr_quat})
-    groups.append({"params": [trans[k] for k in movable], "lr": ba.lr_trans})
-    opt = torch.optim.Adam(groups)
-    base_lrs = [g["lr"] for g in opt.param_groups]
-    if classifier is not None:
-        classifier_state = [p.requires_grad for p in classifier.parameters()]
-        for p in classifier.parameters():
-            p.requires_grad_(False)
+@contextlib.contextmanager
+def _frozen(classifier: torch.nn.Module | None) -> Iterator[None]:
+    """The classifier's parameters stop requiring grad inside the block (restored after)."""
+    if classifier is None:
+        yield
+        return
+    state = [p.requires_grad for p in classifier.parameters()]
+    for p in classifier.parameters():
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, rg in zip(classifier.parameters(), state, strict=True):
+            p.requires_grad_(rg)
 
-    def objective() -> tuple[Tensor, Tensor, Tensor]:
+
+@dataclass
+class _Problem:
+    """One BA call's variables and data: pose corrections (``quats``/``trans``, identity at
+    the start) on top of ``c2w0`` and copies of the map parameters, for M window views."""
+
+    window: list[KeyframeLike]
+    pairs: list[tuple[int, int]]
+    used: list[int]  # views rendered each iteration
+    obs: list[KeyframeLike]  # the views' images on the device
+    c2w0: list[Tensor]  # M [4, 4] float32 starting poses
+    quats: list[Tensor]  # M [4] rotation corrections (requires grad)
+    trans: list[Tensor]  # M [3] translation corrections, metres (requires grad)
+    map_params: dict[str, Tensor]  # copies of gmap.params, written back at the end
+    movable: list[int]  # views whose pose is optimised (all but the gauge)
+    opt: torch.optim.Adam
+    base_lrs: list[float]
+    camera: Camera
+    K: Tensor  # [3, 3]  # noqa: N815
+    ba: BAConfig
+    mapping: MappingConfig
+    renderer: Renderer
+    classifier: torch.nn.Module | None
+
+    @classmethod
+    def build(cls, gmap, window, pairs, camera, ba, mapping, renderer, classifier) -> _Problem:
+        device = renderer.device
+        # keyframes rendered each iteration: those in a pair, plus all when L_obs anchors
+        # the map
+        everyone = set(range(len(window))) if ba.obs_weight > 0 else set()
+        used = sorted({k for p in pairs for k in p} | everyone)
+        K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
+        obs = [_observation(kf, device) for kf in window]
+        c2w0 = [kf.c2w.detach().to(device=device, dtype=torch.float32).clone() for kf in window]
+        fixed = 0  # the oldest keyframe of the window anchors the gauge
+        quats = [torch.tensor([1.0, 0, 0, 0], device=device, requires_grad=True) for _ in window]
+        trans = [torch.zeros(3, device=device, requires_grad=True) for _ in window]
+        # optimise copies of the map parameters; written back into gmap's tensors at the end
+        map_params = {k: v.detach().to(device).clone() for k, v in gmap.params.items()}
+        lrs = mapping.param_lrs()
+        groups = []
+        if ba.map_lr_scale > 0:
+            for k, v in map_params.items():
+                v.requires_grad_(True)
+                groups.append({"params": [v], "lr": lrs[k] * ba.map_lr_scale})
+        movable = [k for k in range(len(window)) if k != fixed]
+        groups.append({"params": [quats[k] for k in movable], "lr": ba.lr_quat})
+        groups.append({"params": [trans[k] for k in movable], "lr": ba.lr_trans})
+        opt = torch.optim.Adam(groups)
+        base_lrs = [g["lr"] for g in opt.param_groups]
+        return cls(
+            window, pairs, used, obs, c2w0, quats, trans, map_params, movable, opt, base_lrs,
+            camera, K, ba, mapping, renderer, classifier,
+        )  # fmt: skip
+
+    def objective(self) -> tuple[Tensor, Tensor, Tensor]:
         """(total, warp part, [len(used)] covered valid pixels per rendered keyframe)."""
-        c2ws = {k: c2w0[k] @ _delta_pose(quats[k], trans[k]) for k in used}
+        ba, used, obs = self.ba, self.used, self.obs
+        c2ws = {k: self.c2w0[k] @ _delta_pose(self.quats[k], self.trans[k]) for k in used}
         w2cs = {k: c2w_to_w2c(c2ws[k]) for k in used}
-        gm = GaussianMap(map_params)
-        inputs = gm.render_inputs()
-        outs = {k: render(*inputs, camera, w2cs[k], backend=backend, near=near) for k in used}
-        warp_loss = _warp_loss(outs, pairs, c2ws, w2cs, K, ba, near)
+        # one set of render inputs for all views (their gradients meet before exp / sigmoid)
+        inputs = GaussianMap(self.map_params).render_inputs()
+        outs = {k: self.renderer.render(*inputs, self.camera, w2cs[k]) for k in used}
+        warp_loss = _warp_loss(outs, self.pairs, c2ws, w2cs, self.K, ba, self.renderer.near)
         total = warp_loss
         if ba.obs_weight > 0:
             obs_loss = sum(
-                _obs_loss(outs[k], obs[k], mapping, classifier, ba.sil_threshold) for k in used
+                _obs_loss(outs[k], obs[k], self.mapping, self.classifier, ba.sil_threshold)
+                for k in used
             )
             total = total + ba.obs_weight * obs_loss / len(used)
         coverage = torch.stack(
@@ -320,82 +382,78 @@ def bundle_adjust(
         )
         return total, warp_loss, coverage.detach().float()
 
-    def snapshot() -> tuple[list[Tensor], list[Tensor], dict[str, Tensor] | None]:
-        maps = {k: v.detach().clone() for k, v in map_params.items()} if groups_map else None
-        return [q.detach().clone() for q in quats], [t.detach().clone() for t in trans], maps
+    def snapshot(self) -> tuple[list[Tensor], list[Tensor], dict[str, Tensor] | None]:
+        """Copies of the corrections (and of the map, when BA moves it)."""
+        maps = None
+        if self.ba.map_lr_scale > 0:
+            maps = {k: v.detach().clone() for k, v in self.map_params.items()}
+        return (
+            [q.detach().clone() for q in self.quats],
+            [t.detach().clone() for t in self.trans],
+            maps,
+        )
 
+
+def _optimise(
+    problem: _Problem, stats: dict[str, Any]
+) -> tuple[tuple[float, float], tuple[float, float, Any] | None]:
+    """Adam with cosine decay; returns ((total, warp) loss at the start, best iterate as
+    (total, warp, snapshot) or None). Counts steps in ``stats["iterations"]``."""
+    ba, opt, trans = problem.ba, problem.opt, problem.trans
     # Adam oscillates around an optimum it starts close to, so (like tracking) the best
     # iterate by total loss is kept, the initial state included
     best: tuple[float, float, Any] | None = None
     loss_before = (math.nan, math.nan)
-    try:
-        for it in range(ba.iterations + 1):
-            last = it == ba.iterations
-            opt.zero_grad(set_to_none=True)
-            with torch.set_grad_enabled(not last):
-                loss, warp_loss, coverage = objective()
-            val = float(loss.detach())
-            if it == 0:
-                loss_before = (val, float(warp_loss.detach()))
-                coverage0 = coverage
-            # masked losses can be "won" by looking away from the map: an iterate that loses
-            # half of some keyframe's covered pixels, or moves a keyframe by more than
-            # ba.max_jump_m, has diverged and ends the optimisation
-            jump = max(float(trans[k].detach().norm()) for k in range(len(window)))
-            diverged = bool((coverage < 0.5 * coverage0).any()) or jump > ba.max_jump_m
-            if not math.isfinite(val) or diverged:
-                log.warning("bundle adjustment diverged at iteration %d; stopping early", it)
-                break
-            if best is None or val < best[0]:
-                best = (val, float(warp_loss.detach()), snapshot())
-            if last:
-                break
-            loss.backward()
-            # cosine decay to 10 %: L1 minima are sharp and Adam's constant step would keep
-            # hopping across them
-            decay = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(ba.iterations, 1)))
-            for group, lr0 in zip(opt.param_groups, base_lrs, strict=True):
-                group["lr"] = lr0 * decay
-            opt.step()
-            stats["iterations"] += 1
-    finally:
-        if classifier is not None:
-            for p, rg in zip(classifier.parameters(), classifier_state, strict=True):
-                p.requires_grad_(rg)
-    stats["loss_before"], stats["ba_loss_before"] = loss_before
-    if best is None:
-        stats["reverted"] = True
-        return done()
-    stats["loss_after"], stats["ba_loss_after"] = best[0], best[1]
-    best_q, best_t, best_map = best[2]
-    # no iterate improved on the start, or too little to trust the pose moves: change nothing
-    if not best[0] < (1.0 - ba.min_gain) * loss_before[0] or not best[0] < loss_before[0]:
-        stats["reverted"] = True
-        log.info(
-            "bundle adjustment reverted: loss %.4f -> best %.4f, less than ba.min_gain = %g",
-            loss_before[0], best[0], ba.min_gain,
-        )  # fmt: skip
-        return done()
+    for it in range(ba.iterations + 1):
+        last = it == ba.iterations
+        opt.zero_grad(set_to_none=True)
+        with torch.set_grad_enabled(not last):
+            loss, warp_loss, coverage = problem.objective()
+        val = float(loss.detach())
+        if it == 0:
+            loss_before = (val, float(warp_loss.detach()))
+            coverage0 = coverage
+        # masked losses can be "won" by looking away from the map: an iterate that loses
+        # half of some keyframe's covered pixels, or moves a keyframe by more than
+        # ba.max_jump_m, has diverged and ends the optimisation
+        jump = max(float(trans[k].detach().norm()) for k in range(len(problem.window)))
+        diverged = bool((coverage < 0.5 * coverage0).any()) or jump > ba.max_jump_m
+        if not math.isfinite(val) or diverged:
+            log.warning("bundle adjustment diverged at iteration %d; stopping early", it)
+            break
+        if best is None or val < best[0]:
+            best = (val, float(warp_loss.detach()), problem.snapshot())
+        if last:
+            break
+        loss.backward()
+        # cosine decay to 10 %: L1 minima are sharp and Adam's constant step would keep
+        # hopping across them
+        decay = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(ba.iterations, 1)))
+        for group, lr0 in zip(opt.param_groups, problem.base_lrs, strict=True):
+            group["lr"] = lr0 * decay
+        opt.step()
+        stats["iterations"] += 1
+    return loss_before, best
 
-    with torch.no_grad():
-        for k in movable:
-            new = c2w0[k] @ _delta_pose(best_q[k], best_t[k])
-            kf = window[k]
-            dt = (new[:3, 3] - c2w0[k][:3, 3]).norm()
-            stats["max_pose_change_cm"] = max(stats["max_pose_change_cm"], float(dt) * 100)
-            stats["max_pose_change_deg"] = max(
-                stats["max_pose_change_deg"], rotation_angle_deg(new, c2w0[k])
-            )
-            kf.c2w.copy_(new.to(device=kf.c2w.device, dtype=kf.c2w.dtype))
-        if best_map is not None:
-            for k, v in best_map.items():
-                gmap.params[k].copy_(v.to(gmap.params[k].device))
-    loss_after = (best[0], best[1])
-    log.info(
-        "bundle adjustment: %d keyframes, %d pairs, loss %.4f -> %.4f, max pose change %.2f cm",
-        len(window), len(pairs), loss_before[0], loss_after[0], stats["max_pose_change_cm"],
-    )  # fmt: skip
-    return done()
+
+@torch.no_grad()
+def _write_back(problem: _Problem, best_snapshot, gmap: GaussianMap, stats: dict) -> None:
+    """Apply the best iterate: the moved views' ``c2w`` and the map parameters, in place;
+    records the largest pose change in ``stats``."""
+    best_q, best_t, best_map = best_snapshot
+    for k in problem.movable:
+        c2w0 = problem.c2w0[k]
+        new = c2w0 @ _delta_pose(best_q[k], best_t[k])
+        kf = problem.window[k]
+        dt = (new[:3, 3] - c2w0[:3, 3]).norm()
+        stats["max_pose_change_cm"] = max(stats["max_pose_change_cm"], float(dt) * 100)
+        stats["max_pose_change_deg"] = max(
+            stats["max_pose_change_deg"], rotation_angle_deg(new, c2w0)
+        )
+        kf.c2w.copy_(new.to(device=kf.c2w.device, dtype=kf.c2w.dtype))
+    if best_map is not None:
+        for k, v in best_map.items():
+            gmap.params[k].copy_(v.to(gmap.params[k].device))
 
 
 def _observation(kf: KeyframeLike, device) -> KeyframeLike:

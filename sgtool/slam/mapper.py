@@ -19,7 +19,7 @@ from sgtool.config import MappingConfig
 from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
-from sgtool.render import render
+from sgtool.render import Renderer
 from sgtool.slam.keyframes import Keyframe
 from sgtool.slam.losses import (
     cross_entropy_loss,
@@ -27,14 +27,6 @@ from sgtool.slam.losses import (
     l1_loss,
     rgb_mapping_loss,
 )
-
-_LR_FIELDS = {
-    "means": "lr_means",
-    "log_radii": "lr_log_radii",
-    "rgb": "lr_rgb",
-    "opacity_logits": "lr_opacity",
-    "embeddings": "lr_embeddings",
-}
 
 
 def mapping_loss(
@@ -58,11 +50,10 @@ def mapping_loss(
 
 
 class Mapper:
-    def __init__(self, cfg: MappingConfig, camera: Camera, backend: str = "auto", near=0.01):
+    def __init__(self, cfg: MappingConfig, camera: Camera, renderer: Renderer):
         self.cfg = cfg
         self.camera = camera
-        self.backend = backend
-        self.near = near
+        self.renderer = renderer
 
     def optimize(
         self,
@@ -81,7 +72,7 @@ class Mapper:
             return {"iterations": 0}
         for v in gmap.params.values():
             v.requires_grad_(True)
-        lrs = {k: getattr(cfg, f) for k, f in _LR_FIELDS.items()}
+        lrs = cfg.param_lrs()
         if lr_means is not None:
             lrs["means"] = lr_means
         groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
@@ -97,11 +88,9 @@ class Mapper:
             else:
                 j = 0
             view = views[j]
-            means, radii, colors, opacity, emb = gmap.render_inputs()
-            out = render(
-                means, radii, colors, opacity, emb if classifier is not None else None,
-                self.camera, w2cs[j], backend=self.backend, near=self.near,
-            )  # fmt: skip
+            out = self.renderer.render_map(
+                gmap, self.camera, w2cs[j], features=classifier is not None
+            )
             loss, last = mapping_loss(out, view, cfg, classifier)
             if not torch.isfinite(loss):
                 break

@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from sgtool.geometry.se3 import c2w_to_w2c
-from sgtool.render import render
 
 
 def peak_rss_mb() -> float:
@@ -85,9 +84,7 @@ def render_metrics(pipeline) -> dict[str, Any]:
         if not bool(valid.any()):
             continue
         w2c = c2w_to_w2c(torch.from_numpy(p.poses[i]).float().to(p.device))
-        m, r, c, o, e = p.gmap.render_inputs()
-        out = render(m, r, c, o, e if semantic else None, p.camera, w2c, backend=p.backend,
-                     near=p.cfg.render.near)  # fmt: skip
+        out = p.renderer.render_map(p.gmap, p.camera, w2c, features=semantic)
         rgb = out.rgb.clamp(0, 1).cpu()
         per["psnr_db"].append(psnr(rgb, f.rgb.cpu(), mask=valid.cpu()))
         per["ssim"].append(ssim(rgb, f.rgb.cpu(), mask=valid.cpu()))

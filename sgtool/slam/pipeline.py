@@ -21,6 +21,11 @@ Per processed frame i (index into the start/stride-selected frames):
    frames since the previous call are kept (images at the SLAM resolution) and up to that many
    of them, evenly spaced, are refined too.
 
+State: everything ``step`` changes is one :class:`~sgtool.slam.state.SlamState`
+(``self.state``; its fields are also attributes of the pipeline: ``pipe.poses``, ``pipe.gmap``
+...), which is what checkpoints save (:meth:`SlamPipeline.checkpoint`) and what the loop
+snapshots before each frame.
+
 Determinism: every random choice uses ``numpy.random.default_rng([seed, i])``, so a run
 resumed from a checkpoint repeats the uninterrupted run exactly on CPU.
 """
@@ -28,10 +33,9 @@ resumed from a checkpoint repeats the uninterrupted run exactly on CPU.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -42,46 +46,26 @@ from sgtool import __version__
 from sgtool.config import SlamConfig
 from sgtool.data.types import Sequence
 from sgtool.errors import DataError, RunFolderError, SgtoolError
-from sgtool.geometry.se3 import c2w_to_w2c, matrix_to_quaternion, quaternion_to_matrix
-from sgtool.map.densify import DensifyStrategy
+from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.map.init import gaussians_from_frame
-from sgtool.map.prune import PruneStrategy
-from sgtool.render import render, resolve_backend
+from sgtool.render import Renderer
+from sgtool.run_folder import RESUME_KEYS, Checkpoint
 from sgtool.semantics import make_source
 from sgtool.semantics.prototypes import feature_targets
 from sgtool.slam.frames import SlamFrame, prepare_frame, slam_camera
 from sgtool.slam.keyframes import Keyframe, select_window
 from sgtool.slam.mapper import Mapper
+from sgtool.slam.state import FrameStats, SlamState
 from sgtool.slam.tracker import Tracker
+from sgtool.slam.trajectory import propagate_corrections, spread
+
+__all__ = ["FrameStats", "SlamPipeline", "propagate_corrections", "resolve_device", "spread"]
 
 log = logging.getLogger(__name__)
 
 #: a frame with less than this fraction of valid-depth pixels is skipped
 MIN_VALID_FRACTION = 0.01
-
-
-@dataclass
-class FrameStats:
-    index: int
-    seconds: float = 0.0
-    track_loss: float = math.nan
-    track_initial_loss: float = math.nan
-    track_failed: bool = False
-    track_recovered: bool = False  # the best-loss start failed, a retry from another worked
-    track_reason: str = ""  # why tracking failed (or why the first start failed)
-    track_start: str = ""  # initial guess the kept track started from: velocity / odometry
-    track_iterations: int = 0
-    track_inlier_share: float = math.nan  # tracked pixels within inlier_depth_m in depth
-    odometry_fitness: float = math.nan  # share of pixels Open3D's odometry matched
-    skipped: bool = False
-    mapped: bool = False
-    keyframe: bool = False
-    held_out: bool = False
-    added: int = 0
-    removed: int = 0
-    num_gaussians: int = 0
-    warnings: list[str] = field(default_factory=list)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -114,36 +98,26 @@ class SlamPipeline:
             )
         self.source_ids = ids
         self.camera = slam_camera(sequence.camera, d)
-        self.backend = resolve_backend(config.render.backend, self.device)
+        self.renderer = Renderer.from_config(config.render, self.device)
         self.semantics = make_source(
             config.semantics.source, sequence.class_names, config.semantics.num_features,
             config.seed, self.device, str(sequence.path), config.semantics.seg_model,
             config.semantics.backbone_weights,
         )  # fmt: skip
-        self.tracker = Tracker(config.tracking, self.camera, self.backend, config.render.near)
-        self.mapper = Mapper(config.mapping, self.camera, self.backend, config.render.near)
-        dc = config.densify
-        self.densify = DensifyStrategy(
-            dc.sil_threshold, dc.depth_error_factor, dc.subsample, dc.init_opacity, dc.radius_factor
+        self.tracker = Tracker(config.tracking, self.camera, self.renderer)
+        self.mapper = Mapper(config.mapping, self.camera, self.renderer)
+        self.densify = config.densify.strategy()
+        self.prune = config.prune.strategy()
+        self.state = SlamState(
+            gmap=GaussianMap.empty(config.semantics.num_features, self.device),
+            classifier=self.semantics.make_classifier(config.semantics.classifier_init_scale),
         )
-        self.prune = PruneStrategy(config.prune.min_opacity, config.prune.max_radius_fraction)
-        self.classifier: torch.nn.Linear | None = self.semantics.make_classifier(
-            config.semantics.classifier_init_scale
-        )
-        self.gmap = GaussianMap.empty(config.semantics.num_features, self.device)
-        self.initialised = False
-        self.poses: list[np.ndarray] = []  # [4, 4] float64 c2w per processed frame
-        self.timestamps: list[float] = []
-        self.gt_poses: list[np.ndarray | None] = []
-        self.keyframes: list[Keyframe] = []
-        self.ba_frames: list[Keyframe] = []  # non-keyframe frames since the last BA call
-        self.stats: list[FrameStats] = []
-        self.track_losses: list[float] = []
-        self.scene_radius = 0.0
-        self.ba_seconds = 0.0
-        self.elapsed = 0.0
-        self.next_frame = 0
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry cache
+
+    @property
+    def backend(self) -> str:
+        """The resolved render backend name."""
+        return self.renderer.backend
 
     # frames -----------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -341,11 +315,9 @@ class SlamPipeline:
         added = removed = 0
         if self.cfg.densify.enabled:
             with torch.no_grad():
-                means, radii, colors, opacity, _ = self.gmap.render_inputs()
-                out = render(
-                    means, radii, colors, opacity, None, self.camera, c2w_to_w2c(cur.c2w),
-                    backend=self.backend, near=self.cfg.render.near,
-                )  # fmt: skip
+                out = self.renderer.render_map(
+                    self.gmap, self.camera, c2w_to_w2c(cur.c2w), features=False
+                )
             added = self.densify.step_pre_mapping(
                 self.gmap, out.silhouette, out.depth, cur.rgb, cur.depth, cur.feature_target,
                 self.camera, cur.c2w,
@@ -362,8 +334,8 @@ class SlamPipeline:
         return added, removed
 
     def _bundle_adjust(self) -> None:
-        """Call ``bundle_adjust`` (given the whole SlamConfig; it reads ``.ba``, ``.mapping``
-        and ``.render``) and keep the trajectory consistent.
+        """Call ``bundle_adjust`` (with ``ba``, ``mapping`` and the renderer) and keep the
+        trajectory consistent.
 
         The poses BA refined (keyframes and ``ba.recent_frames`` frames, the "anchors") are
         copied into ``self.poses``. Every other frame j between anchors a < j < b is moved by
@@ -384,10 +356,9 @@ class SlamPipeline:
         anchors = self.keyframes + frames
         old = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         t0 = time.perf_counter()
-        kwargs = {"frames": frames} if frames else {}
         bundle_adjust(
-            self.gmap, self.keyframes, self.camera, self.cfg, classifier=self.classifier,
-            backend=self.backend, device=self.device, **kwargs,
+            self.gmap, self.keyframes, self.camera, self.cfg.ba, self.cfg.mapping, self.renderer,
+            classifier=self.classifier, frames=frames or None,
         )  # fmt: skip
         self.ba_seconds += time.perf_counter() - t0
         for k, v in self.gmap.params.items():
@@ -406,16 +377,16 @@ class SlamPipeline:
         frame) the state of the last completed frame is checkpointed before it propagates."""
         every = self.cfg.checkpoint.every
         while self.next_frame < len(self):
-            snap = self._snapshot()
+            snap = self.state.snapshot()
             try:
                 st = self.step(self.load_frame(self.next_frame))
             except KeyboardInterrupt:
-                self._restore(snap)
+                self.state.restore(snap)
                 if run_dir is not None:
                     self.save_checkpoint(run_dir)
                 raise
             except SgtoolError:  # e.g. a corrupt frame: keep the frames done for --resume
-                self._restore(snap)
+                self.state.restore(snap)
                 if run_dir is not None and self.next_frame > 0:
                     self.save_checkpoint(run_dir)
                 raise
@@ -426,62 +397,32 @@ class SlamPipeline:
         if run_dir is not None:
             self.save_checkpoint(run_dir)
 
-    # snapshots for Ctrl-C -----------------------------------------------------------------
-    def _snapshot(self) -> dict[str, Any]:
-        return {
-            "map": self.gmap.detached(),
-            "classifier": None
-            if self.classifier is None
-            else {k: v.detach().clone() for k, v in self.classifier.state_dict().items()},
-            "n": len(self.poses),
-            "kf": [(kf, kf.c2w.clone()) for kf in self.keyframes],
-            "ba_frames": list(self.ba_frames),
-            "track_losses": len(self.track_losses),
-            "scalars": (self.initialised, self.scene_radius, self.ba_seconds, self.elapsed),
-            "next": self.next_frame,
-            "poses": [p.copy() for p in self.poses],
-        }
-
-    def _restore(self, s: dict[str, Any]) -> None:
-        self.gmap = s["map"]
-        if s["classifier"] is not None:
-            self.classifier.load_state_dict(s["classifier"])
-        n = s["n"]
-        self.poses = s["poses"]
-        del self.timestamps[n:], self.gt_poses[n:], self.stats[n:]
-        self.keyframes = []
-        for kf, c2w in s["kf"]:
-            kf.c2w = c2w
-            self.keyframes.append(kf)
-        self.ba_frames = s["ba_frames"]
-        del self.track_losses[s["track_losses"] :]
-        self.initialised, self.scene_radius, self.ba_seconds, self.elapsed = s["scalars"]
-        self.next_frame = s["next"]
-
     # checkpoints --------------------------------------------------------------------------
-    def checkpoint_state(self) -> dict[str, Any]:
-        """The checkpoint dict of :mod:`sgtool.run_folder` for the current state."""
+    def checkpoint(self) -> Checkpoint:
+        """The :class:`~sgtool.run_folder.Checkpoint` of the current state."""
+        st = self.state
         names = self.semantics.class_names if self.semantics.enabled else None
         colors = None
         if names and self.sequence.classes is not None and self.sequence.classes.colors:
             colors = [tuple(int(x) for x in c) for c in self.sequence.classes.colors]
         d = self.cfg.data
-        c2w = np.stack(self.poses) if self.poses else np.zeros((0, 4, 4))
-        return {
-            "version": __version__,
-            "map": self.gmap.state_dict(),
-            "c2w": c2w,
-            "timestamps": list(self.timestamps),
-            "keyframes": [kf.frame_index for kf in self.keyframes],
-            "classifier": None
-            if self.classifier is None
-            else {k: v.detach().cpu() for k, v in self.classifier.state_dict().items()},
-            "class_names": names,
-            "class_colors": colors,
-            "camera": self.camera.to_dict(),
-            "next_frame": self.next_frame,
-            "config": self.cfg.to_dict(),
-            "sequence": {
+        c2w = np.stack(st.poses) if st.poses else np.zeros((0, 4, 4))
+        clf = st.classifier
+        return Checkpoint(
+            version=__version__,
+            map=st.gmap.state_dict(),
+            c2w=c2w,
+            timestamps=list(st.timestamps),
+            keyframes=[kf.frame_index for kf in st.keyframes],
+            classifier=None
+            if clf is None
+            else {k: v.detach().cpu() for k, v in clf.state_dict().items()},
+            class_names=names,
+            class_colors=colors,
+            camera=self.camera.to_dict(),
+            next_frame=st.next_frame,
+            config=self.cfg.to_dict(),
+            sequence={
                 "path": str(self.sequence.path),
                 "format": self.sequence_format,
                 "name": self.sequence.name,
@@ -490,68 +431,53 @@ class SlamPipeline:
                 "downscale": d.downscale,
                 "crop": d.crop,
                 "max_frames": d.max_frames,
-                "source_indices": self.source_ids[: len(self.poses)],
+                "source_indices": self.source_ids[: len(st.poses)],
             },
-            "extra": {
-                "holdout": [i for i in self.holdout if i < len(self.poses)],
-                "frame_stats": [vars(s).copy() for s in self.stats],
-                "track_losses": list(self.track_losses),
-                "gt_c2w": [None if g is None else g.copy() for g in self.gt_poses],
-                "scene_radius": self.scene_radius,
-                "ba_seconds": self.ba_seconds,
-                "elapsed_s": self.elapsed,
-                "initialised": self.initialised,
-                "backend": self.backend,
-                "semantics": self.cfg.semantics.source,
-                "prototypes": None
-                if self.semantics.prototypes is None
-                else self.semantics.prototypes.cpu(),
-                "rng": {"scheme": "numpy default_rng([seed, frame_index])", "seed": self.cfg.seed},
-                "keyframe_c2w": [kf.c2w.detach().cpu() for kf in self.keyframes],
-                "ba_frames": [f.frame_index for f in self.ba_frames],
-            },
-        }
+            extra=st.record(
+                self.holdout,
+                self.backend,
+                self.cfg.semantics.source,
+                self.semantics.prototypes,
+                self.cfg.seed,
+            ),  # fmt: skip
+        )
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The checkpoint dict of :mod:`sgtool.run_folder` for the current state."""
+        return self.checkpoint().to_dict()
 
     def save_checkpoint(self, run_dir: Path) -> Path:
         from sgtool.run_folder import save_checkpoint
 
-        return save_checkpoint(Path(run_dir), self.checkpoint_state())
+        return save_checkpoint(Path(run_dir), self.checkpoint())
 
-    def load_checkpoint(self, ck: dict[str, Any]) -> None:
-        """Restore the state saved by :meth:`checkpoint_state` (keyframe images are reloaded
-        from the sequence)."""
+    def load_checkpoint(self, ck: Checkpoint | dict[str, Any]) -> None:
+        """Restore the state saved by :meth:`checkpoint` (a :class:`Checkpoint` or its dict;
+        keyframe images are reloaded from the sequence)."""
+        st = self.state
         try:
-            ex = ck["extra"]
-            self.gmap = GaussianMap.from_state_dict(ck["map"]).to(self.device)
-            if self.classifier is not None and ck.get("classifier") is not None:
-                self.classifier.load_state_dict(ck["classifier"])
-            c2w = np.asarray(ck["c2w"], dtype=np.float64).reshape(-1, 4, 4)
-            self.poses = [p.copy() for p in c2w]
-            self.timestamps = [float(t) for t in ck["timestamps"]]
-            self.gt_poses = [None if g is None else np.asarray(g) for g in ex["gt_c2w"]]
-            self.stats = [FrameStats(**s) for s in ex["frame_stats"]]
-            self.track_losses = [float(x) for x in ex["track_losses"]]
-            self.scene_radius = float(ex["scene_radius"])
-            self.ba_seconds = float(ex["ba_seconds"])
-            self.elapsed = float(ex["elapsed_s"])
-            self.initialised = bool(ex["initialised"])
-            self.next_frame = int(ck["next_frame"])
-            kf_c2w = ex.get("keyframe_c2w")
-            self.keyframes = []
-            for j, idx in enumerate(ck["keyframes"]):
-                kf = self._keyframe_of(self.load_frame(int(idx)), self.poses[int(idx)])
-                if kf_c2w is not None:
-                    kf.c2w = kf_c2w[j].to(self.device).float().clone()
-                self.keyframes.append(kf)
-            self.ba_frames = [
-                self._keyframe_of(self.load_frame(int(j)), self.poses[int(j)])
-                for j in ex.get("ba_frames", [])
+            if not isinstance(ck, Checkpoint):
+                ck = Checkpoint.from_dict(ck, require=RESUME_KEYS)
+            rec = ck.extra
+            st.gmap = GaussianMap.from_state_dict(ck.map).to(self.device)
+            if st.classifier is not None and ck.classifier is not None:
+                st.classifier.load_state_dict(ck.classifier)
+            st.restore_record(rec, ck.c2w, ck.timestamps)
+            st.next_frame = ck.next_frame
+            st.keyframes = []
+            for j, idx in enumerate(ck.keyframes):
+                kf = self._keyframe_of(self.load_frame(idx), st.poses[idx])
+                if rec.keyframe_c2w is not None:
+                    kf.c2w = rec.keyframe_c2w[j].to(self.device).float().clone()
+                st.keyframes.append(kf)
+            st.ba_frames = [
+                self._keyframe_of(self.load_frame(j), st.poses[j]) for j in rec.ba_frames
             ]
         except (KeyError, TypeError, ValueError) as exc:
             raise RunFolderError(
                 f"checkpoint cannot be resumed ({exc}); start a fresh run"
             ) from exc
-        if len(self.poses) != self.next_frame:
+        if len(st.poses) != st.next_frame:
             raise RunFolderError(
                 "checkpoint is inconsistent (poses vs next_frame); start a fresh run"
             )
@@ -570,65 +496,13 @@ class SlamPipeline:
         return feature_targets(labels, self.semantics.prototypes)
 
 
-def spread(items: list, n: int) -> list:
-    """At most ``n`` of ``items``, evenly spaced, the last one always included (order kept)."""
-    if n <= 0 or not items:
-        return []
-    if len(items) <= n:
-        return list(items)
-    last = len(items) - 1
-    picks = sorted({last - round(k * last / n) for k in range(n)})
-    return [items[i] for i in picks]
+def _state_attribute(name: str) -> property:
+    return property(
+        lambda self: getattr(self.state, name),
+        lambda self, value: setattr(self.state, name, value),
+        doc=f"``self.state.{name}`` (:class:`~sgtool.slam.state.SlamState`).",
+    )
 
 
-def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
-    """[4, 4] pose between ``a`` (w = 0) and ``b`` (w = 1): rotation slerp, centre linear."""
-    qa, qb = (matrix_to_quaternion(torch.from_numpy(p[:3, :3])) for p in (a, b))
-    dot = float((qa * qb).sum())
-    if dot < 0:
-        qb, dot = -qb, -dot
-    theta = math.acos(min(1.0, dot))
-    if theta < 1e-9:
-        q = qa
-    else:
-        q = (math.sin((1 - w) * theta) * qa + math.sin(w * theta) * qb) / math.sin(theta)
-    out = np.eye(4)
-    out[:3, :3] = quaternion_to_matrix(q / q.norm()).numpy()
-    out[:3, 3] = (1 - w) * a[:3, 3] + w * b[:3, 3]
-    return out
-
-
-def propagate_corrections(
-    poses: list[np.ndarray], old: dict[int, np.ndarray], new: dict[int, np.ndarray]
-) -> list[np.ndarray]:
-    """The trajectory after bundle adjustment moved some poses (see ``_bundle_adjust``).
-
-    Args:
-        poses: [4, 4] c2w per processed frame, before BA.
-        old, new: frame index -> [4, 4] c2w of the anchors (keyframes and BA frames) before
-            and after BA; anchors BA did not move have ``old == new``.
-
-    Returns:
-        new list: moved anchors at their new pose; frame j between anchors a < j < b at the blend
-        of ``D_a @ pose_j`` and ``D_b @ pose_j`` (``D = new @ old^-1``) with weight
-        (j - a) / (b - a); frames after the last anchor at ``D_last @ pose_j``; frames before
-        the first anchor and between two unmoved anchors unchanged.
-    """
-    out = [p.copy() for p in poses]
-    if not old:
-        return out
-    idx = sorted(old)
-    delta = {k: new[k] @ np.linalg.inv(old[k]) for k in idx if not np.array_equal(old[k], new[k])}
-    for k in delta:  # an unmoved anchor keeps its exact pose (keyframe copies are float32)
-        if k < len(out):
-            out[k] = new[k].copy()
-    for a, b in zip(idx, idx[1:] + [None], strict=True):
-        stop = len(out) if b is None else min(b, len(out))
-        if a not in delta and (b is None or b not in delta):
-            continue
-        da = delta.get(a, np.eye(4))
-        db = delta.get(b, np.eye(4)) if b is not None else da
-        for j in range(a + 1, stop):
-            ca = da @ poses[j]
-            out[j] = ca if b is None else _blend(ca, db @ poses[j], (j - a) / (b - a))
-    return out
+for _f in fields(SlamState):  # pipe.poses, pipe.gmap, ... read and write pipe.state
+    setattr(SlamPipeline, _f.name, _state_attribute(_f.name))

@@ -33,7 +33,7 @@ from sgtool.geometry.se3 import (
     rotation_angle_deg,
 )
 from sgtool.map.gaussian_map import GaussianMap
-from sgtool.render import render
+from sgtool.render import Renderer
 from sgtool.slam.losses import tracking_loss
 
 
@@ -54,11 +54,10 @@ class TrackResult:
 class Tracker:
     """Frame-to-model tracking with a render backend; see the module docstring."""
 
-    def __init__(self, cfg: TrackingConfig, camera: Camera, backend: str = "auto", near=0.01):
+    def __init__(self, cfg: TrackingConfig, camera: Camera, renderer: Renderer):
         self.cfg = cfg
         self.camera = camera
-        self.backend = backend
-        self.near = near
+        self.renderer = renderer
         self.last_inlier_share = math.nan
 
     def loss_at(
@@ -70,11 +69,7 @@ class Tracker:
         this pose (fallback: silhouette > 0.5 when fewer than ``min_pixels``).
         ``self.last_inlier_share`` is set to the share of masked pixels whose rendered depth is
         within ``inlier_depth_m`` of the observation."""
-        means, radii, colors, opacity, _ = gmap.render_inputs()
-        out = render(
-            means, radii, colors, opacity, None, self.camera, w2c, backend=self.backend,
-            near=self.near,
-        )  # fmt: skip
+        out = self.renderer.render_map(gmap, self.camera, w2c, features=False)
         if mask is None:
             valid = depth > 0
             sil = out.silhouette.detach()

@@ -10,15 +10,14 @@ import pytest
 import torch
 from torch import Tensor
 
-from sgtool.config import BAConfig, SlamConfig
+from sgtool.config import BAConfig, SlamConfig, validate
 from sgtool.errors import ConfigError
 from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import c2w_to_w2c, pose_from_quaternion_translation
 from sgtool.map.gaussian_map import GaussianMap
-from sgtool.render import render
+from sgtool.render import Renderer, render
 from sgtool.slam.bundle_adjustment import (
     _warp_loss,
-    bundle_adjust,
     covisibility,
     select_keyframes,
     select_pairs,
@@ -115,6 +114,14 @@ def _cfg(**ba) -> SlamConfig:
     return cfg
 
 
+def bundle_adjust(gmap, keyframes, camera, cfg: SlamConfig, **kwargs):
+    """``bundle_adjust`` with the sections of ``cfg`` and its (dense, CPU) renderer."""
+    from sgtool.slam.bundle_adjustment import bundle_adjust as ba
+
+    renderer = Renderer.from_config(cfg.render, "cpu")
+    return ba(gmap, keyframes, camera, cfg.ba, cfg.mapping, renderer, **kwargs)
+
+
 def test_covisibility_and_pairs():
     gmap = _scene()
     kfs = _keyframes(gmap)
@@ -156,7 +163,7 @@ def test_ba_reduces_perturbed_keyframe_pose_error():
     c2w_obj = kfs[1].c2w
     means = gmap.params["means"].clone()
     cfg = _cfg(iterations=25, lr_quat=0.004, lr_trans=0.004, map_lr_scale=0.0)
-    stats = bundle_adjust(gmap, kfs, CAM, cfg, classifier=None, device="cpu")
+    stats = bundle_adjust(gmap, kfs, CAM, cfg, classifier=None)
     after = _pose_error(kfs[1].c2w, GT_POSES[1])
     assert stats["skipped"] == "" and not stats["reverted"]
     assert stats["pairs"] == 6 and stats["iterations"] == 25
@@ -207,14 +214,15 @@ def test_warp_loss_is_small_at_true_poses_and_grows_with_pose_error():
 def test_skips_and_validation():
     gmap = _scene()
     kfs = _keyframes(gmap)
-    one = bundle_adjust(gmap, kfs[:1], CAM, _cfg(), device="cpu")
+    one = bundle_adjust(gmap, kfs[:1], CAM, _cfg())
     assert one["skipped"] and one["iterations"] == 0
-    empty = bundle_adjust(GaussianMap.empty(NUM_FEATURES), kfs, CAM, _cfg(), device="cpu")
+    empty = bundle_adjust(GaussianMap.empty(NUM_FEATURES), kfs, CAM, _cfg())
     assert empty["skipped"] == "the map is empty"
-    with pytest.raises(ConfigError, match="ba.terms"):
-        bundle_adjust(gmap, kfs, CAM, _cfg(terms=["sem", "colour"]), device="cpu")
-    with pytest.raises(ConfigError, match="ba.selection"):
-        bundle_adjust(gmap, kfs, CAM, _cfg(selection="newest"), device="cpu")
+    # the choices are checked with the rest of the config (config.validate)
+    with pytest.raises(ConfigError, match="ba.terms has unknown entries"):
+        validate(_cfg(terms=["sem", "colour"]))
+    with pytest.raises(ConfigError, match="ba.selection = 'newest'; use covisible or recent"):
+        validate(_cfg(selection="newest"))
 
 
 def test_divergent_step_is_reverted():
@@ -222,8 +230,7 @@ def test_divergent_step_is_reverted():
     kfs = _keyframes(gmap)
     poses = [kf.c2w.clone() for kf in kfs]
     means = gmap.params["means"].clone()
-    stats = bundle_adjust(gmap, kfs, CAM, _cfg(iterations=1, lr_quat=0.5, lr_trans=0.5),
-                          device="cpu")  # fmt: skip
+    stats = bundle_adjust(gmap, kfs, CAM, _cfg(iterations=1, lr_quat=0.5, lr_trans=0.5))
     assert stats["reverted"]
     assert stats["loss_after"] >= stats["loss_before"]
     for kf, p in zip(kfs, poses, strict=True):
@@ -243,7 +250,7 @@ def test_extra_frames_are_refined_with_the_keyframes():
     anchor = kfs[0].c2w.clone()
     cfg = _cfg(iterations=25, lr_quat=0.004, lr_trans=0.004, map_lr_scale=0.0)
     cfg.ba.window = 2
-    stats = bundle_adjust(gmap, [kfs[0], kfs[2]], CAM, cfg, device="cpu", frames=[frame])
+    stats = bundle_adjust(gmap, [kfs[0], kfs[2]], CAM, cfg, frames=[frame])
     after = _pose_error(frame.c2w, GT_POSES[1])
     assert stats["keyframes"] == [0, 10, 5] and not stats["reverted"]
     assert torch.equal(kfs[0].c2w, anchor)  # the gauge is still the oldest keyframe

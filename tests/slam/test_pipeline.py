@@ -144,7 +144,7 @@ def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch, recent)
 
     calls, pre = [], []
 
-    def fake_bundle_adjust(gmap, keyframes, camera, cfg, *, classifier, backend, device,
+    def fake_bundle_adjust(gmap, keyframes, camera, ba, mapping, renderer, *, classifier,
                            frames=None):  # fmt: skip
         calls.append(([kf.frame_index for kf in keyframes], [f.frame_index for f in frames or []]))
         pre.extend(q.copy() for q in p.poses)
@@ -195,7 +195,7 @@ def _yaw(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
 
 
 def test_spread_picks_evenly_spaced_items_with_the_last():
-    from sgtool.slam.pipeline import spread
+    from sgtool.slam.trajectory import spread
 
     items = list(range(1, 16))
     assert spread(items, 0) == [] and spread([], 3) == []
@@ -207,7 +207,7 @@ def test_spread_picks_evenly_spaced_items_with_the_last():
 
 
 def test_propagate_corrections_blends_between_anchors():
-    from sgtool.slam.pipeline import propagate_corrections
+    from sgtool.slam.trajectory import propagate_corrections
 
     poses = [_yaw(2.0 * j, (0.1 * j, 0.0, 0.0)) for j in range(7)]
     old = {0: poses[0], 2: poses[2], 6: poses[6]}
