@@ -148,8 +148,10 @@ def test_densify_and_prune_strategies_and_learning_rates_come_from_the_config():
     d, p = cfg.densify.strategy(), cfg.prune.strategy()
     assert d == DensifyStrategy(0.5, 50.0, 1, 0.7, 0.8)
     assert p == PruneStrategy(min_opacity=0.02, max_radius_fraction=0.1)
-    # the values runs used before the strategies were built from the config
-    assert SlamConfig().densify.strategy() == DensifyStrategy(init_opacity=0.99, radius_factor=0.8)
+    # one set of defaults, the values runs used before (the strategies' own were 0.5 and 1.0)
+    assert SlamConfig().densify.strategy() == DensifyStrategy()
+    assert (DensifyStrategy().init_opacity, DensifyStrategy().radius_factor) == (0.99, 0.8)
+    assert SlamConfig().prune.strategy() == PruneStrategy() == PruneStrategy(0.005, 0.1)
     lrs = cfg.mapping.param_lrs()
     assert list(lrs) == ["means", "log_radii", "rgb", "opacity_logits", "embeddings"]
     assert lrs["means"] == 0.0005 and lrs["opacity_logits"] == cfg.mapping.lr_opacity == 0.05
