@@ -260,3 +260,12 @@ def test_help_shows_no_type_for_plain_flags(capsys):
     code, out, _ = _cli(["info", "--help"], capsys)
     assert code == 0 and "--json" in out and "--check" in out
     assert "<bool>" not in out and "BOOLEAN" not in out
+
+
+def test_removed_config_key_is_one_line_naming_it(tmp_path, capsys):
+    code, out, err = _cli(["slam", tmp_path, "--set", "prune.min_age=2"], capsys)
+    assert code == 2 and out == ""
+    assert _lines(err) == [
+        "error: --set: key 'prune.min_age' was removed (opacity pruning never looked at a "
+        "Gaussian's age); delete it"
+    ]
