@@ -30,3 +30,29 @@ def tum_fr1_xyz() -> Path:
 @pytest.fixture
 def replica_office0() -> Path:
     return shared_data("replica_office0")
+
+
+def random_lpips_state(seed: int = 0) -> dict:
+    """AlexNet-LPIPS state dict with random weights, in the lpips package's key layout."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    shapes = [
+        ("net.slice1.0", 64, 3, 11),
+        ("net.slice2.3", 192, 64, 5),
+        ("net.slice3.6", 384, 192, 3),
+        ("net.slice4.8", 256, 384, 3),
+        ("net.slice5.10", 256, 256, 3),
+    ]
+    state = {}
+    for i, (p, o, c, k) in enumerate(shapes):
+        state[f"{p}.weight"] = torch.randn(o, c, k, k, generator=g) * (2.0 / (c * k * k)) ** 0.5
+        state[f"{p}.bias"] = torch.zeros(o)
+        state[f"lin{i}.model.1.weight"] = torch.rand(1, o, 1, 1, generator=g)
+    return state
+
+
+@pytest.fixture
+def lpips_state():
+    """The random-weight LPIPS state builder (eval and metrics tests)."""
+    return random_lpips_state

@@ -45,7 +45,7 @@ def run_alignment(run_dir: Path, c2w: np.ndarray, mode: str) -> np.ndarray | Non
     if mode == "first":
         T = gt[0] @ np.linalg.inv(c2w[0])  # noqa: N806
     else:
-        from sgtool.eval.trajectory import align_rigid
+        from sgtool.metrics.trajectory import align_rigid
 
         # camera centres alone leave the rotation about a straight path undetermined, so
         # each pose also contributes the points 1 m along its three axes

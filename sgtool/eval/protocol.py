@@ -29,7 +29,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from sgtool.eval.image import (
+from sgtool.eval.views import (
+    cameras_match,
+    class_palette,
+    load_frame,
+    open_run_sequence,
+    render_view,
+)
+from sgtool.metrics.image import (
     depth_l1_cm,
     load_lpips,
     lpips,
@@ -38,15 +45,8 @@ from sgtool.eval.image import (
     psnr,
     ssim,
 )
-from sgtool.eval.semantic import PerFrameMIoU
-from sgtool.eval.trajectory import ate, ate_errors, rpe
-from sgtool.eval.views import (
-    cameras_match,
-    class_palette,
-    load_frame,
-    open_run_sequence,
-    render_view,
-)
+from sgtool.metrics.semantic import PerFrameMIoU
+from sgtool.metrics.trajectory import ate, ate_errors, rpe
 from sgtool.run_folder import Run, json_safe, load_run
 
 log = logging.getLogger(__name__)
@@ -242,7 +242,7 @@ def evaluate_run(
         metrics.update({f"rpe_{k}": r[k] for k in ("trans_rmse_cm", "trans_mean_cm",
                                                    "rot_rmse_deg", "rot_mean_deg")})  # fmt: skip
         per_frame["ate_cm"] = dict(zip(idx, errs.tolist(), strict=True))
-        from sgtool.eval.trajectory import align_trajectory
+        from sgtool.metrics.trajectory import align_trajectory
 
         aligned, _ = align_trajectory(est_g, gt_g)
         traj = {

@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from sgtool.eval.figures import plot_trajectory as draw_trajectory
-from sgtool.eval.figures import pyplot, save_png, top_view_axes  # noqa: F401 - re-export
 from sgtool.eval.protocol import EvalResult
 from sgtool.eval.views import colorize_labels
+from sgtool.metrics.figures import plot_trajectory as draw_trajectory
+from sgtool.metrics.figures import pyplot, save_png, top_view_axes  # noqa: F401 - re-export
 from sgtool.run_folder import atomic_write_text, json_safe
 
 

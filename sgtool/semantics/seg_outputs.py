@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 
 from sgtool.data.types import IGNORE_LABEL, Sequence
-from sgtool.eval.semantic import PerFrameMIoU
 from sgtool.export.common import class_color_table
 from sgtool.files import atomic_write_bytes, make_dirs
+from sgtool.metrics.semantic import PerFrameMIoU
 from sgtool.semantics.models.heads import SegModel
 from sgtool.semantics.train import predict
 

@@ -23,7 +23,7 @@ from torch import Tensor
 
 from sgtool.data.types import IGNORE_LABEL, Frame, Sequence
 from sgtool.errors import DataError
-from sgtool.eval.semantic import ConfusionMatrix
+from sgtool.metrics.semantic import ConfusionMatrix
 from sgtool.semantics.models.heads import DinoV2Head, SegModel, build_model
 
 log = logging.getLogger(__name__)

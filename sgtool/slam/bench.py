@@ -4,7 +4,7 @@ Both systems see the frames the config selects (``data.start`` / ``stride`` / ``
 sgtool at its SLAM resolution, the peer (Open3D frame-to-frame RGB-D odometry) at the full
 resolution it normally uses. Each row's ``seconds`` is the wall time of the whole loop,
 reading and decoding the images included (no checkpoints, no evaluation), and the ATE of both
-comes from :func:`sgtool.eval.trajectory.ate` (rigid alignment, no scale), so the ratios of
+comes from :func:`sgtool.metrics.trajectory.ate` (rigid alignment, no scale), so the ratios of
 two rows of one call are measured on one machine at one time.
 """
 

@@ -27,7 +27,7 @@ def peak_rss_mb() -> float:
 
 def trajectory_metrics(est: np.ndarray, gt_list: list[np.ndarray | None]) -> dict[str, Any]:
     """ATE (rigid alignment, no scale) over the frames that have ground truth."""
-    from sgtool.eval.trajectory import ate, ate_errors
+    from sgtool.metrics.trajectory import ate, ate_errors
 
     idx = [i for i, g in enumerate(gt_list) if g is not None]
     if len(idx) < 3:  # a rigid alignment needs three poses
@@ -50,7 +50,7 @@ def running_ate_cm(est: list[np.ndarray], gt: list[np.ndarray | None]) -> float 
     idx = [i for i, g in enumerate(gt) if g is not None]
     if len(idx) < 3:
         return None
-    from sgtool.eval.trajectory import ate
+    from sgtool.metrics.trajectory import ate
 
     return ate(np.stack([est[i] for i in idx]), np.stack([gt[i] for i in idx]))["rmse_cm"]
 
@@ -58,8 +58,8 @@ def running_ate_cm(est: list[np.ndarray], gt: list[np.ndarray | None]) -> float 
 @torch.no_grad()
 def render_metrics(pipeline) -> dict[str, Any]:
     """PSNR / SSIM / depth L1 / mIoU of the final map at the estimated poses."""
-    from sgtool.eval.image import depth_l1_cm, psnr, ssim
-    from sgtool.eval.semantic import ConfusionMatrix
+    from sgtool.metrics.image import depth_l1_cm, psnr, ssim
+    from sgtool.metrics.semantic import ConfusionMatrix
 
     p = pipeline
     every = p.cfg.eval.every

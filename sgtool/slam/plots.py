@@ -1,6 +1,6 @@
 """plots/*.png of a run (matplotlib, Agg):
 
-trajectory.png      the same drawing as RUN/report/trajectory.png (sgtool.eval.figures): top
+trajectory.png      the same drawing as RUN/report/trajectory.png (sgtool.metrics.figures): top
                     view, ground truth grey, the rigidly aligned estimate coloured by ATE (cm)
 tracking.png        per frame: ATE (with ground truth), seconds, Gaussian count, tracking loss
 render_metrics.png  PSNR, SSIM and depth L1 of the evaluated frames
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from sgtool.eval.figures import METRIC_LABELS, plot_trajectory, pyplot, save_png
+from sgtool.metrics.figures import METRIC_LABELS, plot_trajectory, pyplot, save_png
 
 
 def write_plots(out_dir: Path, pipeline, metrics: dict[str, Any]) -> list[Path]:
@@ -23,7 +23,7 @@ def write_plots(out_dir: Path, pipeline, metrics: dict[str, Any]) -> list[Path]:
     est_c2w = pipeline.estimated_c2w()
     gt_idx = [i for i, g in enumerate(pipeline.gt_poses) if g is not None]
     if len(gt_idx) >= 3:
-        from sgtool.eval.trajectory import align_trajectory
+        from sgtool.metrics.trajectory import align_trajectory
 
         gt = np.stack([pipeline.gt_poses[i] for i in gt_idx])
         aligned, _ = align_trajectory(est_c2w[gt_idx], gt)

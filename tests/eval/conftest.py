@@ -125,29 +125,6 @@ def world() -> np.ndarray:
     return WORLD.copy()
 
 
-def random_lpips_state(seed: int = 0) -> dict[str, torch.Tensor]:
-    """AlexNet-LPIPS state dict with random weights, in the lpips package's key layout."""
-    g = torch.Generator().manual_seed(seed)
-    shapes = [
-        ("net.slice1.0", 64, 3, 11),
-        ("net.slice2.3", 192, 64, 5),
-        ("net.slice3.6", 384, 192, 3),
-        ("net.slice4.8", 256, 384, 3),
-        ("net.slice5.10", 256, 256, 3),
-    ]
-    state = {}
-    for i, (p, o, c, k) in enumerate(shapes):
-        state[f"{p}.weight"] = torch.randn(o, c, k, k, generator=g) * (2.0 / (c * k * k)) ** 0.5
-        state[f"{p}.bias"] = torch.zeros(o)
-        state[f"lin{i}.model.1.weight"] = torch.rand(1, o, 1, 1, generator=g)
-    return state
-
-
-@pytest.fixture
-def lpips_state():
-    return random_lpips_state
-
-
 @pytest.fixture(autouse=True)
 def _one_torch_thread(request):
     """Small torch ops are far slower with 2 threads on a busy 2-core machine (own tests only)."""

@@ -11,9 +11,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from sgtool.errors import DataError
-from sgtool.eval.image import psnr
 from sgtool.eval.protocol import NO_LPIPS, align_for_views, evaluate_run, write_metrics
 from sgtool.eval.views import load_frame, open_run_sequence, render_view
+from sgtool.metrics.image import psnr
 from sgtool.run_folder import load_checkpoint_dict, load_run, save_checkpoint
 
 

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from sgtool.cli import app
 from sgtool.data.types import ClassInfo, Frame, Sequence
-from sgtool.eval.semantic import ConfusionMatrix
 from sgtool.geometry.camera import Camera
+from sgtool.metrics.semantic import ConfusionMatrix
 from sgtool.semantics.models import load_model
 from sgtool.semantics.train import TrainConfig, class_weights, predict, split, train_segmenter
 

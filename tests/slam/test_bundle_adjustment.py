@@ -257,7 +257,7 @@ def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
     # noise, 8 tracking iterations; BA with its defaults (every 8 frames here) must cut the ATE
     from sgtool.config import load_config
     from sgtool.data import open_sequence
-    from sgtool.eval.trajectory import ate
+    from sgtool.metrics.trajectory import ate
     from sgtool.slam.pipeline import SlamPipeline
     from sgtool.synth import SynthConfig, write_scene
 

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from sgtool.eval.image import ssim as eval_ssim
+from sgtool.metrics.image import ssim as eval_ssim
 from sgtool.slam.losses import (
     cross_entropy_loss,
     feature_l1_loss,

@@ -7,7 +7,7 @@ import pytest
 
 from sgtool.data import open_sequence
 from sgtool.errors import ConfigError
-from sgtool.eval.semantic import ConfusionMatrix
+from sgtool.metrics.semantic import ConfusionMatrix
 from sgtool.synth import SynthConfig, write_scene
 from sgtool.synth.label_noise import noisy_labels
 

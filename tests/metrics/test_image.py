@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from sgtool.eval.image import (
+from sgtool.metrics.image import (
     LpipsAlex,
     depth_l1_cm,
     load_lpips,
@@ -144,7 +144,7 @@ def test_ms_ssim_small_images_use_fewer_scales(frames, caplog):
     assert ms_ssim_levels(20, 30) == 1
     assert ms_ssim_levels(10, 30) == 0
     small_p, small_g = pred[:20, :30], gt[:20, :30]
-    from sgtool.eval import image
+    from sgtool.metrics import image
 
     image._WARNED_SIZES.discard((20, 30))
     with caplog.at_level("WARNING"):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sgtool.eval.semantic import ConfusionMatrix, PerFrameMIoU, frame_miou
+from sgtool.metrics.semantic import ConfusionMatrix, PerFrameMIoU, frame_miou
 
 # 4 classes; class 3 never appears. gt / pred over 10 pixels, one void pixel (-1).
 GT = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, -1])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sgtool.eval.trajectory import align_rigid, align_trajectory, ate, ate_errors, rpe
+from sgtool.metrics.trajectory import align_rigid, align_trajectory, ate, ate_errors, rpe
 from sgtool.run_folder import read_tum_trajectory
 
 
