@@ -84,14 +84,14 @@ def run_slam(
     already finished (and ``force`` is not set): then nothing is rewritten."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-    from sgtool.data import open_sequence
     from sgtool.errors import ConfigError, DataError, Interrupted, SgtoolError
+    from sgtool.slam.frames import open_slam_sequence
     from sgtool.slam.metrics import run_metrics, running_ate_cm
     from sgtool.slam.outputs import write_config, write_outputs
     from sgtool.slam.pipeline import SlamPipeline
 
     resolve_device(cfg.device)
-    seq = open_sequence(seq_path, fmt)
+    seq = open_slam_sequence(seq_path, fmt, cfg.data)
     if cfg.semantics.source == "gt" and not seq.class_names:
         if semantics_explicit:
             raise ConfigError(f"{seq_path} has no semantic labels; use --semantics none")

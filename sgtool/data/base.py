@@ -9,9 +9,14 @@ does the rest the same way for all of them:
    elsewhere a colour or label image of another size than the depth is an error naming it;
 3. undistortion when the raw camera has distortion coefficients: colour bilinear, depth and
    labels nearest-neighbour (no invented depths or classes), same K before and after;
-4. downscale by ``downscale`` (:meth:`Camera.scaled`): colour area interpolation, depth and
-   labels nearest-neighbour with pixel-centre alignment;
+4. downscale by ``downscale`` (:meth:`Camera.scaled`) with :mod:`sgtool.data.resize`: colour
+   area interpolation, depth the mean of valid depths per block at integer factors (0 across
+   depth edges; nearest otherwise), labels nearest-neighbour with pixel-centre alignment;
 5. edge crop (:meth:`Camera.cropped`).
+
+This is the only place frames are resized: SLAM opens its sequence with the run's
+``data.start / stride / downscale / crop`` (:func:`sgtool.slam.frames.open_slam_sequence`)
+and eval with the run's ``downscale / crop``.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import cv2
 import numpy as np
 
 from sgtool.data.io import read_depth, read_labels, read_rgb
+from sgtool.data.resize import area_resize, downscale_depth, nearest_resize
 from sgtool.data.types import IGNORE_LABEL, Frame, Sequence
 from sgtool.errors import ConfigError, DataError
 from sgtool.geometry.camera import Camera
@@ -82,26 +88,6 @@ def check_selection(start: int, stop: int | None, stride: int, downscale: float,
         raise ConfigError(f"crop must be >= 0 pixels; got {crop}")
 
 
-def nearest_resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Nearest-neighbour resize with pixel-centre alignment: dst (u, v) reads src at
-    ``floor((u + 0.5) * W / w)``. Never blends values (depth, labels)."""
-    h0, w0 = img.shape[:2]
-    if (h0, w0) == (height, width):
-        return img
-    cols = np.minimum(((np.arange(width) + 0.5) * (w0 / width)).astype(np.int64), w0 - 1)
-    rows = np.minimum(((np.arange(height) + 0.5) * (h0 / height)).astype(np.int64), h0 - 1)
-    return img[rows[:, None], cols[None, :]]
-
-
-def area_resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Colour resize: area interpolation when shrinking, bilinear when enlarging."""
-    h0, w0 = img.shape[:2]
-    if (h0, w0) == (height, width):
-        return img
-    interp = cv2.INTER_AREA if width <= w0 and height <= h0 else cv2.INTER_LINEAR
-    return cv2.resize(img, (width, height), interpolation=interp)
-
-
 class FileSequence(Sequence):
     """A sequence of image files with the shared selection/resize/crop pipeline.
 
@@ -138,6 +124,7 @@ class FileSequence(Sequence):
         check_selection(start, stop, stride, downscale, crop)
         self.raw_camera = raw_camera
         self.num_raw_frames = len(entries)
+        self.start, self.stop, self.stride = int(start), stop, int(stride)
         self.entries = entries[start:stop:stride]
         self.depth_scale = float(depth_scale)
         self.label_ignore = tuple(label_ignore)
@@ -190,7 +177,12 @@ class FileSequence(Sequence):
             img = img2 if kind == "rgb" else img2.astype(img.dtype)
         w = self.camera.width + 2 * self.crop
         h = self.camera.height + 2 * self.crop
-        img = area_resize(img, w, h) if kind == "rgb" else nearest_resize(img, w, h)
+        if kind == "rgb":
+            img = area_resize(img, w, h)
+        elif kind == "depth":
+            img = downscale_depth(img, w, h)
+        else:
+            img = nearest_resize(img, w, h)
         if self.crop:
             c = self.crop
             img = img[c:-c, c:-c]

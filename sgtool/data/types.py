@@ -61,6 +61,13 @@ class Sequence(ABC):
 
     #: short format name, e.g. "replica", "tum"
     format_name: str = ""
+    #: the selection and resize the frames were opened with (:func:`sgtool.data.open_sequence`):
+    #: frame i is raw frame ``start + i * stride``, images ``downscale`` x the raw size, then
+    #: ``crop`` pixels removed from every border; a sequence built in memory has the identity
+    start: int = 0
+    stride: int = 1
+    downscale: float = 1.0
+    crop: int = 0
 
     def __init__(self, path: Path, camera: Camera, name: str | None = None):
         self.path = Path(path)

@@ -275,11 +275,11 @@ def evaluate_run(
             )
         from sgtool.data import open_sequence
 
-        novel_seq = open_sequence(npath, format=fmt or run.sequence.get("format") or None)
-        from sgtool.slam.frames import slam_camera
-
-        ncam = slam_camera(novel_seq.camera, dc)
-        if not cameras_match(ncam, run.camera):
+        novel_seq = open_sequence(
+            npath, format=fmt or run.sequence.get("format") or None,
+            downscale=dc.downscale, crop=dc.crop,
+        )  # fmt: skip
+        if not cameras_match(novel_seq.camera, run.camera):
             raise DataError(
                 f"{npath}: the novel views' camera at the SLAM resolution differs from the run's; "
                 "write them with the same `sgtool synth` settings as the sequence"
@@ -304,13 +304,13 @@ def evaluate_run(
     cache: dict = {}
     for done, (kind, i) in enumerate(jobs, 1):
         if kind == "tracked":
-            frame = load_frame(sequence, src[i], sequence.camera, dc)
+            frame = load_frame(sequence, src[i], dc)
             pose = run.c2w[i]
         elif kind == "holdout":
-            frame = load_frame(sequence, src[i], sequence.camera, dc)
+            frame = load_frame(sequence, src[i], dc)
             pose = view_align @ gt[i]
         else:
-            frame = load_frame(novel_seq, i, novel_seq.camera, dc)
+            frame = load_frame(novel_seq, i, dc)
             if frame.gt_c2w is None:
                 raise DataError(f"{novel_seq.path}: novel view {i} has no pose")
             pose = view_align @ frame.gt_c2w

@@ -1,9 +1,9 @@
 """Render a run's map at a pose, and the frames of its sequence at the SLAM resolution.
 
-Used by ``sgtool eval`` (metrics) and ``sgtool render`` (images). The SLAM opens the sequence
-at its native resolution and resizes/crops each frame itself (``sgtool.slam.frames``); eval
-does exactly the same through the same functions, so ground truth and renders line up pixel for
-pixel.
+Used by ``sgtool eval`` (metrics) and ``sgtool render`` (images). SLAM and eval both open the
+sequence through the data layer at the run's ``downscale`` / ``crop`` (:mod:`sgtool.data.base`)
+and turn frames into tensors with :func:`sgtool.data.slam_frame.prepare_frame`, so ground truth
+and renders line up pixel for pixel.
 """
 
 from __future__ import annotations
@@ -103,11 +103,11 @@ def open_run_sequence(run: Run, seq: str | Path | None = None, fmt: str | None =
     """Open the sequence a run was made from (or ``seq``), checked against the run's camera.
 
     Returns:
-        (sequence, data_config, source_indices) where ``source_indices[i]`` is the sequence
-        frame of the run's processed frame i.
+        (sequence, data_config, source_indices): the sequence at the SLAM resolution (every
+        raw frame, no start/stride) and ``source_indices[i]``, its frame of the run's processed
+        frame i.
     """
     from sgtool.data import open_sequence
-    from sgtool.slam.frames import slam_camera
 
     recorded = run.sequence.get("path")
     path = Path(seq) if seq is not None else (Path(recorded) if recorded else None)
@@ -120,9 +120,10 @@ def open_run_sequence(run: Run, seq: str | Path | None = None, fmt: str | None =
             f"{path}: sequence folder not found; pass the dataset the run used with --seq"
         )
     fmt = fmt or run.sequence.get("format") or None
-    sequence = open_sequence(path, format=fmt)
     dc = data_config(run)
-    cam = slam_camera(sequence.camera, dc)
+    # all raw frames at the SLAM resolution: the run's source_indices select among them
+    sequence = open_sequence(path, format=fmt, downscale=dc.downscale, crop=dc.crop)
+    cam = sequence.camera
     if not cameras_match(cam, run.camera):
         raise DataError(
             f"{path}: its camera at the SLAM resolution ({_cam_str(cam)}) differs from the run's "
@@ -151,11 +152,12 @@ def _cam_str(c: Camera) -> str:
     return f"{c.width}x{c.height}, fx {c.fx:.2f}, fy {c.fy:.2f}, cx {c.cx:.2f}, cy {c.cy:.2f}"
 
 
-def load_frame(sequence, index: int, source_camera: Camera, dc: DataConfig):
-    """Sequence frame ``index`` at the SLAM resolution (a :class:`SlamFrame` on the CPU)."""
-    from sgtool.slam.frames import prepare_frame
+def load_frame(sequence, index: int, dc: DataConfig):
+    """Frame ``index`` of a sequence opened at the SLAM resolution (:func:`open_run_sequence`)
+    as a :class:`~sgtool.data.slam_frame.SlamFrame` on the CPU, with the run's depth cut."""
+    from sgtool.data.slam_frame import prepare_frame
 
-    return prepare_frame(sequence[index], index, source_camera, dc, torch.device("cpu"))
+    return prepare_frame(sequence[index], index, torch.device("cpu"), dc.depth_max_m)
 
 
 def class_palette(run: Run, num_classes: int | None = None) -> np.ndarray:

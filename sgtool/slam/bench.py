@@ -47,11 +47,20 @@ def _row(system: str, seq: Sequence, est: np.ndarray, gt: list, seconds: float) 
 
 
 def bench_sgtool(cfg: SlamConfig, seq: Sequence) -> dict[str, Any]:
-    """Run the SLAM pipeline over the selected frames; the row plus tracking failures."""
+    """Run the SLAM pipeline over the selected frames; the row plus tracking failures.
+
+    ``seq`` opened otherwise than ``cfg.data`` says (the peer's full-resolution sequence) is
+    reopened from its path at the SLAM resolution and selection."""
+    from sgtool.errors import ConfigError
+    from sgtool.slam.frames import check_opened, open_slam_sequence
     from sgtool.slam.pipeline import SlamPipeline
 
     if cfg.semantics.source == "gt" and not seq.class_names:
         cfg.semantics.source = "none"
+    try:
+        check_opened(seq, cfg.data)
+    except ConfigError:  # the peer's full-resolution sequence: reopen it as SLAM does
+        seq = open_slam_sequence(seq.path, seq.format_name or None, cfg.data)
     pipe = SlamPipeline(cfg, seq)
     t0 = time.perf_counter()
     pipe.run(None)

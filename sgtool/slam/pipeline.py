@@ -50,7 +50,7 @@ from sgtool.map.prune import PruneStrategy
 from sgtool.render import render, resolve_backend
 from sgtool.semantics import make_source
 from sgtool.semantics.prototypes import feature_targets
-from sgtool.slam.frames import SlamFrame, prepare_frame, slam_camera
+from sgtool.slam.frames import SlamFrame, check_opened, prepare_frame
 from sgtool.slam.keyframes import Keyframe, select_window
 from sgtool.slam.mapper import Mapper
 from sgtool.slam.tracker import Tracker
@@ -95,7 +95,9 @@ class SlamPipeline:
 
     Args:
         config: resolved :class:`~sgtool.config.SlamConfig`.
-        sequence: any :class:`~sgtool.data.types.Sequence`.
+        sequence: any :class:`~sgtool.data.types.Sequence` at the SLAM resolution and
+            selection: :func:`~sgtool.slam.frames.open_slam_sequence` (a ConfigError names
+            the mismatch otherwise).
         sequence_format: recorded in the checkpoint ("replica", "tum", ...).
     """
 
@@ -105,15 +107,15 @@ class SlamPipeline:
         self.sequence_format = sequence_format or getattr(sequence, "format_name", "")
         self.device = resolve_device(config.device)
         d = config.data
-        ids = list(range(d.start, len(sequence), d.stride))
-        if d.max_frames:
-            ids = ids[: d.max_frames]
-        if not ids:
+        check_opened(sequence, d)
+        n = min(len(sequence), d.max_frames) if d.max_frames else len(sequence)
+        if n == 0:
             raise DataError(
                 f"{sequence.path}: no frames selected (start={d.start}, stride={d.stride})"
             )
-        self.source_ids = ids
-        self.camera = slam_camera(sequence.camera, d)
+        # processed frame i is sequence frame i, raw frame start + i * stride
+        self.source_ids = [d.start + i * d.stride for i in range(n)]
+        self.camera = sequence.camera
         self.backend = resolve_backend(config.render.backend, self.device)
         self.semantics = make_source(
             config.semantics.source, sequence.class_names, config.semantics.num_features,
@@ -151,8 +153,7 @@ class SlamPipeline:
 
     def load_frame(self, i: int) -> SlamFrame:
         """Processed frame ``i`` at the SLAM resolution on the SLAM device."""
-        raw = self.sequence[self.source_ids[i]]
-        return prepare_frame(raw, i, self.sequence.camera, self.cfg.data, self.device)
+        return prepare_frame(self.sequence[i], i, self.device, self.cfg.data.depth_max_m)
 
     def is_held_out(self, i: int) -> bool:
         k = self.cfg.eval.holdout_every

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sgtool.data import open_sequence
-from sgtool.data.base import nearest_resize
+from sgtool.data.resize import EDGE_SPREAD, nearest_resize
 
 
 @pytest.fixture(scope="module")
@@ -75,13 +75,20 @@ def test_downscaled_colour_matches_a_render_with_the_scaled_intrinsics(scene, do
     assert err[0.0] < 0.8 * min(err[-0.5], err[0.5]), err
 
 
-def test_downscale_keeps_raw_depth_and_label_values(scene):
+def test_downscale_keeps_raw_label_values_and_averages_depth_blocks(scene):
     full = open_sequence(scene)[0]
     half = open_sequence(scene, downscale=0.5)[0]
-    assert np.isin(half.depth_m, full.depth_m).all()  # nearest: no blended depths
     assert set(np.unique(half.labels)) <= set(np.unique(full.labels))
-    # pixel-centre aligned nearest: half (u, v) reads full (2u + 1, 2v + 1)
-    np.testing.assert_array_equal(half.depth_m, full.depth_m[1::2, 1::2])
+    # pixel-centre aligned nearest labels: half (u, v) reads full (2u + 1, 2v + 1)
+    np.testing.assert_array_equal(half.labels, full.labels[1::2, 1::2])
+    # depth: the mean of each 2x2 block's valid depths where the block is smooth, else 0
+    blocks = full.depth_m.reshape(75, 2, 100, 2).transpose(0, 2, 1, 3).reshape(75, 100, 4)
+    mean = blocks.mean(-1)
+    smooth = (blocks > 0).all(-1) & (np.ptp(blocks, -1) <= EDGE_SPREAD * mean)
+    assert smooth.mean() > 0.9
+    np.testing.assert_allclose(half.depth_m[smooth], mean[smooth], rtol=1e-6)
+    edge = (blocks > 0).all(-1) & (np.ptp(blocks, -1) > EDGE_SPREAD * mean)
+    assert edge.sum() > 0 and (half.depth_m[edge] == 0).all()  # no flying pixels
     ref = cv2.resize(full.rgb, (100, 75), interpolation=cv2.INTER_AREA)
     np.testing.assert_allclose(half.rgb, ref, atol=1e-6)
 

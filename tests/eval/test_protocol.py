@@ -74,7 +74,7 @@ def test_holdout_view_is_rendered_at_the_aligned_gt_pose(synth_scene, tmp_path, 
     run = load_run(run_dir)
     seq, dc, src = open_run_sequence(run)
     for i in (4, 8):
-        frame = load_frame(seq, src[i], seq.camera, dc)
+        frame = load_frame(seq, src[i], dc)
         view = render_view(run, world @ frame.gt_c2w, backend="reference")
         expected = psnr(view.rgb, frame.rgb.numpy(), mask=frame.depth.numpy() > 0)
         assert res.per_frame["frames"]["holdout"][str(i)]["psnr_db"] == pytest.approx(

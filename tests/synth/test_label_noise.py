@@ -96,13 +96,12 @@ def test_slam_scores_against_the_clean_labels(tmp_path):
     # at the SLAM resolution
     import torch
 
-    from sgtool.config import DataConfig
     from sgtool.slam.frames import prepare_frame
 
-    seq = open_sequence(scene)
+    seq = open_sequence(scene, downscale=0.5)
     cm = ConfusionMatrix(13)
     for i in metrics["eval_frames"]:
-        f = prepare_frame(seq[i], i, seq.camera, DataConfig(downscale=0.5), torch.device("cpu"))
+        f = prepare_frame(seq[i], i, torch.device("cpu"))
         truth = torch.where(f.depth > 0, f.eval_labels, -1)
         cm.update(f.labels.numpy(), truth.numpy())
     assert metrics["miou_2d_input"] == pytest.approx(cm.miou(), abs=1e-9)
