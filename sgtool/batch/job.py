@@ -66,7 +66,8 @@ def read_metrics(run_dir: Path) -> dict[str, Any]:
 def build_job_config(spec: JobSpec, base: dict | None = None):
     """The SlamConfig of a job: recipe (default: the sequence's own) or a resumed run's
     config ``base``, then ``--set``, then the root ``--device``."""
-    from sgtool.commands.slam import build_config, default_recipe
+    from sgtool.commands.slam import build_config
+    from sgtool.slam.run import default_recipe
 
     recipe = spec.recipe
     if recipe is None and base is None:
@@ -163,8 +164,8 @@ def _captured(log_path: Path) -> Iterator[Any]:
 
 def _slam_step(spec: JobSpec, run_dir: Path, seq: Path) -> str | None:
     """Run, resume or skip slam; returns the step label, None when skipped."""
-    from sgtool.commands.slam import run_slam
     from sgtool.run_folder import load_checkpoint_dict
+    from sgtool.slam.run import run_slam
 
     state = run_state(run_dir, expected_frames(seq, run_config(spec)))
     if state == FINISHED:
@@ -172,9 +173,9 @@ def _slam_step(spec: JobSpec, run_dir: Path, seq: Path) -> str | None:
     if state == INTERRUPTED:
         ck = load_checkpoint_dict(run_dir)
         cfg = build_job_config(spec, base=ck["config"])
-        run_slam(seq, run_dir, cfg, resume=True, checkpoint=ck, quiet=True)
+        run_slam(seq, run_dir, cfg, resume=True, checkpoint=ck)
         return "slam (resumed)"
-    run_slam(seq, run_dir, build_job_config(spec), quiet=True)
+    run_slam(seq, run_dir, build_job_config(spec))
     return "slam"
 
 

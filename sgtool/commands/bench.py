@@ -175,10 +175,11 @@ def bench_slam_cmd(
 
     The format and the ratios are in docs/results.md.
     """
-    from sgtool.commands.slam import build_config, default_recipe
+    from sgtool.commands.slam import build_config
     from sgtool.data import open_sequence
     from sgtool.run_folder import json_safe
     from sgtool.slam.bench import PEERS, bench_slam
+    from sgtool.slam.run import default_recipe
 
     for p in peer or []:
         if p not in PEERS:

@@ -4,90 +4,17 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
 from sgtool.commands.common import console, plural
 
-if TYPE_CHECKING:  # numpy loads inside the command (`sgtool --help` stays fast)
-    import numpy as np
-
 log = logging.getLogger(__name__)
 
 
-ALIGN_MODES = ("first", "trajectory", "none")
 #: below this % of the GT surface seen by the run, compare says the totals cover unseen parts
 SEEN_NOTE_BELOW = 95.0
-
-
-def run_alignment(run_dir: Path, c2w: np.ndarray, mode: str) -> np.ndarray | None:
-    """The 4x4 transform moving a run's mesh into the GT frame, or None (none / identity).
-
-    ``first``: gt_c2w[0] @ inv(est_c2w[0]); ``trajectory``: the rigid least-squares fit of all
-    estimated poses onto the ground truth (camera centres and the tips of their unit axes,
-    Umeyama); both need RUN/trajectory_gt.txt (without it nothing is applied).
-    """
-    import numpy as np
-
-    from sgtool.errors import ConfigError
-    from sgtool.run_folder import read_tum_trajectory
-
-    if mode not in ALIGN_MODES:
-        raise ConfigError(f"unknown --align {mode!r}; use one of {', '.join(ALIGN_MODES)}")
-    path = run_dir / "trajectory_gt.txt"
-    if mode == "none" or not path.is_file() or len(c2w) == 0:
-        return None
-    _, gt = read_tum_trajectory(path)
-    n = min(len(gt), len(c2w))
-    if n == 0:
-        return None
-    if mode == "first":
-        T = gt[0] @ np.linalg.inv(c2w[0])  # noqa: N806
-    else:
-        from sgtool.metrics.trajectory import align_rigid
-
-        # camera centres alone leave the rotation about a straight path undetermined, so
-        # each pose also contributes the points 1 m along its three axes
-        def pts(p: np.ndarray) -> np.ndarray:
-            return np.concatenate([p[:, :3, 3]] + [p[:, :3, 3] + p[:, :3, j] for j in range(3)])
-
-        rot, t, _ = align_rigid(pts(c2w[:n]), pts(gt[:n]))
-        T = np.eye(4)  # noqa: N806
-        T[:3, :3], T[:3, 3] = rot, t
-    if np.allclose(T, np.eye(4), atol=1e-9):
-        return None
-    return T
-
-
-def _run_mesh(run_dir: Path, voxel_size: float, trunc: float | None, backend: str) -> Path:
-    """RUN's extracted mesh (semantic one if present), made if missing or older than the run."""
-    from sgtool.commands.common import resolve_device
-    from sgtool.commands.export import run_export
-    from sgtool.export.from_run import resolve_out, semantic_path
-    from sgtool.run_folder import CHECKPOINT, load_run
-
-    mesh_path = run_dir / "export" / "mesh.ply"
-    ck = run_dir / CHECKPOINT
-    fresh = mesh_path.is_file() and ck.is_file() and mesh_path.stat().st_mtime >= ck.stat().st_mtime
-    if not fresh:
-        run = load_run(run_dir)
-        console.print(
-            f"extracting the mesh of {run_dir} (TSDF, voxel {voxel_size} m)", markup=False
-        )
-        run_export(
-            run,
-            "mesh",
-            resolve_out(run, "mesh", None),
-            voxel_size=voxel_size,
-            trunc=trunc,
-            backend=backend,
-            device=str(resolve_device()),
-        )
-    sem = semantic_path(mesh_path)
-    if sem.is_file() and sem.stat().st_mtime >= ck.stat().st_mtime:
-        return sem
-    return mesh_path
 
 
 def compare(
@@ -120,74 +47,61 @@ def compare(
     backend: Annotated[str, typer.Option(help="Render backend for mesh extraction.")] = "auto",
 ) -> None:
     """Accuracy, completion, F-score (and per-class IoU) of a reconstruction vs a GT mesh."""
+    from sgtool.commands.common import resolve_device
     from sgtool.commands.export import resolve_run_dir
-    from sgtool.errors import ConfigError, RunFolderError
-    from sgtool.eval.reconstruction import write_comparison
-    from sgtool.export.meshio import read_mesh
+    from sgtool.eval.compare import check_options
 
-    if samples < 1:
-        raise ConfigError(f"--samples must be >= 1, got {samples}")
-    if not threshold > 0:
-        raise ConfigError(f"--threshold must be > 0 metres, got {threshold}")
-    if align not in ALIGN_MODES:
-        raise ConfigError(f"unknown --align {align!r}; use one of {', '.join(ALIGN_MODES)}")
-    gt_mesh = read_mesh(gt, what="GT mesh")
-    info: dict = {"gt": str(gt)}
-    gt_seen = None
+    check_options(samples, threshold, align)
     if source is None or source.is_dir() or (not source.exists() and source.suffix == ""):
-        run_dir = resolve_run_dir(source)
-        if not run_dir.is_dir():
-            raise RunFolderError(
-                f"{run_dir}: no such run folder; pass the --out folder of `sgtool slam` or a mesh"
-            )
-        if not (run_dir / "checkpoint.pt").is_file():
-            raise RunFolderError(
-                f"{run_dir / 'checkpoint.pt'}: missing; run `sgtool slam ... --out {run_dir}` first"
-            )
-        mesh_path = _run_mesh(run_dir, voxel_size, trunc, backend)
-        pred = read_mesh(mesh_path, what="predicted mesh")
-        info["run"] = str(run_dir)
-        from sgtool.run_folder import load_run
-
-        run = load_run(run_dir)
-        T = run_alignment(run_dir, run.c2w, align)  # noqa: N806
-        if T is not None:
-            pred = pred.transformed(T)
-        views = run.c2w if T is None else T @ run.c2w
-
-        def gt_seen(points, views=views, camera=run.camera):
-            from sgtool.eval.visibility import seen_mask
-
-            return seen_mask(points, gt_mesh, camera, views)
-
-        info["align"] = align
-        info["alignment"] = None if T is None else T.tolist()
-        out_dir = out or run_dir / "compare"
-    else:
-        mesh_path = source
-        pred = read_mesh(source, what="predicted mesh")
-        out_dir = out or source.parent / "compare"
-    info["pred"] = str(mesh_path)
-    m = write_comparison(
-        out_dir, pred, gt_mesh, samples=samples, threshold=threshold, seed=seed, info=info,
-        gt_seen=gt_seen,
+        source = resolve_run_dir(source)
+    result = compare_and_print(
+        source, gt, samples=samples, threshold=threshold, seed=seed, out=out, align=align,
+        voxel_size=voxel_size, trunc=trunc, backend=backend, device=str(resolve_device()),
     )  # fmt: skip
-    _print_table(m, mesh_path, gt)
+    del result
+
+
+def compare_and_print(source: Path, gt: Path, **options):
+    """:func:`sgtool.api.compare` with the mesh-extraction progress and the tables printed."""
+    from rich.progress import Progress
+
+    from sgtool.api import compare as api_compare
+
+    bar = Progress(console=console, transient=True)
+    task = bar.add_task("rendering + fusing views", total=None)
+
+    def on_extract(run_dir: Path) -> None:
+        console.print(
+            f"extracting the mesh of {run_dir} (TSDF, voxel {options.get('voxel_size', 0.02)} m)",
+            markup=False,
+        )
+        bar.start()
+
+    try:
+        res = api_compare(
+            source, gt, on_extract=on_extract,
+            progress=lambda i, n: bar.update(task, completed=i, total=n), **options,
+        )  # fmt: skip
+    finally:
+        bar.stop()
+    m = res.metrics
+    _print_table(m, res.pred, gt)
     seen = m.get("seen")
-    if seen and seen["fraction"] < SEEN_NOTE_BELOW:
+    if seen and seen["fraction"] < SEEN_NOTE_BELOW and res.views is not None:
         what = "completion, recall and mIoU" if "miou" in m else "completion and recall"
         console.print(
             f"note: {what} cover the whole GT mesh, of which the run's "
-            f"{plural(len(views), 'frame')} see {seen['fraction']:.0f}%; "
+            f"{plural(res.views, 'frame')} see {seen['fraction']:.0f}%; "
             "the 'seen part' rows cover only that part",
             markup=False,
         )
     console.print(
-        f"wrote {out_dir / 'compare.json'} and heat maps "
+        f"wrote {res.out_dir / 'compare.json'} and heat maps "
         f"{Path(m['heatmaps']['accuracy']).name}, "
         f"{Path(m['heatmaps']['completion']).name}",
         markup=False,
     )
+    return res
 
 
 def _print_table(m: dict, pred: Path, gt: Path) -> None:

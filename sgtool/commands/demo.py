@@ -22,29 +22,30 @@ def demo(
     """Synthesise a room, run SLAM on it, export the map (PLY + mesh), compare with the GT mesh.
 
     The same as running `sgtool synth`, `sgtool slam`, `sgtool export --format ply`,
-    `sgtool export --format mesh` and `sgtool compare --align trajectory` by hand.
+    `sgtool export --format mesh` and `sgtool compare --align trajectory` by hand; it calls
+    the same library functions (sgtool.api).
     """
+    from sgtool import api
+    from sgtool.commands.common import resolve_device
+    from sgtool.commands.compare import compare_and_print
+    from sgtool.commands.export import print_export, run_export
     from sgtool.commands.slam import build_config, print_summary, run_slam
     from sgtool.errors import ConfigError
     from sgtool.render import resolve_backend
-    from sgtool.synth import SynthConfig, write_scene
 
     if frames < 2:
         raise ConfigError("--frames must be at least 2")
     out = Path(out) if out else Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
     scene, run = out / "scene", out / "run"
     t0 = time.perf_counter()
-    cfg_s = SynthConfig(frames=frames, width=320, height=240, seed=seed)
-    cfg_s.check()
-    write_scene(scene, cfg_s, overwrite=True)
+    api.synth(scene, frames=frames, width=320, height=240, seed=seed, overwrite=True)
     console.print(
         f"synthesised {frames} frames (320x240) in {scene} ({time.perf_counter() - t0:.1f} s)"
     )
     overrides: list[str] = []
     cfg = build_config("synthetic", overrides)
-    from sgtool.slam.pipeline import resolve_device
-
-    if resolve_backend(cfg.render.backend, resolve_device(cfg.device)) == "reference":
+    device = resolve_device(cfg.device)
+    if resolve_backend(cfg.render.backend, device) == "reference":
         # the torch reference renderer is ~20x slower than the native one: keep the demo short
         cfg = build_config("synthetic", ["data.downscale=0.25"])
         console.print("note: native renderer unavailable; the demo runs at 80x60")
@@ -52,18 +53,14 @@ def demo(
         import shutil
 
         shutil.rmtree(run)
-    run_dir, metrics = run_slam(scene, run, cfg)
+    run_dir, metrics = run_slam(scene, run, cfg)  # api.run_slam with a progress bar
     print_summary(metrics, run_dir, title="sgtool demo: SLAM")
 
-    from sgtool.cli import app as root_app
-
+    loaded = api.open_run(run_dir)
     for fmt in ("ply", "mesh"):
-        root_app(["export", str(run_dir), "--format", fmt], standalone_mode=False)
+        print_export(run_export(loaded, fmt, None, device=str(resolve_device())))
     # trajectory alignment: the mesh is compared in the frame ATE is computed in
-    root_app(
-        ["compare", str(run_dir), "--gt", str(scene / "mesh.ply"), "--align", "trajectory"],
-        standalone_mode=False,
-    )
+    compare_and_print(run_dir, scene / "mesh.ply", align="trajectory", device=str(resolve_device()))
     console.print(
         f"demo done in {time.perf_counter() - t0:.0f} s: scene {scene}, run folder {run_dir}, "
         f"exports in {run_dir / 'export'}, comparison in {run_dir / 'compare' / 'compare.json'}"

@@ -91,12 +91,33 @@ def export(
         backend=backend,
         device=str(resolve_device()),
     )
+    print_export(result)
+
+
+def print_export(result) -> None:
+    """The lines `sgtool export` prints for an :class:`~sgtool.export.from_run.ExportResult`."""
     counts = ", ".join(count_phrase(v, k) for k, v in result.counts.items())
-    console.print(f"wrote {format} export ({counts}):")
+    console.print(f"wrote {result.format} export ({counts}):")
     for p in result.paths:
         console.print(f"  {p}", markup=False, highlight=False)
     for note in result.notes:
         console.print(f"note: {note}", markup=False)
+
+
+def mesh_progress():
+    """A transient progress bar for the mesh views: ``with mesh_progress() as progress:``
+    gives the ``progress(i, n)`` callback of :func:`sgtool.api.export_run`."""
+    from contextlib import contextmanager
+
+    from rich.progress import Progress
+
+    @contextmanager
+    def bar():
+        with Progress(console=console, transient=True) as p:
+            task = p.add_task("rendering + fusing views", total=None)
+            yield lambda i, n: p.update(task, completed=i, total=n)
+
+    return bar()
 
 
 def run_export(
@@ -111,32 +132,17 @@ def run_export(
     backend: str = "auto",
     device: str = "cpu",
 ):
-    """Run one export with a progress bar for the mesh views; returns the ExportResult."""
-    from sgtool.export import from_run
+    """:func:`sgtool.api.export_run` with a progress bar for the mesh views."""
+    from sgtool.api import export_run
 
-    if fmt == "ply":
-        return from_run.export_ply(loaded, target)
-    if fmt == "points":
-        return from_run.export_points(loaded, target, color)
-    if fmt == "colmap":
-        return from_run.export_colmap(loaded, target)
-    from rich.progress import Progress
-
-    from sgtool.export.mesh import TSDFOptions
-
-    options = TSDFOptions(voxel_size=voxel_size, trunc=trunc)
-    options.check()
-    with Progress(console=console, transient=True) as bar:
-        task = bar.add_task("rendering + fusing views", total=None)
-        return from_run.export_mesh(
-            loaded,
-            target,
-            options,
-            backend=backend,
-            render_scale=render_scale,
-            device=device,
-            progress=lambda i, n: bar.update(task, completed=i, total=n),
-        )
+    options = dict(
+        color=color, voxel_size=voxel_size, trunc=trunc, render_scale=render_scale,
+        backend=backend, device=device,
+    )  # fmt: skip
+    if fmt != "mesh":
+        return export_run(loaded, fmt, target, **options)
+    with mesh_progress() as progress:
+        return export_run(loaded, fmt, target, progress=progress, **options)
 
 
 def register(app: typer.Typer) -> None:

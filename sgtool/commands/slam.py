@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import shlex
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -77,138 +75,50 @@ def run_slam(
     force: bool = False,
     frame_hook: Callable[[Any, Any], None] | None = None,
 ) -> tuple[Path, dict[str, Any] | None]:
-    """Open the sequence, run the pipeline with a progress bar, write the run folder.
+    """:func:`sgtool.api.run_slam` with a progress bar and the notes printed to stderr.
 
     ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer).
     Returns (run folder, public metrics); metrics is None when ``resume`` finds the run
     already finished (and ``force`` is not set): then nothing is rewritten."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-    from sgtool.errors import ConfigError, DataError, Interrupted, SgtoolError
-    from sgtool.slam.frames import open_slam_sequence
-    from sgtool.slam.metrics import run_metrics, running_ate_cm
-    from sgtool.slam.outputs import write_config, write_outputs
-    from sgtool.slam.pipeline import SlamPipeline
+    from sgtool.api import run_slam as api_run_slam
+    from sgtool.slam.metrics import running_ate_cm
 
-    resolve_device(cfg.device)
-    seq = open_slam_sequence(seq_path, fmt, cfg.data)
-    if cfg.semantics.source == "gt" and not seq.class_names:
-        if semantics_explicit:
-            raise ConfigError(f"{seq_path} has no semantic labels; use --semantics none")
-        cfg.semantics.source = "none"
-        if not quiet:
-            err_console.print(f"note: {seq_path} has no labels; running with --semantics none")
-    if out is None:
-        out = Path("runs") / f"{seq.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    out = Path(out)
-    if not resume:
-        check_new_run_folder(out)
-    pipe = SlamPipeline(cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""))
-    if checkpoint is not None:
-        if checkpoint.get("sequence", {}).get("path") not in (None, str(seq.path)):
-            err_console.print(
-                f"note: resuming a run made on {checkpoint['sequence']['path']} with {seq.path}"
-            )
-        pipe.load_checkpoint(checkpoint)
-        if not force and pipe.next_frame >= len(pipe) and (out / "metrics.json").is_file():
-            return out, None  # finished: nothing to redo (the caller says so)
-    for w in seq.warnings:
-        err_console.print(f"warning: {w}", markup=False)
-    write_config(out, pipe)
-
-    has_gt = seq.has_poses
     columns = [
         TextColumn("[bold]slam"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.fields[info]}"),
     ]
-    start = pipe.next_frame
-    try:
-        with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
-            task = bar.add_task("slam", total=len(pipe), completed=start, info="")
+    resolve_device(cfg.device)  # a user error for cuda without CUDA
+    with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
+        task = bar.add_task("slam", total=None, info="")
 
-            def on_frame(p, st) -> None:
-                info = f"{st.seconds:.2f} s/frame  {st.num_gaussians} Gaussians"
-                if has_gt:
-                    a = running_ate_cm(p.poses, p.gt_poses)
-                    if a is not None:
-                        info += f"  ATE {a:.2f} cm"
-                bar.update(task, completed=p.next_frame, info=info)
-                for w in st.warnings:
-                    bar.console.print(f"warning: {w}", markup=False, highlight=False)
-                if frame_hook is not None:
-                    frame_hook(p, st)
+        def on_start(p) -> None:
+            bar.update(task, total=len(p), completed=p.next_frame)
 
-            pipe.run(out, on_frame=on_frame)
-    except KeyboardInterrupt as exc:
-        raise Interrupted(
-            f"interrupted after {plural(pipe.next_frame, 'frame')}; checkpoint saved. "
-            f"Continue with: {resume_command(seq_path, out, fmt)}"
-        ) from exc
-    except SgtoolError as exc:  # e.g. a corrupt frame: say what is kept and how to go on
-        if pipe.next_frame == 0 or not (out / "checkpoint.pt").is_file():
-            raise
-        raise type(exc)(
-            f"{exc} (the checkpoint in {out} keeps frames 0-{pipe.next_frame - 1}; "
-            f"`sgtool info --check {shlex.quote(str(seq_path))}` finds every bad frame; "
-            f"after fixing them continue with: {resume_command(seq_path, out, fmt)})"
-        ) from exc
-    if not pipe.initialised:
-        raise DataError(f"{seq_path}: no frame has valid depth; check the depth images")
-    metrics = write_outputs(out, pipe, run_metrics(pipe))
-    return out, metrics
+        def on_frame(p, st) -> None:
+            info = f"{st.seconds:.2f} s/frame  {st.num_gaussians} Gaussians"
+            if p.sequence.has_poses:
+                a = running_ate_cm(p.poses, p.gt_poses)
+                if a is not None:
+                    info += f"  ATE {a:.2f} cm"
+            bar.update(task, completed=p.next_frame, info=info)
+            for w in st.warnings:
+                bar.console.print(f"warning: {w}", markup=False, highlight=False)
+            if frame_hook is not None:
+                frame_hook(p, st)
 
+        def notify(msg: str) -> None:
+            if not quiet:
+                bar.console.print(msg, markup=False, highlight=False)
 
-def resume_command(seq_path: Path, out: Path, fmt: str | None = None) -> str:
-    """The shell command that continues the run in ``out`` (paths quoted for the shell)."""
-    extra = f" --format {shlex.quote(fmt)}" if fmt else ""
-    return f"sgtool slam {shlex.quote(str(seq_path))} --out {shlex.quote(str(out))}{extra} --resume"
-
-
-#: what `sgtool slam` itself writes into a run folder (a folder holding only these is a run
-#: that stopped before its first checkpoint, and may be written into again)
-RUN_FILES = frozenset(
-    {"config.toml", "trajectory.txt", "trajectory_gt.txt", "metrics.json", "plots"}
-)
-
-
-def check_new_run_folder(out: Path) -> None:
-    """Refuse an ``--out`` that is a file, holds a run, or holds files that are not a run."""
-    from sgtool.errors import ConfigError
-
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} is a file, not a folder; pick another --out")
-    if (out / "checkpoint.pt").exists():
-        raise ConfigError(
-            f"{out} already holds a run; pass --resume to continue it or another --out"
-        )
-    if out.is_dir():
-        other = sorted(p.name for p in out.iterdir() if p.name not in RUN_FILES)
-        if other:
-            raise ConfigError(
-                f"--out {out} is not empty and not a run folder (it holds {other[0]}"
-                f"{f' and {len(other) - 1} more' if len(other) > 1 else ''}); "
-                "pick a new or empty folder"
-            )
-
-
-def default_recipe(seq: Path, fmt: str | None) -> str | None:
-    """The recipe matching the dataset: synthetic for `sgtool synth` output, else the format's
-    own recipe when one exists (tum, replica, scannet), else None (the built-in defaults)."""
-    from sgtool.config import recipe_names
-
-    if (Path(seq) / "synth.json").is_file():
-        return "synthetic"
-    if fmt is None:
-        try:
-            from sgtool.data.detect import detect_format
-
-            fmt = detect_format(Path(seq))
-        except Exception:  # noqa: BLE001 - open_sequence reports a bad folder properly later
-            return None
-    fmt = fmt.split("_")[0]
-    return fmt if fmt in recipe_names() else None
+        return api_run_slam(
+            seq_path, out, cfg, fmt=fmt, resume=resume, checkpoint=checkpoint,
+            semantics_explicit=semantics_explicit, force=force, on_start=on_start,
+            on_frame=on_frame, notify=notify,
+        )  # fmt: skip
 
 
 def print_summary(metrics: dict[str, Any], out: Path, title: str = "sgtool slam") -> None:
@@ -351,6 +261,8 @@ def slam(
         if recipe is not None:
             err_console.print("note: --resume uses the run's own config; --recipe is ignored")
     if recipe is None and not resume:
+        from sgtool.slam.run import default_recipe
+
         recipe = default_recipe(seq, format_)
     cfg = build_config(
         recipe,

@@ -162,3 +162,73 @@ def export_colmap(run: Run, out: Path) -> ExportResult:
         list(range(t)),
     )
     return ExportResult("colmap", [out], {"images": t, "points3D": len(run.map)})
+
+
+def export_run(
+    run: Run,
+    fmt: str,
+    out: Path | None = None,
+    *,
+    color: str = "rgb",
+    voxel_size: float = 0.02,
+    trunc: float | None = None,
+    render_scale: float = 1.0,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+) -> ExportResult:
+    """One export of a loaded run: ``fmt`` in :data:`FORMATS`, to ``out`` (None: RUN/export/;
+    a folder gets the default name). ``color``: points only; ``voxel_size`` / ``trunc``
+    (metres), ``render_scale``, ``backend``, ``device`` and ``progress(i, n)``: mesh only."""
+    check_format(fmt)
+    target = resolve_out(run, fmt, out)
+    if fmt == "ply":
+        return export_ply(run, target)
+    if fmt == "points":
+        return export_points(run, target, color)
+    if fmt == "colmap":
+        return export_colmap(run, target)
+    options = TSDFOptions(voxel_size=voxel_size, trunc=trunc)
+    options.check()
+    return export_mesh(
+        run, target, options, backend=backend, render_scale=render_scale, device=device,
+        progress=progress,
+    )  # fmt: skip
+
+
+def run_mesh_is_fresh(run_dir: Path) -> bool:
+    """RUN/export/mesh.ply exists and is not older than the run's checkpoint."""
+    from sgtool.run_folder import CHECKPOINT
+
+    mesh_path, ck = Path(run_dir) / EXPORT_DIR / DEFAULT_NAMES["mesh"], Path(run_dir) / CHECKPOINT
+    return mesh_path.is_file() and ck.is_file() and mesh_path.stat().st_mtime >= ck.stat().st_mtime
+
+
+def ensure_run_mesh(
+    run_dir: Path,
+    *,
+    voxel_size: float = 0.02,
+    trunc: float | None = None,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    on_extract: Callable[[Path], None] | None = None,
+) -> Path:
+    """RUN's extracted mesh (the semantic one if present), made first (TSDF over the run's
+    views; ``on_extract(run_dir)`` is called before) when missing or older than the
+    checkpoint; returns the mesh path."""
+    from sgtool.run_folder import CHECKPOINT, load_run
+
+    run_dir = Path(run_dir)
+    mesh_path = run_dir / EXPORT_DIR / DEFAULT_NAMES["mesh"]
+    if not run_mesh_is_fresh(run_dir):
+        if on_extract is not None:
+            on_extract(run_dir)
+        export_run(
+            load_run(run_dir), "mesh", None, voxel_size=voxel_size, trunc=trunc,
+            backend=backend, device=device, progress=progress,
+        )  # fmt: skip
+    sem, ck = semantic_path(mesh_path), run_dir / CHECKPOINT
+    if sem.is_file() and sem.stat().st_mtime >= ck.stat().st_mtime:
+        return sem
+    return mesh_path

@@ -172,7 +172,7 @@ def test_bad_input_through_the_console_script(run_dir, tmp_path):
 
 def test_run_alignment_recovers_a_rigid_offset(tmp_path):
     """A run whose whole SLAM frame is rotated/shifted by E: both alignments return inv(E)."""
-    from sgtool.commands.compare import run_alignment
+    from sgtool.api import align as run_alignment
 
     from .make_run import look_at, write_run
 
