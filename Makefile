@@ -32,12 +32,12 @@ test-typer: setup
 	BIN=$(BIN) bash scripts/test-typer-range.sh
 
 lint: setup
-	$(BIN)/ruff check sgtool tests
-	$(BIN)/ruff format --check sgtool tests
+	$(BIN)/ruff check sgtool tests examples
+	$(BIN)/ruff format --check sgtool tests examples
 
 format: setup
-	$(BIN)/ruff format sgtool tests
-	$(BIN)/ruff check --fix sgtool tests
+	$(BIN)/ruff format sgtool tests examples
+	$(BIN)/ruff check --fix sgtool tests examples
 
 bench: setup
 	$(BIN)/sgtool bench render --json
