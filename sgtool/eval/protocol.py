@@ -30,17 +30,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from sgtool.eval.image import (
-    depth_l1_cm,
-    load_lpips,
-    lpips,
-    ms_ssim,
-    ms_ssim_levels,
-    psnr,
-    ssim,
-)
-from sgtool.eval.semantic import PerFrameMIoU
-from sgtool.eval.trajectory import ate, ate_errors, rpe
 from sgtool.eval.views import (
     cameras_match,
     class_palette,
@@ -49,6 +38,17 @@ from sgtool.eval.views import (
     render_view,
     run_renderer,
 )
+from sgtool.metrics.image import (
+    depth_l1_cm,
+    load_lpips,
+    lpips,
+    ms_ssim,
+    ms_ssim_levels,
+    psnr,
+    ssim,
+)
+from sgtool.metrics.semantic import PerFrameMIoU
+from sgtool.metrics.trajectory import ate, ate_errors, rpe
 from sgtool.run_folder import Run, json_safe, load_run
 
 log = logging.getLogger(__name__)
@@ -290,7 +290,7 @@ def _trajectory_part(run: Run, gt: list[np.ndarray | None]) -> _TrajectoryPart:
     metrics.update({f"rpe_{k}": r[k] for k in ("trans_rmse_cm", "trans_mean_cm",
                                                "rot_rmse_deg", "rot_mean_deg")})  # fmt: skip
     out.per_frame["ate_cm"] = dict(zip(idx, errs.tolist(), strict=True))
-    from sgtool.eval.trajectory import align_trajectory
+    from sgtool.metrics.trajectory import align_trajectory
 
     aligned, _ = align_trajectory(est_g, gt_g)
     out.traj = {
@@ -339,11 +339,11 @@ def _plan_frames(
             )
         from sgtool.data import open_sequence
 
-        novel_seq = open_sequence(npath, format=fmt or run.sequence.get("format") or None)
-        from sgtool.slam.frames import slam_camera
-
-        ncam = slam_camera(novel_seq.camera, dc)
-        if not cameras_match(ncam, run.camera):
+        novel_seq = open_sequence(
+            npath, format=fmt or run.sequence.get("format") or None,
+            downscale=dc.downscale, crop=dc.crop,
+        )  # fmt: skip
+        if not cameras_match(novel_seq.camera, run.camera):
             raise DataError(
                 f"{npath}: the novel views' camera at the SLAM resolution differs from the run's; "
                 "write them with the same `sgtool synth` settings as the sequence"
@@ -388,13 +388,13 @@ def _score_frames(
     cache: dict = {}
     for done, (kind, i) in enumerate(plan.jobs, 1):
         if kind == "tracked":
-            frame = load_frame(sequence, src[i], sequence.camera, dc)
+            frame = load_frame(sequence, src[i], dc)
             pose = run.c2w[i]
         elif kind == "holdout":
-            frame = load_frame(sequence, src[i], sequence.camera, dc)
+            frame = load_frame(sequence, src[i], dc)
             pose = view_align @ gt[i]
         else:
-            frame = load_frame(novel_seq, i, novel_seq.camera, dc)
+            frame = load_frame(novel_seq, i, dc)
             if frame.gt_c2w is None:
                 raise DataError(f"{novel_seq.path}: novel view {i} has no pose")
             pose = view_align @ frame.gt_c2w
