@@ -69,6 +69,7 @@ def compare_and_print(source: Path, gt: Path, **options):
 
     bar = Progress(console=console, transient=True)
     task = bar.add_task("rendering + fusing views", total=None)
+    running = []  # Progress.stop prints a newline on a plain stdout, started or not
 
     def on_extract(run_dir: Path) -> None:
         console.print(
@@ -76,14 +77,22 @@ def compare_and_print(source: Path, gt: Path, **options):
             markup=False,
         )
         bar.start()
+        running.append(True)
+
+    def stop_bar() -> None:
+        if running:
+            running.clear()
+            bar.stop()
+
+    def progress(i: int, n: int) -> None:
+        bar.update(task, completed=i, total=n)
+        if i >= n:
+            stop_bar()  # the views are fused; the comparison runs without the bar
 
     try:
-        res = api_compare(
-            source, gt, on_extract=on_extract,
-            progress=lambda i, n: bar.update(task, completed=i, total=n), **options,
-        )  # fmt: skip
+        res = api_compare(source, gt, on_extract=on_extract, progress=progress, **options)
     finally:
-        bar.stop()
+        stop_bar()
     m = res.metrics
     _print_table(m, res.pred, gt)
     seen = m.get("seen")

@@ -92,33 +92,48 @@ def run_slam(
         TextColumn("{task.fields[info]}"),
     ]
     resolve_device(cfg.device)  # a user error for cuda without CUDA
-    with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
-        task = bar.add_task("slam", total=None, info="")
+    # the bar starts with the first frame: notes and errors before it (a bad --out, a full
+    # disk while writing config.toml) print as plain lines
+    bar = Progress(*columns, console=err_console, transient=True, disable=quiet)
+    task = bar.add_task("slam", total=None, info="")
+    running = []  # Progress.stop prints a newline on a plain stderr, started or not
 
-        def on_start(p) -> None:
-            bar.update(task, total=len(p), completed=p.next_frame)
+    def on_start(p) -> None:
+        bar.update(task, total=len(p), completed=p.next_frame)
+        bar.start()
+        running.append(True)
 
-        def on_frame(p, st) -> None:
-            info = f"{st.seconds:.2f} s/frame  {st.num_gaussians} Gaussians"
-            if p.sequence.has_poses:
-                a = running_ate_cm(p.poses, p.gt_poses)
-                if a is not None:
-                    info += f"  ATE {a:.2f} cm"
-            bar.update(task, completed=p.next_frame, info=info)
-            for w in st.warnings:
-                bar.console.print(f"warning: {w}", markup=False, highlight=False)
-            if frame_hook is not None:
-                frame_hook(p, st)
+    def stop_bar() -> None:
+        if running:
+            running.clear()
+            bar.stop()
 
-        def notify(msg: str) -> None:
-            if not quiet:
-                bar.console.print(msg, markup=False, highlight=False)
+    def on_frame(p, st) -> None:
+        info = f"{st.seconds:.2f} s/frame  {st.num_gaussians} Gaussians"
+        if p.sequence.has_poses:
+            a = running_ate_cm(p.poses, p.gt_poses)
+            if a is not None:
+                info += f"  ATE {a:.2f} cm"
+        bar.update(task, completed=p.next_frame, info=info)
+        for w in st.warnings:
+            bar.console.print(f"warning: {w}", markup=False, highlight=False)
+        if frame_hook is not None:
+            frame_hook(p, st)
+        if p.next_frame >= len(p):
+            stop_bar()  # metrics and plots are written without it
 
+    def notify(msg: str) -> None:
+        if not quiet:
+            err_console.print(msg, markup=False, highlight=False)
+
+    try:
         return api_run_slam(
             seq_path, out, cfg, fmt=fmt, resume=resume, checkpoint=checkpoint,
             semantics_explicit=semantics_explicit, force=force, on_start=on_start,
             on_frame=on_frame, notify=notify,
         )  # fmt: skip
+    finally:
+        stop_bar()
 
 
 def print_summary(metrics: dict[str, Any], out: Path, title: str = "sgtool slam") -> None:
