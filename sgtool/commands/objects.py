@@ -75,7 +75,7 @@ def score_run(loaded, found, gt_objects, gt_path: Path):
     import numpy as np
 
     from sgtool.objects.scoring import score_objects
-    from sgtool.objects.visibility import SEEN_FRACTION, observed_fractions
+    from sgtool.objects.visibility import SEEN_EXTENT, observed_extents
     from sgtool.run_folder import read_tum_trajectory
 
     mesh_path = Path(gt_path).parent / "mesh.ply"
@@ -84,8 +84,8 @@ def score_run(loaded, found, gt_objects, gt_path: Path):
 
         traj_gt = loaded.path / "trajectory_gt.txt"
         poses = read_tum_trajectory(traj_gt)[1] if traj_gt.is_file() else loaded.c2w
-        frac = observed_fractions(gt_objects, read_mesh(mesh_path), loaded.camera, poses)
-        seen = frac >= SEEN_FRACTION
+        extent, _ = observed_extents(gt_objects, read_mesh(mesh_path), loaded.camera, poses)
+        seen = extent >= SEEN_EXTENT
     else:
         from sgtool.commands.common import err_console
 

@@ -21,9 +21,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from sgtool.errors import ConfigError
-from sgtool.objects.boxes import aabb_of, obb_of
+from sgtool.objects.boxes import aabb_of, obb_of, point_normals
 from sgtool.objects.clustering import METHODS, split
 from sgtool.objects.schema import ObjectInstance
+from sgtool.objects.support import SupportOptions, support_points
 
 #: class names kept as structure, not objects (case-insensitive)
 STRUCTURE_CLASSES = ("wall", "floor", "ceiling")
@@ -40,7 +41,10 @@ class ExtractOptions:
     trim: float = 0.01  # box sides at this quantile of the points, not the extreme point
     surface: bool = True  # move the centres onto the rendered surface first
     max_views: int = 40  # frames rendered for that (spread over the run)
-    centroid_voxel: float = 0.02  # metres; voxel size of the centroid's down-sampling
+    min_part: int = 5  # smallest clustered part kept for merging, in Gaussians
+    tangent_pad: bool = True  # grow points only within their tangent plane (PCA normals)
+    support: bool = True  # extend box sides onto a wall / floor right behind them
+    support_gap: float = 0.05  # metres; furthest such a plane may lie beyond the side
     structure: tuple[str, ...] = STRUCTURE_CLASSES
 
     def check(self) -> None:
@@ -52,6 +56,9 @@ class ExtractOptions:
             raise ConfigError(f"unknown --method {self.method!r}; use one of {', '.join(METHODS)}")
         if not 0 <= self.min_opacity < 1:
             raise ConfigError(f"--min-opacity must be in [0, 1); got {self.min_opacity}")
+
+    def support_options(self) -> SupportOptions:
+        return SupportOptions(max_gap=self.support_gap)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -77,6 +84,21 @@ def structure_ids(class_names: list[str], structure: tuple[str, ...]) -> set[int
     return {i for i, n in enumerate(class_names) if n.lower() in low}
 
 
+def _merge_touching(boxes: list[tuple[np.ndarray, np.ndarray]], gap: float) -> np.ndarray:
+    """[K] group of each part: connected components of "boxes closer than ``gap``" (m)."""
+    if not boxes:
+        return np.zeros(0, dtype=np.int64)
+    lo = np.array([b[0] for b in boxes])
+    hi = np.array([b[1] for b in boxes])
+    touch = np.all((lo[:, None] <= hi[None] + gap) & (lo[None] <= hi[:, None] + gap), axis=-1)
+    group = np.arange(len(boxes))
+    while True:
+        new = np.where(touch, group[None, :], len(boxes)).min(1)
+        if np.array_equal(new, group):
+            return group
+        group = new
+
+
 def extract_instances(
     points: np.ndarray,  # [N, 3] metres, one position per Gaussian
     pad: np.ndarray,  # [N] metres each position's box growth
@@ -96,6 +118,7 @@ def extract_instances(
     labels = probs.argmax(1) if len(probs) else np.zeros(0, dtype=np.int64)
     keep = np.asarray(opacity) >= options.min_opacity
     skip = structure_ids(class_names, options.structure)
+    structure = means[keep & np.isin(labels, sorted(skip))] if options.support else None
     out: list[ObjectInstance] = []
     for c in range(probs.shape[1]):
         if c in skip:
@@ -103,23 +126,53 @@ def extract_instances(
         idx = np.nonzero(keep & (labels == c))[0]
         if len(idx) < options.min_gaussians:
             continue
-        parts = split(means[idx], options.method, options.eps, options.min_gaussians)
-        for k in range(int(parts.max()) + 1 if len(parts) else 0):
-            members = idx[parts == k]
-            pts = means[members]
-            pad = pad_all[members]
+        parts = split(means[idx], options.method, options.eps, options.min_part)
+        n_parts = int(parts.max()) + 1 if len(parts) else 0
+        q = options.trim
+        boxes = [
+            tuple(np.quantile(means[idx[parts == k]], [q, 1 - q], axis=0)) for k in range(n_parts)
+        ]
+        group = _merge_touching(boxes, options.eps)
+        found = [idx[np.isin(parts, np.nonzero(group == g)[0])] for g in np.unique(group)]
+        found = sorted((m for m in found if len(m) >= options.min_gaussians), key=len)[::-1]
+        for members in found:
             name = class_names[c] if c < len(class_names) else f"class_{c}"
-            out.append(
-                ObjectInstance(
-                    id=len(out),
-                    class_id=c,
-                    class_name=name,
-                    centroid=voxel_mean(pts, options.centroid_voxel),
-                    aabb=aabb_of(pts, pad, options.trim),
-                    obb=obb_of(pts, pad, options.trim),
-                    num_gaussians=len(members),
-                    confidence=float(probs[members, c].mean()),
-                    members=members,
-                )
-            )
+            out.append(_instance(len(out), c, name, members, means, pad_all, probs, structure, options))
     return out
+
+
+def _instance(
+    i: int,
+    c: int,
+    name: str,
+    members: np.ndarray,
+    means: np.ndarray,
+    pad_all: np.ndarray,
+    probs: np.ndarray,
+    structure: np.ndarray | None,
+    options: ExtractOptions,
+) -> ObjectInstance:
+    """One instance from its Gaussians ``members`` (see the module docstring)."""
+    pts = means[members]
+    pad = pad_all[members]
+    normals = point_normals(pts) if options.tangent_pad else None
+    if structure is not None:
+        extra, _ = support_points(pts, structure, options.support_options(), options.trim)
+        if len(extra):
+            reps = len(extra) // len(pts)
+            pts = np.concatenate([pts, extra])
+            pad = np.concatenate([pad, np.tile(pad, reps)])
+            if normals is not None:
+                normals = np.concatenate([normals, np.tile(normals, (reps, 1))])
+    aabb = aabb_of(pts, pad, options.trim, normals)
+    return ObjectInstance(
+        id=i,
+        class_id=c,
+        class_name=name,
+        centroid=aabb.centre,
+        aabb=aabb,
+        obb=obb_of(pts, pad, options.trim, normals),
+        num_gaussians=len(members),
+        confidence=float(probs[members, c].mean()),
+        members=members,
+    )

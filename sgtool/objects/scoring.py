@@ -3,7 +3,10 @@
 Matching: within each class, every (prediction, GT) pair with axis-aligned 3D box IoU >=
 ``iou_min`` is a candidate; candidates are taken greedily by decreasing IoU, one-to-one.
 Only GT objects the run *saw* count (:mod:`sgtool.objects.visibility`); a prediction matched
-to (or overlapping with IoU >= ``iou_min``) an unseen GT object counts neither way.
+to an unseen GT object, or lying mostly inside one (at least ``INSIDE_MIN`` of its box volume
+within that object's box grown by ``INSIDE_TOL_M`` on every side: a fragment of something the
+run barely saw; the growth is the visibility test's 2 cm, so a 1 cm rug's fragment counts),
+counts neither way.
 
     precision                 matched / (predictions - those on unseen objects)
     recall                    matched / seen GT objects
@@ -17,10 +20,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sgtool.objects.boxes import aabb_iou
+from sgtool.objects.boxes import Box, aabb_iou
 from sgtool.objects.schema import ObjectInstance
 
 IOU_MIN = 0.25
+INSIDE_MIN = 0.5
+INSIDE_TOL_M = 0.02
+
+
+def inside_share(a: Box, b: Box) -> float:
+    """Share (0..1) of box ``a``'s volume inside box ``b`` (0 for an empty ``a``)."""
+    inter = np.prod(np.clip(np.minimum(a.max, b.max) - np.maximum(a.min, b.min), 0.0, None))
+    return float(inter / a.volume) if a.volume > 0 else 0.0
 
 
 @dataclass
@@ -47,6 +58,10 @@ class ObjectScore:
             "matched": self.matched,
             "seen": self.seen,
         }
+
+
+def _grown(box: Box, m: float) -> Box:
+    return Box(box.min - m, box.max + m)
 
 
 def match(
@@ -86,7 +101,14 @@ def score_objects(
         if i in matched_p or i in on_unseen:
             continue
         for j, g in enumerate(gt):
-            if not seen[j] and p.class_id == g.class_id and aabb_iou(p.aabb, g.aabb) >= iou_min:
+            if (
+                not seen[j]
+                and p.class_id == g.class_id
+                and (
+                    aabb_iou(p.aabb, g.aabb) >= iou_min
+                    or inside_share(p.aabb, _grown(g.aabb, INSIDE_TOL_M)) >= INSIDE_MIN
+                )
+            ):
                 on_unseen.add(i)
                 break
     n_pred = len(pred) - len(on_unseen)

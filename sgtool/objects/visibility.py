@@ -4,8 +4,13 @@ An object's surface is the GT mesh's triangles of its class whose centre lies in
 ``samples`` points are drawn on it (area-weighted, seeded). A sample is observed when, for at
 least one of the run's frames, it projects inside the image, lies in front of the camera, and
 the ray from the camera centre to it first meets the GT mesh within ``tol_m`` of it (so
-occluded samples and back faces do not count). The object is *seen* when the observed share
-of its samples is at least ``seen_fraction``.
+occluded samples and back faces do not count). The object is *seen* when the box of its
+observed samples covers at least ``SEEN_EXTENT`` (50 %) of the object's box, both boxes
+grown by ``tol_m`` on every side (so a picture's flat front still has a volume): the run
+observed enough of it to bound it. (The share of observed samples is a poor test: faces
+against the floor or a wall, or under a bed, are never visible from anywhere, so a bed the
+run circled has about half its surface observed, while a picture seen to 40 % of its width
+passes a 30 % share test but no box can match it.)
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from sgtool.export.meshio import MeshData
 from sgtool.geometry.camera import Camera
 from sgtool.objects.schema import ObjectInstance
 
-SEEN_FRACTION = 0.3
+SEEN_EXTENT = 0.5
 SAMPLES = 1000
 TOL_M = 0.02
 
@@ -88,7 +93,7 @@ def observed_mask(
     return seen
 
 
-def observed_fractions(
+def observed_extents(
     objects: list[ObjectInstance],
     mesh: MeshData,
     camera: Camera,
@@ -97,15 +102,23 @@ def observed_fractions(
     samples: int = SAMPLES,
     tol_m: float = TOL_M,
     seed: int = 0,
-) -> np.ndarray:
-    """[G] share (0..1) of each object's surface samples observed by the views ``c2w``."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per object [G]: the share (0..1) of its box covered by the box of its observed samples
+    (both grown by ``tol_m``; 0 when none is observed), and the share of its samples observed."""
     rng = np.random.default_rng(seed)
     pts = [surface_samples(mesh, object_triangles(mesh, o), samples, rng) for o in objects]
     owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(pts)]).astype(np.int64)
     allp = np.concatenate(pts) if pts else np.zeros((0, 3))
     seen = observed_mask(allp, mesh, camera, c2w, tol_m)
-    out = np.zeros(len(objects))
-    for i in range(len(objects)):
+    extent = np.zeros(len(objects))
+    share = np.zeros(len(objects))
+    for i, o in enumerate(objects):
         m = owner == i
-        out[i] = seen[m].mean() if m.any() else 0.0
-    return out
+        share[i] = seen[m].mean() if m.any() else 0.0
+        obs = allp[m & seen]
+        if len(obs) == 0:
+            continue
+        full = np.maximum(o.aabb.max - o.aabb.min, 0.0) + 2 * tol_m
+        part = np.minimum(obs.max(0), o.aabb.max) - np.maximum(obs.min(0), o.aabb.min)
+        extent[i] = float(np.prod(np.clip(part + 2 * tol_m, 0.0, None) / full))
+    return extent, share

@@ -3,8 +3,9 @@
 An instance is a maximal set of same-class mesh pieces (the primitives' faces, which share no
 vertices with each other) whose bounding boxes touch: the bed's frame, mattress and headboard
 are one bed, each of the five pictures is its own. Walls, floor and ceiling are structure.
-Boxes and centroid are those of the instance's surface (its triangles; the centroid weighted
-by area), in the same schema and with the same box functions as ``sgtool objects``.
+Boxes are those of the instance's triangles and the centroid is the AABB's centre (as for a
+run's instances: a surface mean depends on which faces a run saw), in the same schema and
+with the same box functions as ``sgtool objects``.
 """
 
 from __future__ import annotations
@@ -73,20 +74,19 @@ def room_objects(room: Room) -> list[ObjectInstance]:
     """The room's object instances, ids 0.. by class id (then by position in the layout)."""
     inst = instance_of_triangles(room)
     v = room.vertices[room.triangles]  # [T, 3, 3]
-    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     out = []
     for k in range(int(inst.max()) + 1):
         m = inst == k
         pts = v[m].reshape(-1, 3)
         c = int(room.tri_labels[m][0])
-        centroid = (v[m].mean(1) * area[m, None]).sum(0) / area[m].sum()
+        aabb = aabb_of(pts)
         out.append(
             ObjectInstance(
                 id=k,
                 class_id=c,
                 class_name=CLASSES[c][0],
-                centroid=centroid,
-                aabb=aabb_of(pts),
+                centroid=aabb.centre,
+                aabb=aabb,
                 obb=obb_of(pts),
             )
         )
