@@ -24,12 +24,26 @@ class Grid:
     height: int
 
     @classmethod
-    def around(cls, xy: np.ndarray, resolution: float, margin_cells: int = 2) -> Grid:
+    def around(
+        cls,
+        xy: np.ndarray,
+        resolution: float,
+        margin_cells: int = 2,
+        anchor: np.ndarray | None = None,
+    ) -> Grid:
         """The grid covering ``xy`` [N, 2] plus ``margin_cells``; it starts half a cell
         outside the margin, so the outermost points (usually a wall) lie mid-cell rather than
-        on a cell border, where a millimetre of noise would split them over two cells."""
+        on a cell border, where a millimetre of noise would split them over two cells.
+
+        ``anchor`` [2] (metres): the low-side wall positions to put mid-cell instead of the
+        minimum of ``xy`` (which may be a stray point or a Gaussian behind the wall); the
+        grid then grows by whole cells until it covers ``xy``."""
+        lo = xy.min(0)
+        if anchor is not None:
+            anchor = np.asarray(anchor, dtype=np.float64)
+            lo = anchor - np.ceil(np.maximum(anchor - lo, 0.0) / resolution) * resolution
         # rounded to the micrometre that map.yaml carries, so the files agree exactly
-        origin = np.round(xy.min(0) - (margin_cells + 0.5) * resolution, 6)
+        origin = np.round(lo - (margin_cells + 0.5) * resolution, 6)
         w, h = (np.floor((xy.max(0) - origin) / resolution) + margin_cells + 1).astype(int)
         return cls((float(origin[0]), float(origin[1])), resolution, int(w), int(h))
 

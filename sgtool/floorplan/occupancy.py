@@ -3,8 +3,9 @@
 1. Surface points: the map is rendered at the run's frames (estimated poses, at most
    ``max_views`` of them, at the run's resolution): pixels with silhouette > 0.5 give a point
    at the normalised depth D / S and a label (classifier of the rendered feature E / S);
-   pixels at depth edges (a 4-neighbour more than ``edge_jump`` x the depth away) are
-   dropped: they blend foreground and background ("flying pixels"). With
+   pixels behind a 4-neighbour by more than ``edge_jump`` x their depth are dropped: at a
+   silhouette they blend foreground and background ("flying pixels"); the foreground's
+   edge pixels stay. With
    ``occupied_from = "gaussians"`` the occupied cells come from the Gaussian centres
    (opacity >= ``min_opacity``) and their classifier labels instead.
 2. Floor height: the median z of the points labelled ``floor`` (else the 2nd percentile of
@@ -31,6 +32,8 @@ from sgtool.floorplan.rosmap import CODE_FREE, CODE_OCCUPIED, CODE_UNKNOWN
 from sgtool.run_folder import Run
 
 SOURCES = ("views", "gaussians")
+#: percentile of the in-band points' x and y put mid-cell (the low-side walls; see Grid.around)
+ANCHOR_PERCENTILE = 0.1
 
 
 @dataclass
@@ -135,14 +138,19 @@ def render_surface(run: Run, options: FloorplanOptions, device: str = "cpu") -> 
 
 
 def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
-    """[H, W] bool: pixels whose depth differs from a 4-neighbour's by more than ``jump`` x
-    their depth (mixed foreground / background pixels at silhouettes: "flying pixels")."""
+    """[H, W] bool: pixels *behind* a 4-neighbour by more than ``jump`` x their depth.
+
+    At a silhouette the mixed foreground / background pixels ("flying pixels") and the
+    background pixels next to it are farther than their foreground neighbour, so they are
+    dropped; the foreground's own edge pixels are kept (dropping them too, as a two-sided
+    test does, loses an object's outermost pixel, 1-3 cm at 1-4 m, and with it the floor-plan
+    cells its sides reach into)."""
     d = np.pad(depth, 1, mode="edge")
     c = d[1:-1, 1:-1]
-    diff = np.zeros_like(c)
+    behind = np.zeros_like(c)
     for n in (d[:-2, 1:-1], d[2:, 1:-1], d[1:-1, :-2], d[1:-1, 2:]):
-        diff = np.maximum(diff, np.where(n > 0, np.abs(n - c), 0.0))
-    return diff > jump * c
+        behind = np.maximum(behind, np.where(n > 0, c - n, 0.0))
+    return behind > jump * c
 
 
 def gaussian_points(run: Run, min_opacity: float) -> tuple[np.ndarray, np.ndarray]:
@@ -222,10 +230,13 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
             f"above the floor (z = {floor_z:.3f} m; the map spans z {gz.min():.2f} to "
             f"{gz.max():.2f} m); pass a --height-band inside that range"
         )
-    grid = Grid.around(np.concatenate([pts[:, :2], g_pts[:, :2]]), options.resolution)
-    rows, cols, inside = grid.cells(pts[:, :2])
     names = [n.lower() for n in (run.class_names or [])]
     floor_id = names.index("floor") if "floor" in names and run.classifier is not None else -1
+    blocking = (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
+    anchor = np.percentile(pts[blocking, :2], ANCHOR_PERCENTILE, axis=0) if blocking.any() else None
+    all_xy = np.concatenate([pts[:, :2], g_pts[:, :2]])
+    grid = Grid.around(all_xy, options.resolution, anchor=anchor)
+    rows, cols, inside = grid.cells(pts[:, :2])
     # points labelled floor never block (they are blends at the floor's edges)
     in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
     below = inside & (pts[:, 2] < lo)

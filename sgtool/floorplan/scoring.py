@@ -5,7 +5,8 @@ seeded); its floor is the 2nd percentile of the sample heights; a cell is GT-occ
 sample with height in the same band (above the GT floor) falls in it. Both sets live on the
 floor plan's lattice (GT cells outside the plan's grid count as missed). With the run's
 camera and poses given, G keeps only the cells with a sample the run observed (in some view's
-image, not occluded: :func:`sgtool.objects.visibility.observed_mask`), as the object scores
+image, not occluded: :func:`sgtool.objects.visibility.observed_mask`, for up to
+``TESTED_PER_CELL`` random samples of each cell), as the object scores
 keep only the objects the run saw; ``whole`` is the IoU against every GT cell.
 
     occupancy_iou  |P and G| / |P or G| over occupied cells P (plan) and G (GT), 0..1
@@ -21,6 +22,9 @@ from sgtool.floorplan.occupancy import Floorplan
 from sgtool.floorplan.rosmap import CODE_OCCUPIED
 
 SAMPLES_PER_CELL = 16
+#: GT samples per cell tested for "observed" (a wall cell holds ~500 in-band samples; with 4,
+#: a third of the wall cells a run mapped counted as unobserved)
+TESTED_PER_CELL = 32
 
 
 def gt_occupied_keys(
@@ -43,11 +47,12 @@ def gt_occupied_keys(
     if camera is not None and c2w is not None:
         from sgtool.objects.visibility import observed_mask
 
-        # up to 4 samples per cell are tested
-        order = np.argsort(inv, kind="stable")
+        # up to TESTED_PER_CELL samples per cell, drawn at random (seeded), are tested
+        perm = np.random.default_rng(seed).permutation(len(inv))
+        order = perm[np.argsort(inv[perm], kind="stable")]
         first = np.searchsorted(inv[order], np.arange(len(keys)))
         rank = np.arange(len(order)) - first[inv[order]]
-        test = order[rank < 4]
+        test = order[rank < TESTED_PER_CELL]
         seen = observed_mask(sel[test], mesh, camera, c2w)
         observed = np.zeros(len(keys), dtype=bool)
         observed[inv[test[seen]]] = True

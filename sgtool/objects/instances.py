@@ -137,7 +137,9 @@ def extract_instances(
         found = sorted((m for m in found if len(m) >= options.min_gaussians), key=len)[::-1]
         for members in found:
             name = class_names[c] if c < len(class_names) else f"class_{c}"
-            out.append(_instance(len(out), c, name, members, means, pad_all, probs, structure, options))
+            out.append(
+                _instance(len(out), c, name, members, means, pad_all, probs, structure, options)
+            )
     return out
 
 

@@ -58,15 +58,14 @@ def build_mesh() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 def gt_objects(verts: np.ndarray, tris: np.ndarray, tri_labels: np.ndarray) -> list[ObjectInstance]:
     out = []
     v = verts[tris]
-    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     centre = v.mean(1)
     for k, (c, lo, hi) in enumerate(OBJECTS):
         m = (tri_labels == c) & np.all(
             (centre >= np.asarray(lo) - 1e-6) & (centre <= np.asarray(hi) + 1e-6), 1
         )
         pts = v[m].reshape(-1, 3)
-        cen = (centre[m] * area[m, None]).sum(0) / area[m].sum()
-        out.append(ObjectInstance(k, c, CLASS_NAMES[c], cen, aabb_of(pts), obb_of(pts)))
+        box = aabb_of(pts)  # the centroid is the box centre, as in sgtool.synth.objects
+        out.append(ObjectInstance(k, c, CLASS_NAMES[c], box.centre, box, obb_of(pts)))
     return out
 
 
