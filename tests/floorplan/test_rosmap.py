@@ -50,3 +50,26 @@ def test_grid_cells_are_in_image_order_with_origin_at_the_lower_left():
     assert (around.width, around.height) == (13, 8)
     r, c, inside = around.cells(np.array([[0.0, 0.0], [1.0, 0.5]]))
     assert inside.all() and c.tolist() == [1, 11] and r.tolist() == [6, 1]
+
+
+def test_grid_anchor_puts_the_wall_mid_cell_behind_stray_points():
+    # a stray point 0.23 m behind the wall at x = y = 0: the wall stays mid-cell
+    xy = np.array([[-0.23, 0.05], [0.0, 0.0], [1.0, 0.5]])
+    g = Grid.around(xy, 0.1, margin_cells=1, anchor=np.array([0.0, 0.0]))
+    assert g.origin == pytest.approx((-0.45, -0.15))  # 3 whole cells more on x
+    assert (((0.0 - np.array(g.origin)) / 0.1) % 1) == pytest.approx([0.5, 0.5])
+    assert g.cells(xy)[2].all()
+    plain = Grid.around(xy, 0.1, margin_cells=1)
+    assert (((0.0 - plain.origin[0]) / 0.1) % 1) == pytest.approx(0.8)  # the wall off-centre
+
+
+def test_flying_pixels_are_dropped_but_the_foreground_edge_stays():
+    from sgtool.floorplan.occupancy import depth_edges
+
+    depth = np.full((5, 8), 3.0)
+    depth[:, :3] = 1.0  # an object in front, its edge at column 2
+    depth[:, 3] = 2.0  # a mixed pixel between it and the wall
+    edges = depth_edges(depth, 0.05)
+    assert not edges[:, :3].any()  # the object's pixels, its edge column included, stay
+    assert edges[:, 3].all() and edges[:, 4].all()  # mixed pixel and the wall next to it go
+    assert not edges[:, 5:].any()

@@ -52,3 +52,14 @@ def test_scores_count_only_seen_objects():
         "matched",
         "seen",
     }
+
+
+def test_a_fragment_inside_an_unseen_object_counts_neither_way():
+    gt = [_obj(0, 1, (0, 0, 0), (1, 1, 1)), _obj(1, 2, (2, 0, 0), (4, 2, 0.01))]  # 1: rug
+    pred = [
+        _obj(0, 1, (0, 0, 0), (1, 1, 1)),
+        _obj(1, 2, (3.0, 0.5, -0.01), (3.2, 0.9, 0.012)),  # a piece of the unseen rug
+        _obj(2, 2, (3.0, 3.0, 0.0), (3.2, 3.4, 0.01)),  # beside it: a false positive
+    ]
+    s = score_objects(pred, gt, np.array([True, False]))
+    assert s.matched == 1 and s.predicted == 2 and s.precision == pytest.approx(0.5)
