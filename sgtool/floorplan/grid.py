@@ -29,21 +29,19 @@ class Grid:
         xy: np.ndarray,
         resolution: float,
         margin_cells: int = 2,
-        anchor: np.ndarray | None = None,
+        phase: np.ndarray | None = None,
     ) -> Grid:
         """The grid covering ``xy`` [N, 2] plus ``margin_cells``; it starts half a cell
         outside the margin, so the outermost points (usually a wall) lie mid-cell rather than
         on a cell border, where a millimetre of noise would split them over two cells.
 
-        ``anchor`` [2] (metres): the low-side wall positions to put mid-cell instead of the
-        minimum of ``xy`` (which may be a stray point or a Gaussian behind the wall); the
-        grid then grows by whole cells until it covers ``xy``."""
-        lo = xy.min(0)
-        if anchor is not None:
-            anchor = np.asarray(anchor, dtype=np.float64)
-            lo = anchor - np.ceil(np.maximum(anchor - lo, 0.0) / resolution) * resolution
+        ``phase`` [2] (metres, 0..resolution): put the cell borders at x, y = phase (mod
+        resolution) instead (see :func:`border_phase`); the grid still covers ``xy``."""
+        lo = xy.min(0) - (margin_cells + 0.5) * resolution
+        if phase is not None:
+            lo = np.floor((lo - phase) / resolution) * resolution + phase
         # rounded to the micrometre that map.yaml carries, so the files agree exactly
-        origin = np.round(lo - (margin_cells + 0.5) * resolution, 6)
+        origin = np.round(lo, 6)
         w, h = (np.floor((xy.max(0) - origin) / resolution) + margin_cells + 1).astype(int)
         return cls((float(origin[0]), float(origin[1])), resolution, int(w), int(h))
 
@@ -82,3 +80,21 @@ def check_resolution(resolution: float) -> None:
 
     if not (math.isfinite(resolution) and 0.001 <= resolution <= 10):
         raise ConfigError(f"--resolution must be 0.001..10 metres; got {resolution}")
+
+
+def border_phase(xy: np.ndarray, resolution: float, band_m: float = 0.005) -> np.ndarray:
+    """[2] cell-border offsets (metres, 0..resolution) that put the fewest of ``xy`` [N, 2]
+    within ``band_m`` of a border, per axis: walls are dense lines of points, and a wall on
+    a border is split over two cells by millimetres of noise (a one-cell-thick wall becomes
+    two). Candidates every millimetre (or resolution / 50 if finer)."""
+    step = min(0.001, resolution / 50)
+    n = max(1, int(round(resolution / step)))
+    out = np.zeros(2)
+    for a in range(2):
+        t = np.mod(xy[:, a], resolution)
+        hist = np.bincount(np.minimum((t / step).astype(np.int64), n - 1), minlength=n)
+        k = int(np.ceil(band_m / step))
+        # cost of a border at bin b: the points within k bins of it (circularly)
+        win = np.convolve(np.concatenate([hist[-k:], hist, hist[:k]]), np.ones(2 * k), "valid")
+        out[a] = int(np.argmin(win[:n])) * step
+    return out

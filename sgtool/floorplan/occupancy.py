@@ -27,13 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sgtool.errors import ConfigError, RunFolderError
-from sgtool.floorplan.grid import Grid, check_resolution
+from sgtool.floorplan.grid import Grid, border_phase, check_resolution
 from sgtool.floorplan.rosmap import CODE_FREE, CODE_OCCUPIED, CODE_UNKNOWN
 from sgtool.run_folder import Run
 
 SOURCES = ("views", "gaussians")
-#: percentile of the in-band points' x and y put mid-cell (the low-side walls; see Grid.around)
-ANCHOR_PERCENTILE = 0.1
 
 
 @dataclass
@@ -47,6 +45,7 @@ class FloorplanOptions:
     min_opacity: float = 0.1  # Gaussians below this opacity are ignored
     max_views: int = 100  # frames rendered (evenly spread over the run)
     ray_stride: int = 2  # every n-th pixel row and column casts a free-space ray
+    spill_ratio: float = 4.0  # drop cells between a surface this much denser and unknown space
     edge_jump: float = 0.05  # drop pixels whose depth jumps by more than this share to a neighbour
     backend: str = "auto"  # render backend
 
@@ -187,6 +186,26 @@ def _majority(rows: np.ndarray, cols: np.ndarray, labels: np.ndarray, shape) -> 
     return np.where(counts.max(-1) > 0, best, -1)
 
 
+def _spill(hits: np.ndarray, occupied: np.ndarray, free: np.ndarray, ratio: float) -> np.ndarray:
+    """[rows, cols] bool: occupied cells that are a dense surface's noise spilling past it.
+
+    Such a cell has a 4-neighbour with at least ``ratio`` x its points and, on the opposite
+    side, a cell that is neither occupied nor free (space no ray reached: behind a wall).
+    An object's sliver edge cell has free floor on its far side and stays."""
+    p_hits = np.pad(hits, 1)
+    p_known = np.pad(occupied | free, 1)
+    h, w = hits.shape
+    out = np.zeros(hits.shape, dtype=bool)
+    for dr, dc in ((0, 1), (1, 0)):
+        for sgn in (1, -1):
+            r0, c0 = 1 + sgn * dr, 1 + sgn * dc  # the dense neighbour
+            r1, c1 = 1 - sgn * dr, 1 - sgn * dc  # the opposite one
+            dense = p_hits[r0 : r0 + h, c0 : c0 + w] >= ratio * hits
+            unknown = ~p_known[r1 : r1 + h, c1 : c1 + w]
+            out |= occupied & dense & unknown
+    return out
+
+
 def _ray_free(grid: Grid, origins: np.ndarray, ends: np.ndarray, z_max: float) -> np.ndarray:
     """[rows, cols] bool: cells crossed by the rays below ``z_max``, short of the end cell."""
     free = np.zeros(grid.shape, dtype=bool)
@@ -233,9 +252,9 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
     names = [n.lower() for n in (run.class_names or [])]
     floor_id = names.index("floor") if "floor" in names and run.classifier is not None else -1
     blocking = (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
-    anchor = np.percentile(pts[blocking, :2], ANCHOR_PERCENTILE, axis=0) if blocking.any() else None
+    phase = border_phase(pts[blocking, :2], options.resolution) if blocking.any() else None
     all_xy = np.concatenate([pts[:, :2], g_pts[:, :2]])
-    grid = Grid.around(all_xy, options.resolution, anchor=anchor)
+    grid = Grid.around(all_xy, options.resolution, phase=phase)
     rows, cols, inside = grid.cells(pts[:, :2])
     # points labelled floor never block (they are blends at the floor's edges)
     in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
@@ -247,6 +266,8 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
     seen_floor = np.zeros(grid.shape, dtype=bool)
     seen_floor[rows[below], cols[below]] = True
     free = (free | seen_floor) & ~occupied
+    if options.spill_ratio > 0:
+        occupied &= ~_spill(hits, occupied, free, options.spill_ratio)
     codes = np.full(grid.shape, CODE_UNKNOWN, dtype=np.int8)
     codes[free] = CODE_FREE
     codes[occupied] = CODE_OCCUPIED

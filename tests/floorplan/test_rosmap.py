@@ -52,15 +52,24 @@ def test_grid_cells_are_in_image_order_with_origin_at_the_lower_left():
     assert inside.all() and c.tolist() == [1, 11] and r.tolist() == [6, 1]
 
 
-def test_grid_anchor_puts_the_wall_mid_cell_behind_stray_points():
-    # a stray point 0.23 m behind the wall at x = y = 0: the wall stays mid-cell
-    xy = np.array([[-0.23, 0.05], [0.0, 0.0], [1.0, 0.5]])
-    g = Grid.around(xy, 0.1, margin_cells=1, anchor=np.array([0.0, 0.0]))
-    assert g.origin == pytest.approx((-0.45, -0.15))  # 3 whole cells more on x
-    assert (((0.0 - np.array(g.origin)) / 0.1) % 1) == pytest.approx([0.5, 0.5])
+def test_border_phase_keeps_both_walls_off_the_cell_borders():
+    from sgtool.floorplan.grid import border_phase
+
+    rng = np.random.default_rng(0)
+    # walls at x = 0 and x = 4.013 (1.3 cm past a 5 cm border), 3 mm noise, plus the floor
+    x = np.concatenate([rng.normal(0.0, 0.003, 4000), rng.normal(4.013, 0.003, 4000)])
+    xy = np.stack([np.concatenate([x, rng.uniform(0, 4, 2000)]), rng.uniform(0, 3, 10000)], 1)
+    phase = border_phase(xy, 0.05)
+    g = Grid.around(xy, 0.05, phase=phase)
+    for wall in (0.0, 4.013):
+        frac = ((wall - g.origin[0]) / 0.05) % 1  # where the wall lies in its cell
+        assert 0.2 < frac < 0.8
+        r, c, _ = g.cells(np.stack([rng.normal(wall, 0.003, 500), np.full(500, 1.0)], 1))
+        assert len(np.unique(c)) == 1  # the noisy wall is one cell thick
     assert g.cells(xy)[2].all()
-    plain = Grid.around(xy, 0.1, margin_cells=1)
-    assert (((0.0 - plain.origin[0]) / 0.1) % 1) == pytest.approx(0.8)  # the wall off-centre
+    plain = Grid.around(xy, 0.05)  # the min-anchored grid: the far wall straddles a border
+    c = plain.cells(np.stack([rng.normal(4.013, 0.003, 500), np.full(500, 1.0)], 1))[1]
+    assert len(np.unique(c)) == 2
 
 
 def test_flying_pixels_are_dropped_but_the_foreground_edge_stays():
@@ -73,3 +82,19 @@ def test_flying_pixels_are_dropped_but_the_foreground_edge_stays():
     assert not edges[:, :3].any()  # the object's pixels, its edge column included, stay
     assert edges[:, 3].all() and edges[:, 4].all()  # mixed pixel and the wall next to it go
     assert not edges[:, 5:].any()
+
+
+def test_spill_past_a_wall_is_dropped_but_an_edge_sliver_stays():
+    from sgtool.floorplan.occupancy import _spill
+
+    hits = np.zeros((3, 6), dtype=np.int64)
+    hits[:, 1] = 3  # spill: outside the wall (column 0 unknown)
+    hits[:, 2] = 400  # the wall
+    hits[1, 4] = 3  # a sliver beside an object edge (column 5 free floor)
+    hits[1, 3] = 400
+    occupied = hits >= 2
+    free = np.zeros_like(occupied)
+    free[:, 5] = True
+    free[[0, 2], 3:5] = True
+    spill = _spill(hits, occupied, free, 4.0)
+    assert spill[:, 1].all() and spill.sum() == 3
