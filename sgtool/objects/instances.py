@@ -3,14 +3,17 @@
 Every Gaussian with opacity >= ``min_opacity`` takes the classifier's argmax class; classes
 named in ``structure`` (walls, floor, ceiling) are kept out. Each remaining class's Gaussians
 are split in 3D (:mod:`sgtool.objects.clustering`) by their positions (the centres, or the
-centres moved onto the rendered surface, :mod:`sgtool.objects.surface`); a part with at
-least ``min_gaussians`` Gaussians is an instance with
+centres moved onto the rendered surface, :mod:`sgtool.objects.surface`) into parts of at least
+``min_part`` Gaussians; parts whose boxes are closer than ``eps`` are one instance (the ground
+truth's definition, :mod:`sgtool.synth.objects`: it joins a lamp's thin pole to its shade); an
+instance with at least ``min_gaussians`` Gaussians has
 
-    centroid      mean of its positions after a ``centroid_voxel`` voxel down-sampling (so the
-                  surface counts by area, not by how densely the SLAM run sampled it)
     aabb / obb    boxes around each position grown by its ``pad`` (what one point stands
-                  for: half a pixel footprint on the surface, or the Gaussian's radius), each
-                  side at the ``trim`` quantile (1 %) so stray border points do not set it
+                  for: half a pixel footprint on the surface, or the Gaussian's radius) within
+                  its tangent plane (``tangent_pad``), extended onto a wall / floor right
+                  behind a side (``support``, :mod:`sgtool.objects.support`), each side at the
+                  ``trim`` quantile (1 %) so stray border points do not set it
+    centroid      the centre of the aabb (a surface mean depends on which faces a run saw)
     confidence    mean softmax probability of its class over its Gaussians
 """
 
@@ -64,18 +67,6 @@ class ExtractOptions:
         d = asdict(self)
         d["structure"] = list(self.structure)
         return d
-
-
-def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
-    """[3] mean of the per-voxel means of ``points`` [N, 3] (area-uniform surface centroid)."""
-    if voxel <= 0:
-        return points.mean(0)
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inv, points)
-    return (sums / counts[:, None]).mean(0)
 
 
 def structure_ids(class_names: list[str], structure: tuple[str, ...]) -> set[int]:
