@@ -3,8 +3,9 @@
 1. Surface points: the map is rendered at the run's frames (estimated poses, at most
    ``max_views`` of them, at the run's resolution): pixels with silhouette > 0.5 give a point
    at the normalised depth D / S and a label (classifier of the rendered feature E / S);
-   pixels at depth edges (a 4-neighbour more than ``edge_jump`` x the depth away) are
-   dropped: they blend foreground and background ("flying pixels"). With
+   pixels behind a 4-neighbour by more than ``edge_jump`` x their depth are dropped: at a
+   silhouette they blend foreground and background ("flying pixels"); the foreground's
+   edge pixels stay. With
    ``occupied_from = "gaussians"`` the occupied cells come from the Gaussian centres
    (opacity >= ``min_opacity``) and their classifier labels instead.
 2. Floor height: the median z of the points labelled ``floor`` (else the 2nd percentile of
@@ -26,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sgtool.errors import ConfigError, RunFolderError
-from sgtool.floorplan.grid import Grid, check_resolution
+from sgtool.floorplan.grid import Grid, border_phase, check_resolution
 from sgtool.floorplan.rosmap import CODE_FREE, CODE_OCCUPIED, CODE_UNKNOWN
 from sgtool.run_folder import Run
 
@@ -44,6 +45,7 @@ class FloorplanOptions:
     min_opacity: float = 0.1  # Gaussians below this opacity are ignored
     max_views: int = 100  # frames rendered (evenly spread over the run)
     ray_stride: int = 2  # every n-th pixel row and column casts a free-space ray
+    spill_ratio: float = 4.0  # drop cells between a surface this much denser and unknown space
     edge_jump: float = 0.05  # drop pixels whose depth jumps by more than this share to a neighbour
     backend: str = "auto"  # render backend
 
@@ -135,14 +137,19 @@ def render_surface(run: Run, options: FloorplanOptions, device: str = "cpu") -> 
 
 
 def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
-    """[H, W] bool: pixels whose depth differs from a 4-neighbour's by more than ``jump`` x
-    their depth (mixed foreground / background pixels at silhouettes: "flying pixels")."""
+    """[H, W] bool: pixels *behind* a 4-neighbour by more than ``jump`` x their depth.
+
+    At a silhouette the mixed foreground / background pixels ("flying pixels") and the
+    background pixels next to it are farther than their foreground neighbour, so they are
+    dropped; the foreground's own edge pixels are kept (dropping them too, as a two-sided
+    test does, loses an object's outermost pixel, 1-3 cm at 1-4 m, and with it the floor-plan
+    cells its sides reach into)."""
     d = np.pad(depth, 1, mode="edge")
     c = d[1:-1, 1:-1]
-    diff = np.zeros_like(c)
+    behind = np.zeros_like(c)
     for n in (d[:-2, 1:-1], d[2:, 1:-1], d[1:-1, :-2], d[1:-1, 2:]):
-        diff = np.maximum(diff, np.where(n > 0, np.abs(n - c), 0.0))
-    return diff > jump * c
+        behind = np.maximum(behind, np.where(n > 0, c - n, 0.0))
+    return behind > jump * c
 
 
 def gaussian_points(run: Run, min_opacity: float) -> tuple[np.ndarray, np.ndarray]:
@@ -177,6 +184,26 @@ def _majority(rows: np.ndarray, cols: np.ndarray, labels: np.ndarray, shape) -> 
     counts = counts.reshape(shape[0], shape[1], n_cls)
     best = counts.argmax(-1)
     return np.where(counts.max(-1) > 0, best, -1)
+
+
+def _spill(hits: np.ndarray, occupied: np.ndarray, free: np.ndarray, ratio: float) -> np.ndarray:
+    """[rows, cols] bool: occupied cells that are a dense surface's noise spilling past it.
+
+    Such a cell has a 4-neighbour with at least ``ratio`` x its points and, on the opposite
+    side, a cell that is neither occupied nor free (space no ray reached: behind a wall).
+    An object's sliver edge cell has free floor on its far side and stays."""
+    p_hits = np.pad(hits, 1)
+    p_known = np.pad(occupied | free, 1)
+    h, w = hits.shape
+    out = np.zeros(hits.shape, dtype=bool)
+    for dr, dc in ((0, 1), (1, 0)):
+        for sgn in (1, -1):
+            r0, c0 = 1 + sgn * dr, 1 + sgn * dc  # the dense neighbour
+            r1, c1 = 1 - sgn * dr, 1 - sgn * dc  # the opposite one
+            dense = p_hits[r0 : r0 + h, c0 : c0 + w] >= ratio * hits
+            unknown = ~p_known[r1 : r1 + h, c1 : c1 + w]
+            out |= occupied & dense & unknown
+    return out
 
 
 def _ray_free(grid: Grid, origins: np.ndarray, ends: np.ndarray, z_max: float) -> np.ndarray:
@@ -222,10 +249,13 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
             f"above the floor (z = {floor_z:.3f} m; the map spans z {gz.min():.2f} to "
             f"{gz.max():.2f} m); pass a --height-band inside that range"
         )
-    grid = Grid.around(np.concatenate([pts[:, :2], g_pts[:, :2]]), options.resolution)
-    rows, cols, inside = grid.cells(pts[:, :2])
     names = [n.lower() for n in (run.class_names or [])]
     floor_id = names.index("floor") if "floor" in names and run.classifier is not None else -1
+    blocking = (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
+    phase = border_phase(pts[blocking, :2], options.resolution) if blocking.any() else None
+    all_xy = np.concatenate([pts[:, :2], g_pts[:, :2]])
+    grid = Grid.around(all_xy, options.resolution, phase=phase)
+    rows, cols, inside = grid.cells(pts[:, :2])
     # points labelled floor never block (they are blends at the floor's edges)
     in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
     below = inside & (pts[:, 2] < lo)
@@ -236,6 +266,8 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
     seen_floor = np.zeros(grid.shape, dtype=bool)
     seen_floor[rows[below], cols[below]] = True
     free = (free | seen_floor) & ~occupied
+    if options.spill_ratio > 0:
+        occupied &= ~_spill(hits, occupied, free, options.spill_ratio)
     codes = np.full(grid.shape, CODE_UNKNOWN, dtype=np.int8)
     codes[free] = CODE_FREE
     codes[occupied] = CODE_OCCUPIED
