@@ -20,8 +20,17 @@ def synth(
         float, typer.Option(help="Std of Gaussian depth noise in metres (0 = off).")
     ] = 0.0,
     novel: Annotated[
-        int, typer.Option(help="Extra off-path views with ground truth, written to OUT/novel/.")
+        int, typer.Option(help="Extra held-out views with ground truth, written to OUT/novel/.")
     ] = 0,
+    novel_placement: Annotated[
+        str,
+        typer.Option(
+            "--novel-placement",
+            help="near (between consecutive path poses, moved 3-8 cm, turned 1-4 degrees: "
+            "views of what the path mapped) or far (a path pose moved 0.15-0.3 m, turned "
+            "5-15 degrees: also sees unmapped parts; the earlier default).",
+        ),
+    ] = "near",
     label_noise: Annotated[
         float,
         typer.Option(
@@ -56,6 +65,7 @@ def synth(
 
     cfg = SynthConfig(
         frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel,
+        novel_placement=novel_placement,
         label_noise=label_noise, appearance=appearance, speed=speed, shake=shake,
     )  # fmt: skip
     cfg.check()

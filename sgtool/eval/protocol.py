@@ -13,7 +13,9 @@ Three frame sets, each rendered from the run's final map:
 Per frame: PSNR and SSIM over pixels with ground-truth depth; the authors' protocol (colour
 zeroed where the ground truth has no depth in both images, then PSNR / MS-SSIM / LPIPS over the
 whole image); depth L1 (cm) over pixels with ground-truth depth; semantic confusion with
-ground-truth labels (void where there is no depth). See docs/metrics.md for every definition.
+ground-truth labels (void where there is no depth); ``coverage``, the percent of those pixels
+the map covers (rendered silhouette >= 0.5), and ``miou_covered``, the mIoU over covered pixels
+only (what the map claims to know, apart from what it never saw). See docs/metrics.md.
 """
 
 from __future__ import annotations
@@ -55,6 +57,9 @@ LPIPS_ENV = "SGTOOL_LPIPS_WEIGHTS"
 NO_LPIPS = "n/a (no LPIPS weights)"
 IMAGE_KEYS = ("psnr_db", "ssim", "psnr_paper_db", "ms_ssim", "lpips", "depth_l1_cm")
 SETS = {"tracked": "", "holdout": "holdout_", "novel": "novel_"}
+#: a pixel is "covered" by the map where the rendered silhouette reaches this (the mapper's
+#: own test: below 0.5 it adds Gaussians, i.e. treats the pixel as not yet mapped)
+COVERED_SILHOUETTE = 0.5
 
 
 @dataclass
@@ -126,8 +131,10 @@ class _SetAccumulator:
     def __init__(self, num_classes: int):
         self.values: dict[str, list[float]] = {k: [] for k in IMAGE_KEYS}
         self.values["miou"] = []
+        self.values["coverage"] = []
         self.frames: list[int] = []
         self.sem = PerFrameMIoU(num_classes) if num_classes else None
+        self.sem_covered = PerFrameMIoU(num_classes) if num_classes else None
 
     def summary(self, prefix: str, class_names: list[str] | None) -> dict[str, Any]:
         out: dict[str, Any] = {f"{prefix}eval_frames" if prefix else "eval_frames": self.frames}
@@ -145,6 +152,10 @@ class _SetAccumulator:
                 names[c]: float(iou[c]) for c in range(len(iou)) if not math.isnan(iou[c])
             }
             out[prefix + "classes_absent"] = [names[c] for c in cm.absent_classes()]
+        cov = self.values["coverage"]
+        out[prefix + "coverage"] = float(np.mean(cov)) if cov else None
+        if self.sem_covered is not None and self.sem_covered.global_cm.total > 0:
+            out[prefix + "miou_covered"] = self.sem_covered.global_cm.miou()
         return out
 
 
@@ -164,11 +175,14 @@ def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, flo
         "lpips": lpips(rz, gz, lp_model) if lp_model is not None else None,
         "depth_l1_cm": depth_l1_cm(view.depth, gt_depth),
         "miou": None,
+        "coverage": float((view.silhouette[valid] >= COVERED_SILHOUETTE).mean()) * 100.0,
     }
     if acc.sem is not None and view.labels is not None and frame.truth_labels is not None:
         gl = frame.truth_labels.numpy().copy()
         gl[~valid] = -1
         rec["miou"] = acc.sem.update(view.labels, gl)
+        gl[view.silhouette < COVERED_SILHOUETTE] = -1
+        acc.sem_covered.update(view.labels, gl)
     for k, v in rec.items():
         acc.values[k].append(v)
     return rec

@@ -79,23 +79,60 @@ def _jitter(seed: int, k: int, shake: float) -> np.ndarray:
     return out
 
 
-def novel_views(path_c2w: np.ndarray, room_size: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` poses off the path: a path pose moved 0.15-0.3 m and turned 5-15 degrees.
+#: where ``novel_views`` puts its poses (``sgtool synth --novel-placement``)
+NOVEL_PLACEMENTS = ("near", "far")
+
+
+def novel_views(
+    path_c2w: np.ndarray,
+    room_size: np.ndarray,
+    n: int,
+    seed: int = 0,
+    placement: str = "near",
+) -> np.ndarray:
+    """``n`` held-out poses around the camera path (none of them is a path pose).
+
+    ``near`` (the default): a pose between two consecutive path poses (centre interpolated
+    linearly, forward axis spherically, at a fraction in [0.25, 0.75]), then moved 3-8 cm and
+    turned 1-4 degrees in yaw and +-2 in pitch: it looks at what the path saw, so a map of the
+    path can be judged on it (the held-out-view protocol of SplaTAM-style evaluations).
+    ``far`` (the earlier default): a random path pose moved 0.15-0.3 m and
+    turned 5-15 degrees; such views also see parts of the room the path never mapped.
 
     Returns:
         c2w: [n, 4, 4] float64, all inside the room (>= 0.8 m from the walls).
     """
+    if placement not in NOVEL_PLACEMENTS:
+        raise ValueError(f"unknown placement {placement!r}; use {' or '.join(NOVEL_PLACEMENTS)}")
     rng = np.random.default_rng([seed, 41])
     out = np.tile(np.eye(4), (n, 1, 1))
     lo = np.array([0.8, 0.8, 1.0])
     hi = np.array([room_size[0] - 0.8, room_size[1] - 0.8, 1.8])
+    far = placement == "far"
     for i in range(n):
-        base = path_c2w[rng.integers(len(path_c2w))]
+        if far or len(path_c2w) < 2:
+            base = path_c2w[rng.integers(len(path_c2w))]
+            centre, f = base[:3, 3], base[:3, 2]
+        else:
+            k = int(rng.integers(len(path_c2w) - 1))
+            u = rng.uniform(0.25, 0.75)
+            a, b = path_c2w[k], path_c2w[k + 1]
+            centre = (1 - u) * a[:3, 3] + u * b[:3, 3]
+            f = _slerp(a[:3, 2], b[:3, 2], u)
         step = rng.normal(size=3)
-        step *= rng.uniform(0.15, 0.3) / np.linalg.norm(step)
-        f = base[:3, 2]
-        yaw = np.arctan2(f[1], f[0]) + np.deg2rad(rng.uniform(5, 15)) * rng.choice([-1, 1])
-        pitch = np.arcsin(np.clip(f[2], -1, 1)) + np.deg2rad(rng.uniform(-5, 5))
+        step *= (rng.uniform(0.15, 0.3) if far else rng.uniform(0.03, 0.08)) / np.linalg.norm(step)
+        turn = rng.uniform(5, 15) if far else rng.uniform(1, 4)
+        tilt = 5.0 if far else 2.0
+        yaw = np.arctan2(f[1], f[0]) + np.deg2rad(turn) * rng.choice([-1, 1])
+        pitch = np.arcsin(np.clip(f[2], -1, 1)) + np.deg2rad(rng.uniform(-tilt, tilt))
         out[i, :3, :3] = look_rotation(yaw, pitch)
-        out[i, :3, 3] = np.clip(base[:3, 3] + step, lo, hi)
+        out[i, :3, 3] = np.clip(centre + step, lo, hi)
     return out
+
+
+def _slerp(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
+    """Unit vector a fraction ``u`` of the way from unit vector ``a`` to ``b`` (on the sphere)."""
+    omega = float(np.arccos(np.clip(np.dot(a, b), -1.0, 1.0)))
+    if omega < 1e-9:
+        return a.copy()
+    return (np.sin((1 - u) * omega) * a + np.sin(u * omega) * b) / np.sin(omega)

@@ -13,7 +13,8 @@ Output folder::
     OUT/mesh.ply                binary ground-truth mesh, per-vertex colour and label
     OUT/objects.json            ground-truth object instances and boxes (docs/objects.md)
     OUT/synth.json              the generator settings (seed, frames, ...)
-    OUT/novel/...               with --novel N: N off-path views in the same layout (no mesh)
+    OUT/novel/...               with --novel N: N held-out views in the same layout (no mesh),
+                                placed by --novel-placement (near: between path poses)
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from sgtool.synth.label_noise import noisy_labels
 from sgtool.synth.objects import objects_json
 from sgtool.synth.render import RoomRenderer
 from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
-from sgtool.synth.trajectory import novel_views, orbit_trajectory
+from sgtool.synth.trajectory import NOVEL_PLACEMENTS, novel_views, orbit_trajectory
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +58,8 @@ class SynthConfig:
     height: int = 240  # image height, pixels
     seed: int = 0  # scene layout, textures, trajectory and noise
     depth_noise: float = 0.0  # std of Gaussian depth noise in metres (0 = off)
-    novel: int = 0  # extra off-path views written to OUT/novel/
+    novel: int = 0  # extra held-out views written to OUT/novel/
+    novel_placement: str = "near"  # near (between path poses) | far (0.15-0.3 m off the path)
     label_noise: float = 0.0  # strength of segmenter-like label errors in [0, 1] (0 = exact)
     appearance: str = "class"  # class (albedo per class) | varied (per instance, shared palette)
     speed: float = 1.0  # per-frame motion multiplier along the path (1 = the default path)
@@ -72,6 +74,11 @@ class SynthConfig:
             raise ConfigError(f"--depth-noise must be >= 0 metres; got {self.depth_noise}")
         if self.novel < 0:
             raise ConfigError(f"--novel must be >= 0; got {self.novel}")
+        if self.novel_placement not in NOVEL_PLACEMENTS:
+            raise ConfigError(
+                f"unknown --novel-placement {self.novel_placement!r}; "
+                f"use {' or '.join(NOVEL_PLACEMENTS)}"
+            )
         if self.appearance not in APPEARANCES:
             raise ConfigError(
                 f"unknown --appearance {self.appearance!r}; use {' or '.join(APPEARANCES)}"
@@ -238,7 +245,7 @@ def write_scene(
                 tmp / "novel",
                 renderer,
                 camera,
-                novel_views(poses, room.size, cfg.novel, cfg.seed),
+                novel_views(poses, room.size, cfg.novel, cfg.seed, cfg.novel_placement),
                 cfg,
                 1,
                 None,

@@ -136,3 +136,33 @@ def test_novel_views_with_another_camera_are_user_errors(synth_scene, tmp_path, 
     make_run(scene, tmp_path / "run")
     with pytest.raises(DataError, match="novel views' camera"):
         evaluate_run(tmp_path / "run", novel=True, backend="reference")
+
+
+def test_covered_pixels_are_scored_apart():
+    """Half the view is outside the map (silhouette 0) and wrongly labelled there: miou counts
+    it, miou_covered does not, coverage says how much was covered."""
+    from types import SimpleNamespace
+
+    from sgtool.eval.protocol import _frame_metrics, _SetAccumulator
+
+    h, w = 12, 16
+    truth = np.zeros((h, w), dtype=np.int64)
+    truth[:, w // 4 : w // 2] = 1
+    truth[:, w // 2 :] = 2
+    labels = truth.copy()
+    labels[:, w // 2 :] = 0  # the uncovered half: all wrong
+    sil = np.ones((h, w), dtype=np.float32)
+    sil[:, w // 2 :] = 0.3
+    rgb = np.full((h, w, 3), 0.5, dtype=np.float32)
+    view = SimpleNamespace(rgb=rgb, depth=np.ones((h, w), np.float32), silhouette=sil,
+                           labels=labels)  # fmt: skip
+    frame = SimpleNamespace(rgb=torch.from_numpy(rgb), depth=torch.ones(h, w),
+                            truth_labels=torch.from_numpy(truth))  # fmt: skip
+    acc = _SetAccumulator(3)
+    rec = _frame_metrics(view, frame, acc, None)
+    assert rec["coverage"] == pytest.approx(50.0)
+    out = acc.summary("novel_", ["a", "b", "c"])
+    # all pixels: class 0 IoU 4/12, class 1 1, class 2 0 -> 44.44; covered: two right classes
+    assert out["novel_miou"] == pytest.approx(100 * (4 / 12 + 1 + 0) / 3)
+    assert out["novel_miou_covered"] == pytest.approx(100.0)
+    assert out["novel_coverage"] == pytest.approx(50.0)

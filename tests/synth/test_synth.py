@@ -179,3 +179,40 @@ def test_speed_and_shake_are_checked():
         SynthConfig(speed=0).check()
     with pytest.raises(ConfigError, match="--shake"):
         SynthConfig(shake=-0.1).check()
+
+
+def _segment_distance(points, a, b):
+    """[N] distance of each point to the nearest segment (a_k, b_k) of a polyline."""
+    ab = b - a
+    t = np.clip(np.einsum("nkj,kj->nk", points[:, None] - a, ab) / (ab**2).sum(-1), 0, 1)
+    closest = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None] - closest, axis=-1).min(1)
+
+
+@pytest.mark.parametrize(
+    ("placement", "max_dist_m", "max_turn_deg", "min_median_dist_m"),
+    [("near", 0.085, 5.0, 0.0), ("far", 0.31, 16.5, 0.12)],
+)
+def test_novel_views_placement(placement, max_dist_m, max_turn_deg, min_median_dist_m):
+    """near: between path poses, <= 8 cm off and <= ~4.5 degrees turned; far: 0.15-0.3 m off."""
+    from sgtool.synth import novel_views
+
+    room = build_room(4)
+    path = orbit_trajectory(room.size, 60, seed=4)
+    views = novel_views(path, room.size, 40, seed=4, placement=placement)
+    assert views.shape == (40, 4, 4)
+    np.testing.assert_allclose(views[:, :3, :3] @ views[:, :3, :3].transpose(0, 2, 1),
+                               np.tile(np.eye(3), (40, 1, 1)), atol=1e-9)  # fmt: skip
+    centres = path[:, :3, 3]
+    dist = _segment_distance(views[:, :3, 3], centres[:-1], centres[1:])
+    assert dist.max() <= max_dist_m and np.median(dist) >= min_median_dist_m
+    # the closest path forward axis is within the turn (yaw + pitch + the path's own roll)
+    cos = np.einsum("vi,pi->vp", views[:, :3, 2], path[:, :3, 2]).max(1)
+    assert np.rad2deg(np.arccos(np.clip(cos, -1, 1))).max() <= max_turn_deg
+    # no novel view is a path pose
+    gap = np.linalg.norm(views[:, None, :3, 3] - centres[None], axis=-1).min(1)
+    assert gap.min() > 1e-3
+    with pytest.raises(ValueError, match="near or far"):
+        novel_views(path, room.size, 1, placement="middle")
+    with pytest.raises(ConfigError, match="--novel-placement"):
+        SynthConfig(novel_placement="middle").check()
