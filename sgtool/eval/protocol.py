@@ -40,7 +40,7 @@ from sgtool.eval.image import (
     psnr,
     ssim,
 )
-from sgtool.eval.semantic import PerFrameMIoU
+from sgtool.eval.semantic import ConfusionMatrix, PerFrameMIoU
 from sgtool.eval.trajectory import ate, ate_errors, rpe
 from sgtool.eval.views import (
     cameras_match,
@@ -135,6 +135,7 @@ class _SetAccumulator:
         self.frames: list[int] = []
         self.sem = PerFrameMIoU(num_classes) if num_classes else None
         self.sem_covered = PerFrameMIoU(num_classes) if num_classes else None
+        self.sem_2d = ConfusionMatrix(num_classes) if num_classes else None
 
     def summary(self, prefix: str, class_names: list[str] | None) -> dict[str, Any]:
         out: dict[str, Any] = {f"{prefix}eval_frames" if prefix else "eval_frames": self.frames}
@@ -156,10 +157,17 @@ class _SetAccumulator:
         out[prefix + "coverage"] = float(np.mean(cov)) if cov else None
         if self.sem_covered is not None and self.sem_covered.global_cm.total > 0:
             out[prefix + "miou_covered"] = self.sem_covered.global_cm.miou()
+        if self.sem_2d is not None and self.sem_2d.total > 0:
+            out[prefix + "miou_2d_input"] = self.sem_2d.miou()
         return out
 
 
-def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, float] | None:
+def _frame_metrics(
+    view, frame, acc: _SetAccumulator, lp_model, labels_2d: np.ndarray | None = None
+) -> dict[str, float] | None:
+    """One view's image and semantic numbers, added to ``acc``; ``labels_2d`` [H, W] are the
+    2D labels SLAM was (or, for a view it never saw, would have been) given, scored on the
+    same pixels as the map's labels (``miou_2d_input``)."""
     gt_rgb = frame.rgb.numpy()
     gt_depth = frame.depth.numpy()
     valid = gt_depth > 0
@@ -181,11 +189,49 @@ def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, flo
         gl = frame.truth_labels.numpy().copy()
         gl[~valid] = -1
         rec["miou"] = acc.sem.update(view.labels, gl)
+        if labels_2d is not None:
+            acc.sem_2d.update(np.where(labels_2d < 0, 0, labels_2d), gl)
         gl[view.silhouette < COVERED_SILHOUETTE] = -1
         acc.sem_covered.update(view.labels, gl)
     for k, v in rec.items():
         acc.values[k].append(v)
     return rec
+
+
+def _none(frame) -> None:
+    return None
+
+
+def _input_labels(run: Run, names, num_classes: int, warnings: list[str]):
+    """``frame -> [H, W] labels or None``: what SLAM was given as 2D labels for a frame.
+
+    ``--semantics net``: the run's segmentation model on the frame (for novel views too: what
+    it would have given there); dataset labels that are noisy beside exact ``eval_labels``:
+    the noisy ones (novel views have exact labels only, so None); else None.
+    """
+    sem = run.config.get("semantics", {}) if run.config else {}
+    if sem.get("source") == "net":
+        from sgtool.semantics.sources import NetSource
+
+        model = sem.get("seg_model", "")
+        if not model or not Path(model).is_file():
+            warnings.append(f"segmentation model {model!r} not found: no miou_2d_input")
+            return _none
+        net = NetSource(model, sem.get("backbone_weights") or None, run.map.num_features)
+        if len(net.class_names) != num_classes or (names and net.class_names != list(names)):
+            return _none
+
+        def from_net(frame) -> np.ndarray:
+            return net.predict(frame.rgb, frame.depth)[0].cpu().numpy()
+
+        return from_net
+
+    def from_dataset(frame) -> np.ndarray | None:
+        if frame.eval_labels is None or frame.labels is None:
+            return None
+        return frame.labels.cpu().numpy()
+
+    return from_dataset
 
 
 def evaluate_run(
@@ -304,6 +350,7 @@ def evaluate_run(
 
     lp_path = lpips_weights_path(lpips_weights)
     lp_model = load_lpips(lp_path) if lp_path is not None else None
+    input_labels = _input_labels(run, names, num_classes, warnings) if num_classes else _none
     accs = {k: _SetAccumulator(num_classes) for k in SETS}
     pick_frames: set[tuple[str, int]] = set()
     if tracked and num_samples > 0:
@@ -335,7 +382,7 @@ def evaluate_run(
                 f"{run.camera.width}x{run.camera.height}; pass the sequence the run used with --seq"
             )
         view = render_view(run, pose, backend=backend, device=device, _cache=cache)
-        rec = _frame_metrics(view, frame, accs[kind], lp_model)
+        rec = _frame_metrics(view, frame, accs[kind], lp_model, input_labels(frame))
         if rec is not None:
             accs[kind].frames.append(i)
             records[kind][i] = rec

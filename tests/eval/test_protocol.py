@@ -159,10 +159,15 @@ def test_covered_pixels_are_scored_apart():
     frame = SimpleNamespace(rgb=torch.from_numpy(rgb), depth=torch.ones(h, w),
                             truth_labels=torch.from_numpy(truth))  # fmt: skip
     acc = _SetAccumulator(3)
-    rec = _frame_metrics(view, frame, acc, None)
+    labels_2d = truth.copy()
+    labels_2d[:, : w // 4] = 1  # class 0 lost to class 1 ...
+    labels_2d[0, 0] = -1  # ... but one void pixel, counted as class 0 (as slam's metrics do)
+    rec = _frame_metrics(view, frame, acc, None, labels_2d)
     assert rec["coverage"] == pytest.approx(50.0)
     out = acc.summary("novel_", ["a", "b", "c"])
     # all pixels: class 0 IoU 4/12, class 1 1, class 2 0 -> 44.44; covered: two right classes
     assert out["novel_miou"] == pytest.approx(100 * (4 / 12 + 1 + 0) / 3)
     assert out["novel_miou_covered"] == pytest.approx(100.0)
     assert out["novel_coverage"] == pytest.approx(50.0)
+    # 2D labels on the same pixels: IoU 1/48 (class 0), 48/95 (class 1), 1 (class 2)
+    assert out["novel_miou_2d_input"] == pytest.approx(100 * (1 / 48 + 48 / 95 + 1) / 3)
