@@ -142,6 +142,8 @@ def run_metrics(pipeline) -> dict[str, Any]:
         "resolution": [p.camera.width, p.camera.height],
         "holdout": p.holdout[: sum(1 for i in p.holdout if i < n)],
     }
+    if hasattr(p.semantics, "predict"):  # --semantics net: time in the 2D model (this process)
+        out["seg_model_seconds"] = float(p.semantics.seconds)
     out.update(trajectory_metrics(p.estimated_c2w(), p.gt_poses))
     out.update(render_metrics(p))
     return out

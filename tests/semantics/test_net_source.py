@@ -93,6 +93,7 @@ def test_slam_with_semantics_net_end_to_end(tmp_path, arch):
     assert res.exit_code == 0, res.output
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["semantics"] == "net" and metrics["frames"] == 10
+    assert 0.0 < metrics["seg_model_seconds"] < metrics["seconds"]
     # the synthetic scene's own labels share the model's class list, so both are scored
     assert 0.0 <= metrics["miou_2d_input"] <= 100.0 and 0.0 <= metrics["miou"] <= 100.0
     ck = load_checkpoint_dict(run)
