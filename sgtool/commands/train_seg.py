@@ -98,12 +98,15 @@ def train_seg_cmd(
         def progress(done: int, total: int, info: str) -> None:
             bar.update(task, completed=done, total=total, info=info)
 
-        model, report = train_segmenter(seqs, cfg, backbone_weights, progress)
-    for e in report.epochs:
-        miou = "-" if e.val_miou is None else f"{e.val_miou:.1f}"
-        console.print(
-            f"epoch {e.epoch:>3}  loss {e.train_loss:.4f}  val mIoU {miou} %  ({e.seconds:.1f} s)"
-        )
+        def on_epoch(e) -> None:  # printed as each epoch ends (also without a terminal)
+            miou = "-" if e.val_miou is None else f"{e.val_miou:.1f}"
+            bar.console.print(
+                f"epoch {e.epoch:>3}  loss {e.train_loss:.4f}  val mIoU {miou} %  "
+                f"({e.seconds:.1f} s)",
+                markup=False,
+            )
+
+        model, report = train_segmenter(seqs, cfg, backbone_weights, progress, on_epoch)
     save_model(out, model, report.class_names, report=report.to_dict())
     report_path = out.with_name(out.name + ".report.json")
     atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1).encode())

@@ -152,10 +152,12 @@ def train_segmenter(
     cfg: TrainConfig,
     backbone_weights: Path | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    on_epoch: Callable[[EpochStats], None] | None = None,
 ) -> tuple[SegModel, TrainReport]:
     """Train ``cfg.arch`` on the sequences; returns the model (eval mode) and its report.
 
-    ``progress(done_steps, total_steps, info)`` is called after every optimiser step.
+    ``progress(done_steps, total_steps, info)`` is called after every optimiser step and
+    ``on_epoch(stats)`` after every epoch (loss, validation mIoU, seconds).
     """
     from sgtool.semantics.models.model_file import load_backbone_weights
 
@@ -205,9 +207,10 @@ def train_segmenter(
             if progress is not None:
                 progress(done, total, f"epoch {epoch + 1}/{cfg.epochs} loss {losses[-1]:.3f}")
         val_miou = evaluate(model, val, num_classes).miou() if val else None
-        report.epochs.append(
-            EpochStats(epoch + 1, float(np.mean(losses)), val_miou, time.perf_counter() - t0)
-        )
+        stats = EpochStats(epoch + 1, float(np.mean(losses)), val_miou, time.perf_counter() - t0)
+        report.epochs.append(stats)
+        if on_epoch is not None:
+            on_epoch(stats)
         log.info("epoch %d: loss %.4f val mIoU %s", epoch + 1, np.mean(losses), val_miou)
     report.seconds = time.perf_counter() - started
     return model.eval(), report

@@ -121,6 +121,8 @@ def test_train_seg_and_seg_commands(tmp_path):
     assert res.exit_code == 0, res.output
     report = json.loads(model_path.with_name("model.pt.report.json").read_text())
     assert len(report["epochs"]) == 2 and report["train_frames"] == 4
+    for e in report["epochs"]:  # one line per epoch, printed as it ends
+        assert f"epoch {e['epoch']:>3}  loss {e['train_loss']:.4f}" in res.output
     out = tmp_path / "seg"
     res = runner.invoke(
         app, ["seg", str(scene), "--model", str(model_path), "--out", str(out), "--downscale", "1"]
