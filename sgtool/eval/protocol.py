@@ -14,7 +14,9 @@ Three frame sets, each rendered from the run's final map:
 Per frame: PSNR and SSIM over pixels with ground-truth depth; the authors' protocol (colour
 zeroed where the ground truth has no depth in both images, then PSNR / MS-SSIM / LPIPS over the
 whole image); depth L1 (cm) over pixels with ground-truth depth; semantic confusion with
-ground-truth labels (void where there is no depth). See docs/metrics.md for every definition.
+ground-truth labels (void where there is no depth); ``coverage``, the percent of those pixels
+the map covers (rendered silhouette >= 0.5), and ``miou_covered``, the mIoU over covered pixels
+only (what the map claims to know, apart from what it never saw). See docs/metrics.md.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ from sgtool.metrics.image import (
     psnr,
     ssim,
 )
-from sgtool.metrics.semantic import PerFrameMIoU
+from sgtool.metrics.semantic import ConfusionMatrix, PerFrameMIoU
 from sgtool.metrics.trajectory import ate, ate_errors, rpe
 from sgtool.run_folder import Run, json_safe, load_run
 
@@ -57,6 +59,9 @@ LPIPS_ENV = "SGTOOL_LPIPS_WEIGHTS"
 NO_LPIPS = "n/a (no LPIPS weights)"
 IMAGE_KEYS = ("psnr_db", "ssim", "psnr_paper_db", "ms_ssim", "lpips", "depth_l1_cm")
 SETS = {"tracked": "", "holdout": "holdout_", "novel": "novel_"}
+#: a pixel is "covered" by the map where the rendered silhouette reaches this (the mapper's
+#: own test: below 0.5 it adds Gaussians, i.e. treats the pixel as not yet mapped)
+COVERED_SILHOUETTE = 0.5
 
 
 @dataclass
@@ -128,8 +133,11 @@ class _SetAccumulator:
     def __init__(self, num_classes: int):
         self.values: dict[str, list[float]] = {k: [] for k in IMAGE_KEYS}
         self.values["miou"] = []
+        self.values["coverage"] = []
         self.frames: list[int] = []
         self.sem = PerFrameMIoU(num_classes) if num_classes else None
+        self.sem_covered = PerFrameMIoU(num_classes) if num_classes else None
+        self.sem_2d = ConfusionMatrix(num_classes) if num_classes else None
 
     def summary(self, prefix: str, class_names: list[str] | None) -> dict[str, Any]:
         out: dict[str, Any] = {f"{prefix}eval_frames" if prefix else "eval_frames": self.frames}
@@ -147,10 +155,21 @@ class _SetAccumulator:
                 names[c]: float(iou[c]) for c in range(len(iou)) if not math.isnan(iou[c])
             }
             out[prefix + "classes_absent"] = [names[c] for c in cm.absent_classes()]
+        cov = self.values["coverage"]
+        out[prefix + "coverage"] = float(np.mean(cov)) if cov else None
+        if self.sem_covered is not None and self.sem_covered.global_cm.total > 0:
+            out[prefix + "miou_covered"] = self.sem_covered.global_cm.miou()
+        if self.sem_2d is not None and self.sem_2d.total > 0:
+            out[prefix + "miou_2d_input"] = self.sem_2d.miou()
         return out
 
 
-def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, float] | None:
+def _frame_metrics(
+    view, frame, acc: _SetAccumulator, lp_model, labels_2d: np.ndarray | None = None
+) -> dict[str, float] | None:
+    """One view's image and semantic numbers, added to ``acc``; ``labels_2d`` [H, W] are the
+    2D labels SLAM was (or, for a view it never saw, would have been) given, scored on the
+    same pixels as the map's labels (``miou_2d_input``)."""
     gt_rgb = frame.rgb.numpy()
     gt_depth = frame.depth.numpy()
     valid = gt_depth > 0
@@ -166,14 +185,55 @@ def _frame_metrics(view, frame, acc: _SetAccumulator, lp_model) -> dict[str, flo
         "lpips": lpips(rz, gz, lp_model) if lp_model is not None else None,
         "depth_l1_cm": depth_l1_cm(view.depth, gt_depth),
         "miou": None,
+        "coverage": float((view.silhouette[valid] >= COVERED_SILHOUETTE).mean()) * 100.0,
     }
     if acc.sem is not None and view.labels is not None and frame.truth_labels is not None:
         gl = frame.truth_labels.numpy().copy()
         gl[~valid] = -1
         rec["miou"] = acc.sem.update(view.labels, gl)
+        if labels_2d is not None:
+            acc.sem_2d.update(np.where(labels_2d < 0, 0, labels_2d), gl)
+        gl[view.silhouette < COVERED_SILHOUETTE] = -1
+        acc.sem_covered.update(view.labels, gl)
     for k, v in rec.items():
         acc.values[k].append(v)
     return rec
+
+
+def _none(frame) -> None:
+    return None
+
+
+def _input_labels(run: Run, names, num_classes: int, warnings: list[str]):
+    """``frame -> [H, W] labels or None``: what SLAM was given as 2D labels for a frame.
+
+    ``--semantics net``: the run's segmentation model on the frame (for novel views too: what
+    it would have given there); dataset labels that are noisy beside exact ``eval_labels``:
+    the noisy ones (novel views have exact labels only, so None); else None.
+    """
+    sem = run.config.get("semantics", {}) if run.config else {}
+    if sem.get("source") == "net":
+        from sgtool.semantics.sources import NetSource
+
+        model = sem.get("seg_model", "")
+        if not model or not Path(model).is_file():
+            warnings.append(f"segmentation model {model!r} not found: no miou_2d_input")
+            return _none
+        net = NetSource(model, sem.get("backbone_weights") or None, run.map.num_features)
+        if len(net.class_names) != num_classes or (names and net.class_names != list(names)):
+            return _none
+
+        def from_net(frame) -> np.ndarray:
+            return net.predict(frame.rgb, frame.depth)[0].cpu().numpy()
+
+        return from_net
+
+    def from_dataset(frame) -> np.ndarray | None:
+        if frame.eval_labels is None or frame.labels is None:
+            return None
+        return frame.labels.cpu().numpy()
+
+    return from_dataset
 
 
 def evaluate_run(
@@ -227,9 +287,10 @@ def evaluate_run(
     lp_path = lpips_weights_path(lpips_weights)
     lp_model = load_lpips(lp_path) if lp_path is not None else None
     renderer = run_renderer(run, backend, device)
+    input_labels = _input_labels(run, names, num_classes, warnings) if num_classes else _none
     scored = _score_frames(
         run, plan, sequence, src, dc, gt, traj.view_align, renderer, num_classes, lp_model,
-        _sample_picks(plan, num_samples), progress,
+        _sample_picks(plan, num_samples), progress, input_labels,
     )  # fmt: skip
 
     metrics = dict(traj.metrics)
@@ -377,6 +438,7 @@ class _Scored:
 def _score_frames(
     run: Run, plan: _FramePlan, sequence, src: list[int], dc, gt, view_align: np.ndarray,
     renderer, num_classes: int, lp_model, picks: set[tuple[str, int]], progress,
+    input_labels=_none,
 ) -> _Scored:  # fmt: skip
     """Render every planned frame and score it against its observation."""
     from sgtool.errors import DataError
@@ -405,7 +467,7 @@ def _score_frames(
                 f"{run.camera.width}x{run.camera.height}; pass the sequence the run used with --seq"
             )
         view = render_view(run, pose, renderer=renderer, _cache=cache)
-        rec = _frame_metrics(view, frame, accs[kind], lp_model)
+        rec = _frame_metrics(view, frame, accs[kind], lp_model, input_labels(frame))
         if rec is not None:
             accs[kind].frames.append(i)
             records[kind][i] = rec
