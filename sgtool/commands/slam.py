@@ -76,10 +76,12 @@ def run_slam(
     quiet: bool = False,
     force: bool = False,
     frame_hook: Callable[[Any, Any], None] | None = None,
+    profile: bool = False,
 ) -> tuple[Path, dict[str, Any] | None]:
     """Open the sequence, run the pipeline with a progress bar, write the run folder.
 
-    ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer).
+    ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer);
+    ``profile`` synchronises CUDA at every phase boundary so ``timing_s`` is exact there.
     Returns (run folder, public metrics); metrics is None when ``resume`` finds the run
     already finished (and ``force`` is not set): then nothing is rewritten."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -103,7 +105,9 @@ def run_slam(
     out = Path(out)
     if not resume:
         check_new_run_folder(out)
-    pipe = SlamPipeline(cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""))
+    pipe = SlamPipeline(
+        cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""), profile=profile
+    )
     if checkpoint is not None:
         if checkpoint.get("sequence", {}).get("path") not in (None, str(seq.path)):
             err_console.print(
@@ -226,6 +230,22 @@ def print_summary(metrics: dict[str, Any], out: Path, title: str = "sgtool slam"
     console.print(t)
 
 
+def print_profile(metrics: dict[str, Any]) -> None:
+    """The ``timing_s`` table of a run (``--profile``); on stderr with ``--json``-safe stdout."""
+    from sgtool.slam.timing import format_table
+
+    timing = metrics.get("timing_s")
+    if not timing:
+        err_console.print("note: this run's metrics.json has no timing_s (made before 0.1.0)")
+        return
+    err_console.print(
+        f"time per phase ({metrics.get('frames', 0)} frames):\n"
+        + format_table(timing, int(metrics.get("frames", 0))),
+        markup=False,
+        highlight=False,
+    )
+
+
 def slam(
     seq: Annotated[Path, typer.Argument(help="RGB-D sequence folder (any supported format).")],
     out: Annotated[
@@ -307,6 +327,15 @@ def slam(
             rich_help_panel=PANEL_RUN,
         ),
     ] = False,
+    profile: Annotated[
+        bool,
+        typer.Option(
+            "--profile",
+            help="Print seconds per phase (track/map render, loss, backward, optimiser, ...) at "
+            "the end (metrics.json timing_s has them always).",
+            rich_help_panel=PANEL_RUN,
+        ),
+    ] = False,
     view: Annotated[
         bool,
         typer.Option(
@@ -366,6 +395,7 @@ def slam(
         run_dir, metrics = run_slam(
             seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
             semantics_explicit=semantics is not None, force=force, frame_hook=live,
+            profile=profile,
         )  # fmt: skip
     except BaseException:
         if live is not None:
@@ -385,6 +415,8 @@ def slam(
         console.print_json(json.dumps(metrics))
     else:
         print_summary(metrics, run_dir)
+    if profile:
+        print_profile(metrics)
     if live is not None:
         linger(live, run_dir)
 

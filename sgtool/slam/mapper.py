@@ -27,6 +27,7 @@ from sgtool.slam.losses import (
     l1_loss,
     rgb_mapping_loss,
 )
+from sgtool.slam.timing import PhaseTimer
 
 _LR_FIELDS = {
     "means": "lr_means",
@@ -58,11 +59,19 @@ def mapping_loss(
 
 
 class Mapper:
-    def __init__(self, cfg: MappingConfig, camera: Camera, backend: str = "auto", near=0.01):
+    def __init__(
+        self,
+        cfg: MappingConfig,
+        camera: Camera,
+        backend: str = "auto",
+        near: float = 0.01,
+        timer: PhaseTimer | None = None,
+    ):
         self.cfg = cfg
         self.camera = camera
         self.backend = backend
         self.near = near
+        self.timer = timer or PhaseTimer()  # map_* phases (the pipeline shares its own)
 
     def optimize(
         self,
@@ -77,17 +86,19 @@ class Mapper:
         """Run ``iterations`` Adam steps in place on ``gmap`` (and ``classifier``);
         ``lr_means`` overrides the configured learning rate of the centres."""
         cfg = self.cfg
+        tm = self.timer
         if iterations <= 0 or len(gmap) == 0:
             return {"iterations": 0}
-        for v in gmap.params.values():
-            v.requires_grad_(True)
-        lrs = {k: getattr(cfg, f) for k, f in _LR_FIELDS.items()}
-        if lr_means is not None:
-            lrs["means"] = lr_means
-        groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
-        if classifier is not None:
-            groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
-        opt = torch.optim.Adam(groups)
+        with tm("map_optimizer"):
+            for v in gmap.params.values():
+                v.requires_grad_(True)
+            lrs = {k: getattr(cfg, f) for k, f in _LR_FIELDS.items()}
+            if lr_means is not None:
+                lrs["means"] = lr_means
+            groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
+            if classifier is not None:
+                groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
+            opt = torch.optim.Adam(groups)
         w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
         views = [current] + list(window)
         last: dict[str, float] = {}
@@ -97,17 +108,22 @@ class Mapper:
             else:
                 j = 0
             view = views[j]
-            means, radii, colors, opacity, emb = gmap.render_inputs()
-            out = render(
-                means, radii, colors, opacity, emb if classifier is not None else None,
-                self.camera, w2cs[j], backend=self.backend, near=self.near,
-            )  # fmt: skip
-            loss, last = mapping_loss(out, view, cfg, classifier)
-            if not torch.isfinite(loss):
+            with tm("map_render"):
+                means, radii, colors, opacity, emb = gmap.render_inputs()
+                out = render(
+                    means, radii, colors, opacity, emb if classifier is not None else None,
+                    self.camera, w2cs[j], backend=self.backend, near=self.near,
+                )  # fmt: skip
+            with tm("map_loss"):
+                loss, last = mapping_loss(out, view, cfg, classifier)
+                finite = bool(torch.isfinite(loss))
+            if not finite:
                 break
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            with tm("map_backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+            with tm("map_optimizer"):
+                opt.step()
         for k in list(gmap.params):
             gmap.params[k] = gmap.params[k].detach()
         last["iterations"] = iterations

@@ -130,6 +130,7 @@ def run_metrics(pipeline) -> dict[str, Any]:
         "num_gaussians": len(p.gmap),
         "peak_rss_mb": peak_rss_mb(),
         "ba_seconds": p.ba_seconds,
+        "timing_s": p.timing(),
         "keyframes": len(p.keyframes),
         "skipped_frames": [s.index for s in p.stats if s.skipped],
         "tracking_failures": [s.index for s in p.stats if s.track_failed],

@@ -53,6 +53,7 @@ from sgtool.semantics.prototypes import feature_targets
 from sgtool.slam.frames import SlamFrame, prepare_frame, slam_camera
 from sgtool.slam.keyframes import Keyframe, select_window
 from sgtool.slam.mapper import Mapper
+from sgtool.slam.timing import PhaseTimer
 from sgtool.slam.tracker import Tracker
 
 log = logging.getLogger(__name__)
@@ -99,7 +100,13 @@ class SlamPipeline:
         sequence_format: recorded in the checkpoint ("replica", "tum", ...).
     """
 
-    def __init__(self, config: SlamConfig, sequence: Sequence, sequence_format: str = ""):
+    def __init__(
+        self,
+        config: SlamConfig,
+        sequence: Sequence,
+        sequence_format: str = "",
+        profile: bool = False,
+    ):
         self.cfg = config
         self.sequence = sequence
         self.sequence_format = sequence_format or getattr(sequence, "format_name", "")
@@ -120,8 +127,11 @@ class SlamPipeline:
             config.seed, self.device, str(sequence.path), config.semantics.seg_model,
             config.semantics.backbone_weights,
         )  # fmt: skip
-        self.tracker = Tracker(config.tracking, self.camera, self.backend, config.render.near)
-        self.mapper = Mapper(config.mapping, self.camera, self.backend, config.render.near)
+        # per-phase seconds (metrics.json timing_s); --profile synchronises CUDA per phase
+        self.timer = PhaseTimer(sync=profile and self.device.type == "cuda")
+        near = config.render.near
+        self.tracker = Tracker(config.tracking, self.camera, self.backend, near, self.timer)
+        self.mapper = Mapper(config.mapping, self.camera, self.backend, near, self.timer)
         dc = config.densify
         self.densify = DensifyStrategy(
             dc.sil_threshold, dc.depth_error_factor, dc.subsample, dc.init_opacity, dc.radius_factor
@@ -220,7 +230,8 @@ class SlamPipeline:
             ref = float(np.median(self.track_losses[-10:])) if len(self.track_losses) >= 3 else None
             guesses = [("velocity", torch.from_numpy(guess))]
             if self.cfg.tracking.odometry != "off":
-                odo = self._odometry_guess(frame, guess, st)
+                with self.timer("odometry"):
+                    odo = self._odometry_guess(frame, guess, st)
                 if odo is not None:
                     guesses.append(("odometry", torch.from_numpy(odo)))
             if len(guesses) == 1:
@@ -270,17 +281,20 @@ class SlamPipeline:
                 st.added, st.removed = self._map(frame, pose, rng, self.cfg.mapping.iterations)
                 st.mapped = True
             if i % self.cfg.keyframes.every == 0:
-                self.keyframes.append(self._keyframe_of(frame, pose))
+                with self.timer("keyframes"):
+                    self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
         bc = self.cfg.ba
         if (
             bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe
             and not st.held_out and not st.track_failed
         ):  # fmt: skip
-            self.ba_frames.append(self._keyframe_of(frame, pose))
+            with self.timer("keyframes"):
+                self.ba_frames.append(self._keyframe_of(frame, pose))
         due = i % bc.every == 0 or (bc.final and i == len(self) - 1)
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
-            self._bundle_adjust()
+            with self.timer("ba"):
+                self._bundle_adjust()
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
         st.seconds = time.perf_counter() - t0
@@ -334,31 +348,37 @@ class SlamPipeline:
             lr_means=mc.first_lr_means,
         )  # fmt: skip
         if self.cfg.prune.enabled:
-            self.prune.step_post_mapping(self.gmap, self.scene_radius)
+            with self.timer("prune"):
+                self.prune.step_post_mapping(self.gmap, self.scene_radius)
 
     def _map(self, frame: SlamFrame, pose: np.ndarray, rng, iterations: int) -> tuple[int, int]:
-        cur = self._keyframe_of(frame, pose)
+        tm = self.timer
+        with tm("keyframes"):
+            cur = self._keyframe_of(frame, pose)
         added = removed = 0
         if self.cfg.densify.enabled:
-            with torch.no_grad():
-                means, radii, colors, opacity, _ = self.gmap.render_inputs()
-                out = render(
-                    means, radii, colors, opacity, None, self.camera, c2w_to_w2c(cur.c2w),
-                    backend=self.backend, near=self.cfg.render.near,
+            with tm("densify"):
+                with torch.no_grad():
+                    means, radii, colors, opacity, _ = self.gmap.render_inputs()
+                    out = render(
+                        means, radii, colors, opacity, None, self.camera, c2w_to_w2c(cur.c2w),
+                        backend=self.backend, near=self.cfg.render.near,
+                    )  # fmt: skip
+                added = self.densify.step_pre_mapping(
+                    self.gmap, out.silhouette, out.depth, cur.rgb, cur.depth, cur.feature_target,
+                    self.camera, cur.c2w,
                 )  # fmt: skip
-            added = self.densify.step_pre_mapping(
-                self.gmap, out.silhouette, out.depth, cur.rgb, cur.depth, cur.feature_target,
-                self.camera, cur.c2w,
-            )  # fmt: skip
         kc = self.cfg.keyframes
-        sel = select_window(
-            cur.depth, cur.c2w, self.keyframes, self.camera, kc.window, kc.overlap_samples,
-            kc.min_overlap, rng,
-        )  # fmt: skip
+        with tm("keyframes"):
+            sel = select_window(
+                cur.depth, cur.c2w, self.keyframes, self.camera, kc.window, kc.overlap_samples,
+                kc.min_overlap, rng,
+            )  # fmt: skip
         window = [self.keyframes[j] for j in sel]
         self.mapper.optimize(self.gmap, self.classifier, cur, window, iterations, rng)
         if self.cfg.prune.enabled:
-            removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
+            with tm("prune"):
+                removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
         return added, removed
 
     def _bundle_adjust(self) -> None:
@@ -406,9 +426,14 @@ class SlamPipeline:
         frame) the state of the last completed frame is checkpointed before it propagates."""
         every = self.cfg.checkpoint.every
         while self.next_frame < len(self):
+            t0 = time.perf_counter()
             snap = self._snapshot()
+            self.elapsed += time.perf_counter() - t0  # phase "other"
             try:
-                st = self.step(self.load_frame(self.next_frame))
+                t0 = time.perf_counter()
+                frame = self.load_frame(self.next_frame)
+                self._add_io(time.perf_counter() - t0)
+                st = self.step(frame)
             except KeyboardInterrupt:
                 self._restore(snap)
                 if run_dir is not None:
@@ -426,6 +451,15 @@ class SlamPipeline:
         if run_dir is not None:
             self.save_checkpoint(run_dir)
 
+    def _add_io(self, seconds: float) -> None:
+        """Reading frames and writing checkpoints count in ``seconds`` (phase ``io``)."""
+        self.timer.add("io", seconds)
+        self.elapsed += seconds
+
+    def timing(self) -> dict[str, float]:
+        """Seconds per phase (:data:`sgtool.slam.timing.PHASES`), adding up to ``elapsed``."""
+        return self.timer.table(self.elapsed)
+
     # snapshots for Ctrl-C -----------------------------------------------------------------
     def _snapshot(self) -> dict[str, Any]:
         return {
@@ -438,6 +472,7 @@ class SlamPipeline:
             "ba_frames": list(self.ba_frames),
             "track_losses": len(self.track_losses),
             "scalars": (self.initialised, self.scene_radius, self.ba_seconds, self.elapsed),
+            "timing": self.timer.state(),
             "next": self.next_frame,
             "poses": [p.copy() for p in self.poses],
         }
@@ -456,6 +491,7 @@ class SlamPipeline:
         self.ba_frames = s["ba_frames"]
         del self.track_losses[s["track_losses"] :]
         self.initialised, self.scene_radius, self.ba_seconds, self.elapsed = s["scalars"]
+        self.timer.load(s["timing"])
         self.next_frame = s["next"]
 
     # checkpoints --------------------------------------------------------------------------
@@ -500,6 +536,7 @@ class SlamPipeline:
                 "scene_radius": self.scene_radius,
                 "ba_seconds": self.ba_seconds,
                 "elapsed_s": self.elapsed,
+                "timing_s": self.timer.state(),
                 "initialised": self.initialised,
                 "backend": self.backend,
                 "semantics": self.cfg.semantics.source,
@@ -515,7 +552,10 @@ class SlamPipeline:
     def save_checkpoint(self, run_dir: Path) -> Path:
         from sgtool.run_folder import save_checkpoint
 
-        return save_checkpoint(Path(run_dir), self.checkpoint_state())
+        t0 = time.perf_counter()
+        path = save_checkpoint(Path(run_dir), self.checkpoint_state())
+        self._add_io(time.perf_counter() - t0)
+        return path
 
     def load_checkpoint(self, ck: dict[str, Any]) -> None:
         """Restore the state saved by :meth:`checkpoint_state` (keyframe images are reloaded
@@ -534,6 +574,7 @@ class SlamPipeline:
             self.scene_radius = float(ex["scene_radius"])
             self.ba_seconds = float(ex["ba_seconds"])
             self.elapsed = float(ex["elapsed_s"])
+            self.timer.load(ex.get("timing_s"))
             self.initialised = bool(ex["initialised"])
             self.next_frame = int(ck["next_frame"])
             kf_c2w = ex.get("keyframe_c2w")

@@ -35,6 +35,7 @@ from sgtool.geometry.se3 import (
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import render
 from sgtool.slam.losses import tracking_loss
+from sgtool.slam.timing import PhaseTimer
 
 
 @dataclass
@@ -54,11 +55,19 @@ class TrackResult:
 class Tracker:
     """Frame-to-model tracking with a render backend; see the module docstring."""
 
-    def __init__(self, cfg: TrackingConfig, camera: Camera, backend: str = "auto", near=0.01):
+    def __init__(
+        self,
+        cfg: TrackingConfig,
+        camera: Camera,
+        backend: str = "auto",
+        near: float = 0.01,
+        timer: PhaseTimer | None = None,
+    ):
         self.cfg = cfg
         self.camera = camera
         self.backend = backend
         self.near = near
+        self.timer = timer or PhaseTimer()  # track_* phases (the pipeline shares its own)
         self.last_inlier_share = math.nan
 
     def loss_at(
@@ -66,32 +75,45 @@ class Tracker:
     ) -> tuple[Tensor, Tensor]:
         """Tracking loss and the pixel mask used, for a (differentiable) w2c.
 
+        ``gmap`` is a :class:`GaussianMap` or the tuple ``(means, radii, rgb, opacity)`` of
+        render inputs (precomputed once per track: the map is frozen).
         Without ``mask`` the pixels are those with silhouette > threshold and valid depth at
         this pose (fallback: silhouette > 0.5 when fewer than ``min_pixels``).
         ``self.last_inlier_share`` is set to the share of masked pixels whose rendered depth is
         within ``inlier_depth_m`` of the observation."""
-        means, radii, colors, opacity, _ = gmap.render_inputs()
-        out = render(
-            means, radii, colors, opacity, None, self.camera, w2c, backend=self.backend,
-            near=self.near,
-        )  # fmt: skip
-        if mask is None:
-            valid = depth > 0
-            sil = out.silhouette.detach()
-            mask = valid & (sil > self.cfg.sil_threshold)
-            if int(mask.sum()) < self.cfg.min_pixels:
-                mask = valid & (sil > 0.5)
-        rdepth = out.depth
-        if self.cfg.normalize_depth:
-            rdepth = rdepth / out.silhouette.clamp_min(1e-3)
-        loss = tracking_loss(
-            out.rgb, rdepth, rgb, depth, mask, self.cfg.rgb_weight, self.cfg.depth_weight
-        )
-        with torch.no_grad():
-            n = int(mask.sum())
-            close = ((rdepth.detach() - depth).abs() < self.cfg.inlier_depth_m) & mask
-            self.last_inlier_share = float(close.sum()) / n if n else 0.0
+        loss, mask, rdepth = self._loss(_inputs(gmap), rgb, depth, w2c, mask)
+        with self.timer("track_loss"):
+            self.last_inlier_share = self._inlier_share(rdepth, depth, mask)
         return loss, mask
+
+    def _loss(
+        self, inputs: tuple[Tensor, ...], rgb, depth, w2c: Tensor, mask: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """(loss, mask, rendered depth detached) at ``w2c``; see :meth:`loss_at`."""
+        with self.timer("track_render"):
+            out = render(
+                *inputs, None, self.camera, w2c, backend=self.backend, near=self.near
+            )  # fmt: skip
+        with self.timer("track_loss"):
+            if mask is None:
+                valid = depth > 0
+                sil = out.silhouette.detach()
+                mask = valid & (sil > self.cfg.sil_threshold)
+                if int(mask.sum()) < self.cfg.min_pixels:
+                    mask = valid & (sil > 0.5)
+            rdepth = out.depth
+            if self.cfg.normalize_depth:
+                rdepth = rdepth / out.silhouette.clamp_min(1e-3)
+            loss = tracking_loss(
+                out.rgb, rdepth, rgb, depth, mask, self.cfg.rgb_weight, self.cfg.depth_weight
+            )
+        return loss, mask, rdepth.detach()
+
+    def _inlier_share(self, rdepth: Tensor, depth: Tensor, mask: Tensor) -> float:
+        """Share of ``mask`` pixels whose rendered depth is within ``inlier_depth_m``."""
+        n = int(mask.sum())
+        close = ((rdepth - depth).abs() < self.cfg.inlier_depth_m) & mask
+        return float(close.sum()) / n if n else 0.0
 
     def track(
         self,
@@ -102,7 +124,8 @@ class Tracker:
         reference_loss: float | None = None,  # running median of recent final losses
     ) -> TrackResult:
         cfg = self.cfg
-        frozen = gmap.detached()
+        tm = self.timer
+        frozen = _inputs(gmap)  # the map is frozen: exp / sigmoid once, not per iteration
         w2c0 = torch.linalg.inv(init_c2w.double()).to(rgb.dtype)
         q = matrix_to_quaternion(w2c0[:3, :3]).clone().requires_grad_(True)
         t = w2c0[:3, 3].clone().requires_grad_(True)
@@ -119,17 +142,22 @@ class Tracker:
         history: list[float] = []  # best loss after each iteration (convergence test)
         patience = cfg.converge_patience
         best_grad: tuple[Tensor, Tensor] | None = None  # gradient at the best pose (backtrack)
+        n = 0
         for it in range(cfg.iterations + 1):
-            w2c = pose_from_quaternion_translation(q, t)
-            loss, mask = self.loss_at(frozen, rgb, depth, w2c, mask)
-            n = int(mask.sum())
-            val = float(loss.detach())
-            if it == 0:
-                initial = val
-            improved = math.isfinite(val) and n > 0 and val < best[0]
-            if improved:
-                best = (val, q.detach().clone(), t.detach().clone())
-                share = self.last_inlier_share
+            with tm("track_render"):
+                w2c = pose_from_quaternion_translation(q, t)
+            first = mask is None
+            loss, mask, rdepth = self._loss(frozen, rgb, depth, w2c, mask)
+            with tm("track_loss"):
+                if first:  # the mask is fixed from here on
+                    n = int(mask.sum())
+                val = float(loss.detach())
+                if it == 0:
+                    initial = val
+                improved = math.isfinite(val) and n > 0 and val < best[0]
+                if improved:
+                    best = (val, q.detach().clone(), t.detach().clone())
+                    share = self._inlier_share(rdepth, depth, mask)
             if it == cfg.iterations or (not math.isfinite(val) and best_grad is None):
                 break
             history.append(best[0])
@@ -137,21 +165,26 @@ class Tracker:
                 old = history[-1 - patience]
                 if old - best[0] <= cfg.converge_rel * old:
                     break
-            opt.zero_grad(set_to_none=True)
             if best_grad is not None and not improved:
-                # the step made the loss worse: back to the best pose, shorter steps from there
-                with torch.no_grad():
-                    q.copy_(best[1])
-                    t.copy_(best[2])
-                for group in opt.param_groups:
-                    group["lr"] *= cfg.backtrack
-                q.grad, t.grad = best_grad[0].clone(), best_grad[1].clone()
+                with tm("track_optimizer"):
+                    # the step made the loss worse: back to the best pose, shorter steps
+                    opt.zero_grad(set_to_none=True)
+                    with torch.no_grad():
+                        q.copy_(best[1])
+                        t.copy_(best[2])
+                    for group in opt.param_groups:
+                        group["lr"] *= cfg.backtrack
+                    q.grad, t.grad = best_grad[0].clone(), best_grad[1].clone()
             else:
-                loss.backward()
+                with tm("track_backward"):
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
                 if cfg.backtrack and improved:
                     best_grad = (q.grad.detach().clone(), t.grad.detach().clone())
-            opt.step()
-            sched.step()
+            with tm("track_optimizer"):
+                opt.step()
+                sched.step()
+        self.last_inlier_share = share
         best_loss, bq, bt = best
         w2c = pose_from_quaternion_translation(bq.double(), bt.double())
         c2w = torch.linalg.inv(w2c)
@@ -192,9 +225,10 @@ class Tracker:
         """Tracking loss at a pose (its own pixel set), inf when no pixel qualifies."""
         with torch.no_grad():
             w2c = torch.linalg.inv(c2w.double()).to(rgb.dtype)
-            loss, mask = self.loss_at(gmap.detached(), rgb, depth, w2c)
-        val = float(loss)
-        return val if int(mask.sum()) > 0 and math.isfinite(val) else math.inf
+            loss, mask, _ = self._loss(_inputs(gmap), rgb, depth, w2c, None)
+        with self.timer("track_loss"):
+            val = float(loss)
+            return val if int(mask.sum()) > 0 and math.isfinite(val) else math.inf
 
     def track_from(
         self,
@@ -230,6 +264,14 @@ class Tracker:
         res.first_reason = f"{first.start}: {first.reason}"
         res.c2w = starts[0][3].clone()
         return res
+
+
+def _inputs(gmap) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Detached (means, radii, rgb, opacity) of a frozen map (or such a tuple as given)."""
+    if isinstance(gmap, tuple):
+        return gmap[:4]
+    with torch.no_grad():
+        return tuple(v.detach() for v in gmap.render_inputs()[:4])
 
 
 def _close(a: Tensor, b: Tensor, tol_m: float = 1e-3, tol_deg: float = 0.05) -> bool:

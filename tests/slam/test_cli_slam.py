@@ -63,8 +63,9 @@ def test_ten_synthetic_frames_end_to_end(monkeypatch, capsys, scene, tmp_path):
     """CI end-to-end: 10 frames of `sgtool synth` at 160x120 through `sgtool slam`."""
     run = tmp_path / "run"
     code, out, err = _cli(monkeypatch, capsys, "slam", str(scene), "--out", str(run),
-                          "--recipe", "synthetic", "--json")  # fmt: skip
+                          "--recipe", "synthetic", "--json", "--profile")  # fmt: skip
     assert code == 0, err
+    assert json.loads(out)["frames"] == 10  # --profile keeps stdout JSON, its table is on stderr
     m = json.loads((run / "metrics.json").read_text())
     for name in ("config.toml", "trajectory.txt", "trajectory_gt.txt", "checkpoint.pt"):
         assert (run / name).is_file()
@@ -75,5 +76,11 @@ def test_ten_synthetic_frames_end_to_end(monkeypatch, capsys, scene, tmp_path):
     assert m["miou"] > 85.0
     assert m["depth_l1_cm"] < 3.0
     assert m["ba_seconds"] == 0.0
+    t = m["timing_s"]
+    assert sum(t.values()) == pytest.approx(m["seconds"], rel=1e-9)
+    assert t["track_render"] > 0 and t["map_backward"] > 0 and t["ba"] == 0.0
+    rows = {line.split()[0]: line.split() for line in err.splitlines() if line.strip()}
+    assert float(rows["map_backward"][1]) == pytest.approx(t["map_backward"], abs=0.006)
+    assert float(rows["total"][1]) == pytest.approx(m["seconds"], abs=0.006)
     est = np.loadtxt(run / "trajectory.txt")
     assert est.shape == (10, 8)
