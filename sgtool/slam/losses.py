@@ -22,16 +22,65 @@ def l1_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
     return (diff * m).sum() / m.sum().clamp_min(1.0)
 
 
-def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
+def _gaussian_1d(size: int, sigma: float, dtype, device) -> Tensor:
+    """[size] normalised Gaussian taps."""
     x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
+    return g / g.sum()
+
+
+def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
+    """[size, size] normalised 2D Gaussian (the outer product of :func:`_gaussian_1d`)."""
+    g = _gaussian_1d(size, sigma, dtype, device)
     return g[:, None] * g[None, :]
+
+
+_BANDS: dict[tuple, Tensor] = {}
+
+
+def _band(n: int, size: int, sigma: float, dtype, device) -> Tensor:
+    """[n, n - size + 1] matrix whose column j holds the Gaussian taps at rows j .. j+size-1:
+    ``z @ band`` is the 1D "valid" Gaussian filter of the rows of z (cached per shape)."""
+    key = (n, size, sigma, dtype, str(device))
+    m = _BANDS.get(key)
+    if m is None:
+        g = _gaussian_1d(size, sigma, dtype, device)
+        m = torch.zeros(n, n - size + 1, dtype=dtype, device=device)
+        for j in range(n - size + 1):
+            m[j : j + size, j] = g
+        if len(_BANDS) > 32:
+            _BANDS.clear()
+        _BANDS[key] = m
+    return m
 
 
 def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM of two [H, W, 3] images in [0, 1] (Gaussian 11x11 window, sigma 1.5, valid
-    windows only, C1 = 0.01^2, C2 = 0.03^2), differentiable."""
+    windows only, C1 = 0.01^2, C2 = 0.03^2), differentiable.
+
+    The separable window is applied as two banded matrix products (rows, then columns) over the
+    five stacked moments x, y, x^2, y^2, xy: the same filter as a 2D 11x11 convolution up to
+    float rounding (about 1e-7), and 2-3x faster than ``conv2d`` forward and backward on CPU."""
+    h, w, c = pred.shape
+    if h < window or w < window:
+        raise ValueError(f"ssim: image {h}x{w} is smaller than the {window}x{window} window")
+    x = pred.permute(2, 0, 1)
+    y = target.permute(2, 0, 1)
+    z = torch.cat([x, y, x * x, y * y, x * y])  # [5C, H, W]
+    bw = _band(w, window, sigma, pred.dtype, pred.device)  # [W, W']
+    bh = _band(h, window, sigma, pred.dtype, pred.device)  # [H, H']
+    f = bh.T @ (z @ bw)  # [5C, H', W']
+    mu_x, mu_y, exx, eyy, exy = f.split(c)
+    sxx = exx - mu_x**2
+    syy = eyy - mu_y**2
+    sxy = exy - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def ssim_conv(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """:func:`ssim` with a grouped 2D ``conv2d`` (the textbook form; the test oracle)."""
     x = pred.permute(2, 0, 1)[None]
     y = target.permute(2, 0, 1)[None]
     c = x.shape[1]

@@ -6,8 +6,9 @@ takes an Adam step on
 
     L = w_f L1(feature) + w_ce CE(labels) + w_rgb ((1-l) L1 + l (1 - SSIM))(rgb) + w_d L1(depth)
 
-over valid-depth pixels (feature / CE only on labelled pixels). The optimiser is rebuilt on
-every call, so adding or removing Gaussians between calls needs no optimiser-state surgery.
+over valid-depth pixels (feature / CE only on labelled pixels). The optimiser (torch's fused
+Adam) is rebuilt on every call, so adding or removing Gaussians between calls needs no
+optimiser-state surgery.
 """
 
 from __future__ import annotations
@@ -98,7 +99,8 @@ class Mapper:
             groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
             if classifier is not None:
                 groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
-            opt = torch.optim.Adam(groups)
+            # fused: one kernel over every tensor (CPU and CUDA), ~2x the per-tensor loop
+            opt = torch.optim.Adam(groups, fused=gmap.device.type in ("cpu", "cuda"))
         w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
         views = [current] + list(window)
         last: dict[str, float] = {}

@@ -14,6 +14,7 @@ from sgtool.slam.losses import (
     l1_loss,
     rgb_mapping_loss,
     ssim,
+    ssim_conv,
     tracking_loss,
 )
 
@@ -36,6 +37,30 @@ def test_ssim_matches_eval_and_is_one_for_identical():
     assert float(ssim(a, a)) == pytest.approx(1.0, abs=1e-6)
     assert float(ssim(a, b)) == pytest.approx(eval_ssim(b, a), abs=1e-4)
     assert float(ssim(a, b)) < 0.9
+
+
+@pytest.mark.parametrize("shape", [(24, 30), (11, 11), (120, 160), (37, 53)])
+def test_banded_ssim_matches_conv2d_values_and_gradients(shape):
+    """The matmul SSIM against the grouped-conv2d form, float64 (rounding-level agreement)."""
+    g = torch.Generator().manual_seed(sum(shape))
+    a = torch.rand(*shape, 3, generator=g, dtype=torch.float64)
+    b = (a + 0.2 * torch.randn(*shape, 3, generator=g, dtype=torch.float64)).clamp(0, 1)
+    pa = a.clone().requires_grad_(True)
+    pc = a.clone().requires_grad_(True)
+    va, vc = ssim(pa, b), ssim_conv(pc, b)
+    up = float(torch.rand((), generator=g, dtype=torch.float64)) + 0.5  # random upstream grad
+    (va * up).backward()
+    (vc * up).backward()
+    torch.testing.assert_close(va, vc, rtol=0, atol=1e-12)
+    torch.testing.assert_close(pa.grad, pc.grad, rtol=1e-9, atol=1e-14)
+    assert float(pa.grad.abs().sum()) > 0
+    # float32 (what SLAM uses) within rounding of the float64 value
+    assert float(ssim(a.float(), b.float())) == pytest.approx(float(va), abs=1e-5)
+
+
+def test_ssim_smaller_than_its_window_is_an_error():
+    with pytest.raises(ValueError, match="smaller than the 11x11 window"):
+        ssim(torch.rand(10, 30, 3), torch.rand(10, 30, 3))
 
 
 def test_rgb_mapping_loss_combination():
