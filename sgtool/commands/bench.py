@@ -114,6 +114,78 @@ def bench_render_cmd(
         console.print(f"torch threads: {torch.get_num_threads()}{kernel}")
 
 
+@bench_app.command("losses")
+def bench_losses_cmd(
+    resolution: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--resolution",
+            help="Image size WxH (repeatable); default: 160x120 (synthetic) and 156x116 (TUM).",
+        ),
+    ] = None,
+    gaussians: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--gaussians", help="Gaussians of the Adam step (repeatable); default: 20000, 100000."
+        ),
+    ] = None,
+    features: Annotated[int, typer.Option("--features", help="Feature channels F.")] = 16,
+    repeats: Annotated[
+        int, typer.Option("--repeats", help="Timed calls per version and case (median).")
+    ] = 50,
+    seed: Annotated[int, typer.Option("--seed", help="Input seed.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
+) -> None:
+    """Forward + backward ms of the SLAM losses and ms of one Adam step: torch vs fused native.
+
+    Cases: tracking_loss, rgb_mapping_loss (L1 + SSIM), depth and feature L1 at each
+    resolution; adam_step over the mapper's five parameter groups. The two versions run
+    interleaved on the same inputs; the format is in docs/native.md.
+    """
+    import torch
+
+    from sgtool.slam import fused
+    from sgtool.slam.fused_bench import bench_losses
+
+    sizes = []
+    for text in resolution or ["160x120", "156x116"]:
+        w, _, h = text.lower().partition("x")
+        if not (w.isdigit() and h.isdigit()) or int(w) < 11 or int(h) < 11:
+            raise ConfigError(
+                f"--resolution {text!r} is not WxH with both at least 11 (SSIM's window), "
+                "e.g. 160x120"
+            )
+        sizes.append((int(w), int(h)))
+    for name, value, low in (("--features", features, 1), ("--repeats", repeats, 1)):
+        if value < low:
+            raise ConfigError(f"{name} must be at least {low}, got {value}")
+    counts = gaussians if gaussians is not None else [20_000, 100_000]
+    if any(n < 1 for n in counts):
+        raise ConfigError(f"--gaussians must be at least 1, got {min(counts)}")
+    if not fused.native_available():
+        raise ConfigError(
+            "the fused native kernels are unavailable (no C++ compiler or SGTOOL_NATIVE=0); "
+            "install g++ and run `python -m sgtool.render.native --build`"
+        )
+    rows = bench_losses(sizes, counts, features=features, repeats=repeats, seed=seed)
+    if as_json:
+        for r in rows:
+            print(json.dumps(r), flush=True)
+        return
+    from rich.table import Table
+
+    table = Table(title="bench losses: torch vs fused (forward + backward; Adam: one step)")
+    for col in ("case", "size", "torch ms", "fused ms", "x torch"):
+        table.add_column(col, justify="left" if col in ("case", "size") else "right")
+    for r in rows:
+        table.add_row(
+            r["case"], r["size"], f"{r['torch_ms']:.3f}", f"{r['fused_ms']:.3f}",
+            f"{r['speedup']:.1f}",
+        )  # fmt: skip
+    console.print(table)
+    console.print(f"torch threads: {torch.get_num_threads()}; {repeats} interleaved calls each")
+
+
 @bench_app.command("seg")
 def bench_seg_cmd(
     width: Annotated[int, typer.Option("--width", help="Frame width in pixels.")] = 160,

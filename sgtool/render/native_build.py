@@ -1,10 +1,12 @@
 """Building the native CPU renderer: compiler, flags, the per-user cache and its pruning.
 
-The kernel (``render/native/rasterize.cpp``) is plain C++ with a C ABI, so building it needs
+The kernels (``render/native/rasterize.cpp``, the renderer, and ``render/native/losses.cpp``,
+the fused losses and Adam step of :mod:`sgtool.slam.fused`) are plain C++ with a C ABI, compiled
+together into one library with the same flags, so building it needs
 only a C++ compiler (no Python or torch headers, and this module imports no torch). It is
 compiled once, on first use or by ``python -m sgtool.render.native --build``, into a per-user
 cache (``$SGTOOL_CACHE``, else ``$XDG_CACHE_HOME/sgtool``, else ``~/.cache/sgtool``) under a
-folder named by a hash of the source and the flags. Loading and calling the library is
+folder named by a hash of the sources and the flags. Loading and calling the library is
 :mod:`sgtool.render.native`.
 """
 
@@ -24,6 +26,8 @@ __all__ = ["build", "cache_dir", "compiler", "flags", "library_path", "prune_sta
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).resolve().parent / "native" / "rasterize.cpp"
+#: every source compiled into the library (one compiler call, same flags)
+SOURCES = (SOURCE, SOURCE.parent / "losses.cpp")
 #: compiler flags; no FMA contraction, so the AVX2 and scalar paths give bitwise equal results
 BASE_FLAGS = (
     "-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off"
@@ -73,8 +77,10 @@ def flags() -> tuple[str, ...]:
 
 
 def library_path() -> Path:
-    """Where the compiled kernel for this source and these flags lives (may not exist yet)."""
-    h = hashlib.sha256(SOURCE.read_bytes())
+    """Where the compiled kernel for these sources and flags lives (may not exist yet)."""
+    h = hashlib.sha256()
+    for src in SOURCES:
+        h.update(src.read_bytes())
     h.update(" ".join(flags()).encode())
     h.update(platform.machine().encode())
     return cache_dir() / f"native-{h.hexdigest()[:16]}" / LIB_NAME
@@ -128,7 +134,7 @@ def build(force: bool = False) -> Path:
     for extra in (OPENMP_FLAGS, ()):
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
         os.close(fd)
-        cmd = [cxx, *flags(), *extra, str(SOURCE), "-o", tmp]
+        cmd = [cxx, *flags(), *extra, *(str(src) for src in SOURCES), "-o", tmp]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
             ok, message = proc.returncode == 0, proc.stderr.strip()[-2000:]

@@ -1,0 +1,409 @@
+// Fused SLAM loss kernels and Adam step (sgtool.slam.fused), compiled into the renderer's
+// library (same flags: no FMA contraction, no fast-math).
+//
+// Losses (float32, HWC images, masks as one byte per pixel) return their value and the
+// gradient of the value w.r.t. the prediction in one call:
+//   sg_l1_f32       masked mean over pixels of the mean over C of |pred - target|;
+//   sg_ssim_l1_f32  the same L1 (C = 3) plus the mean SSIM (Gaussian 11x11 window, sigma 1.5,
+//                   valid windows, C1 = 0.01^2, C2 = 0.03^2) of where(mask, pred, target)
+//                   against target, and the gradient of l1_w * L1 + ssim_w * (1 - SSIM);
+//   sg_adam_f32     torch.optim.Adam's update over any number of tensors in one call.
+// Semantics are those of sgtool/slam/losses.py (the torch oracle), including NaN propagation
+// from pixels outside the mask (they enter the sums multiplied by 0, as in torch).
+//
+// Determinism: work is split into chunks whose boundaries depend only on the sizes (never on
+// the thread count); each chunk writes its own outputs and its own partial sum (double), and
+// partial sums are added in chunk order. So the same inputs give bitwise the same outputs for
+// any number of threads. Threads: OpenMP when compiled with -fopenmp (libgomp's pool, shared
+// with torch, as rasterize.cpp), else std::thread with an atomic chunk counter.
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <new>
+#include <system_error>
+#include <thread>
+#include <vector>
+
+namespace {
+
+constexpr int64_t L1_CHUNK = 8192;  // pixels per chunk of the L1 kernels
+constexpr int ROWS = 8;             // image rows per chunk of the SSIM kernel
+constexpr int WIN = 11;             // SSIM window
+constexpr int HALF = WIN - 1;       // pixels a valid window loses per axis
+constexpr double SSIM_SIGMA = 1.5;
+constexpr double SSIM_C1 = 0.01 * 0.01;
+constexpr double SSIM_C2 = 0.03 * 0.03;
+constexpr int64_t ADAM_CHUNK = 16384;  // elements per chunk of the Adam step
+
+// body(k) for k in [0, n) on up to nt threads; results never depend on who ran which k.
+template <typename Body>
+void parallel_chunks(int64_t n, int nt, Body&& body) {
+  nt = int(std::max<int64_t>(1, std::min<int64_t>({int64_t(nt), n, 256})));
+  if (nt <= 1) {
+    for (int64_t k = 0; k < n; ++k) body(k);
+    return;
+  }
+#ifdef _OPENMP
+  std::atomic<bool> failed{false};  // no exception may leave an OpenMP region
+#pragma omp parallel for num_threads(nt) schedule(dynamic, 1)
+  for (int64_t k = 0; k < n; ++k) {
+    try {
+      body(k);
+    } catch (const std::bad_alloc&) {
+      failed = true;
+    }
+  }
+  if (failed) throw std::bad_alloc();
+#else
+  std::atomic<int64_t> next{0};
+  std::atomic<bool> failed{false};
+  auto worker = [&] {
+    try {
+      for (int64_t k = next.fetch_add(1); k < n; k = next.fetch_add(1)) body(k);
+    } catch (const std::bad_alloc&) {
+      failed = true;
+      next = n;
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int t = 1; t < nt; ++t) {
+    try {
+      pool.emplace_back(worker);
+    } catch (const std::system_error&) {
+      break;
+    }
+  }
+  worker();
+  for (auto& th : pool) th.join();
+  if (failed) throw std::bad_alloc();
+#endif
+}
+
+int64_t n_chunks(int64_t n, int64_t chunk) { return (n + chunk - 1) / chunk; }
+
+// torch's sgn: +1, -1, 0 (signed zero kept), NaN for NaN
+inline float sgn(float d) { return d > 0.0f ? 1.0f : (d < 0.0f ? -1.0f : d); }
+
+int64_t count_mask(const uint8_t* mask, int64_t npix) {
+  if (!mask) return npix;
+  int64_t count = 0;
+  for (int64_t p = 0; p < npix; ++p) count += mask[p] != 0;
+  return count;
+}
+
+// Gradient scale of a masked L1 as torch's autograd forms it: (1 / max(count, 1)) / C.
+inline float l1_scale(int64_t count, int64_t C) {
+  const float denom = float(std::max<int64_t>(count, 1));
+  return (1.0f / denom) / float(C);
+}
+
+// Sum over pixels [p0, p1) of mask * sum_c |pred - target| (double, pixel order), and the
+// gradient  scale * mask * sgn(pred - target)  into grad (when not null).
+double l1_chunk(const float* pred, const float* target, const uint8_t* mask, int64_t C,
+                int64_t p0, int64_t p1, float scale, float* grad) {
+  double acc = 0.0;
+  for (int64_t p = p0; p < p1; ++p) {
+    const float mf = mask ? float(mask[p] != 0) : 1.0f;
+    const float gs = scale * mf;
+    float row = 0.0f;  // |d| summed over the channels of one pixel (float, as torch's mean)
+    for (int64_t c = 0; c < C; ++c) {
+      const float d = pred[p * C + c] - target[p * C + c];
+      row += std::fabs(d);
+      if (grad) grad[p * C + c] = gs * sgn(d);
+    }
+    acc += double(row * mf);
+  }
+  return acc;
+}
+
+// The normalised 1-D Gaussian of the SSIM window (torch builds the 2-D window as its outer
+// product; the separable filter here differs from it by rounding only).
+void ssim_taps(float* g) {
+  double w[WIN], sum = 0.0;
+  for (int k = 0; k < WIN; ++k) {
+    const double x = k - (WIN - 1) / 2.0;
+    w[k] = std::exp(-(x * x) / (2.0 * SSIM_SIGMA * SSIM_SIGMA));
+    sum += w[k];
+  }
+  for (int k = 0; k < WIN; ++k) g[k] = float(w[k] / sum);
+}
+
+#if defined(__FMA__)
+inline float madd(float a, float b, float c) { return std::fma(a, b, c); }
+#else
+inline float madd(float a, float b, float c) { return a * b + c; }
+#endif
+
+}  // namespace
+
+extern "C" {
+
+int sg_losses_abi_version() { return 1; }
+
+// Masked L1 of pred/target [npix, C] (C >= 1), mask [npix] bytes or null (all pixels).
+// out[0] = sum of mask * mean_c |d| over pixels, out[1] = max(count, 1) (the loss is
+// out[0] / out[1]); grad [npix, C] (or null) = d loss / d pred. Returns 0, or 2 when out of
+// memory.
+int sg_l1_f32(int64_t npix, int64_t C, const float* pred, const float* target,
+              const uint8_t* mask, double* out, float* grad, int nthreads) {
+  try {
+    const int64_t count = count_mask(mask, npix);
+    const float scale = l1_scale(count, C);
+    const int64_t nk = n_chunks(npix, L1_CHUNK);
+    std::vector<double> part(size_t(std::max<int64_t>(nk, 1)), 0.0);
+    parallel_chunks(nk, nthreads, [&](int64_t k) {
+      const int64_t p0 = k * L1_CHUNK, p1 = std::min(npix, p0 + L1_CHUNK);
+      part[size_t(k)] = l1_chunk(pred, target, mask, C, p0, p1, scale, grad);
+    });
+    double sum = 0.0;
+    for (int64_t k = 0; k < nk; ++k) sum += part[size_t(k)];
+    out[0] = sum / double(C);
+    out[1] = double(std::max<int64_t>(count, 1));
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 2;
+  }
+}
+
+// Tracking loss: rgb [npix, 3] and depth [npix] L1 over the same mask (not null).
+// out = {sum rgb, sum depth, max(count, 1)}; grads scaled by w_rgb and w_depth (torch's
+// order: weight / count / C), either may be null.
+int sg_tracking_l1_f32(int64_t npix, const float* rgb, const float* depth, const float* t_rgb,
+                       const float* t_depth, const uint8_t* mask, float w_rgb, float w_depth,
+                       double* out, float* g_rgb, float* g_depth, int nthreads) {
+  try {
+    const int64_t count = count_mask(mask, npix);
+    const float denom = float(std::max<int64_t>(count, 1));
+    const float s_rgb = (w_rgb / denom) / 3.0f, s_depth = (w_depth / denom) / 1.0f;
+    const int64_t nk = n_chunks(npix, L1_CHUNK);
+    std::vector<double> part(size_t(2 * std::max<int64_t>(nk, 1)), 0.0);
+    parallel_chunks(nk, nthreads, [&](int64_t k) {
+      const int64_t p0 = k * L1_CHUNK, p1 = std::min(npix, p0 + L1_CHUNK);
+      part[size_t(2 * k)] = l1_chunk(rgb, t_rgb, mask, 3, p0, p1, s_rgb, g_rgb);
+      part[size_t(2 * k + 1)] = l1_chunk(depth, t_depth, mask, 1, p0, p1, s_depth, g_depth);
+    });
+    double a = 0.0, b = 0.0;
+    for (int64_t k = 0; k < nk; ++k) {
+      a += part[size_t(2 * k)];
+      b += part[size_t(2 * k + 1)];
+    }
+    out[0] = a / 3.0;
+    out[1] = b;
+    out[2] = double(std::max<int64_t>(count, 1));
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 2;
+  }
+}
+
+// rgb mapping term of pred/target [H, W, 3], mask [H, W] bytes or null; H, W >= 11.
+// out = {L1 sum, max(count, 1), SSIM sum, number of SSIM terms (3 (H-10) (W-10))};
+// grad [H, W, 3] (or null) = d/d pred of  l1_w * L1 + ssim_w * (1 - SSIM).
+int sg_ssim_l1_f32(int64_t H, int64_t W, const float* pred, const float* target,
+                   const uint8_t* mask, float l1_w, double ssim_w, double* out, float* grad,
+                   int nthreads) {
+  if (H < WIN || W < WIN) return 3;
+  try {
+    const int64_t npix = H * W, Ho = H - HALF, Wo = W - HALF;
+    const int64_t Wp = Wo + 2 * HALF;  // width of the zero-padded gradient maps
+    const int64_t Hp = Ho + 2 * HALF;  // their height
+    float g[WIN];
+    ssim_taps(g);
+    const int64_t count = count_mask(mask, npix);
+    const float denom = float(std::max<int64_t>(count, 1));
+    const float s_l1 = (l1_w / denom) / 3.0f;
+    // K = d(loss) / d(ssim of one window) = -ssim_w / (3 Ho Wo)
+    const double K = -ssim_w / double(3 * Ho * Wo);
+
+    // planar x = where(mask, pred, target) and y = target, [3][H][W]
+    std::vector<float> X(size_t(3 * npix)), Y(size_t(3 * npix));
+    // horizontally filtered x, y, xx, yy, xy: [5][3][H][Wo]
+    std::vector<float> Hf(size_t(5 * 3 * H * Wo));
+    // gradient maps (dmu_x, dE_xx, dE_xy) zero-padded by HALF on every side: [3][3][Hp][Wp]
+    const bool want_grad = grad != nullptr;
+    std::vector<float> P(want_grad ? size_t(3 * 3 * Hp * Wp) : 0, 0.0f);
+
+    const int64_t row_chunks = n_chunks(H, ROWS);
+    std::vector<double> l1_part(size_t(row_chunks), 0.0);
+    // phase 1: L1 (sum and gradient), planar copies, horizontal filtering (by chunks of rows)
+    parallel_chunks(row_chunks, nthreads, [&](int64_t k) {
+      const int64_t r0 = k * ROWS, r1 = std::min(H, r0 + ROWS);
+      l1_part[size_t(k)] =
+          l1_chunk(pred, target, mask, 3, r0 * W, r1 * W, s_l1, want_grad ? grad : nullptr);
+      std::vector<float> prod(size_t(5 * W));
+      for (int64_t r = r0; r < r1; ++r) {
+        for (int c = 0; c < 3; ++c) {
+          float* x = X.data() + (c * H + r) * W;
+          float* y = Y.data() + (c * H + r) * W;
+          for (int64_t j = 0; j < W; ++j) {
+            const int64_t p = r * W + j;
+            const float t = target[p * 3 + c];
+            x[j] = (!mask || mask[p]) ? pred[p * 3 + c] : t;
+            y[j] = t;
+          }
+          float* px = prod.data();
+          float *py = px + W, *pxx = py + W, *pyy = pxx + W, *pxy = pyy + W;
+          for (int64_t j = 0; j < W; ++j) {
+            px[j] = x[j];
+            py[j] = y[j];
+            pxx[j] = x[j] * x[j];
+            pyy[j] = y[j] * y[j];
+            pxy[j] = x[j] * y[j];
+          }
+          for (int m = 0; m < 5; ++m) {
+            const float* in = prod.data() + m * W;
+            float* o = Hf.data() + ((m * 3 + c) * H + r) * Wo;
+            for (int64_t j = 0; j < Wo; ++j) o[j] = g[0] * in[j];
+            for (int t = 1; t < WIN; ++t) {
+              const float gt = g[t];
+              const float* it = in + t;
+              for (int64_t j = 0; j < Wo; ++j) o[j] = o[j] + gt * it[j];
+            }
+          }
+        }
+      }
+    });
+
+    // phase 2: vertical filtering, SSIM per window and its gradient maps (by output rows)
+    const int64_t out_chunks = n_chunks(Ho, ROWS);
+    std::vector<double> ssim_part(size_t(out_chunks), 0.0);
+    parallel_chunks(out_chunks, nthreads, [&](int64_t k) {
+      const int64_t i0 = k * ROWS, i1 = std::min(Ho, i0 + ROWS);
+      std::vector<float> v(size_t(5 * Wo));
+      double acc = 0.0;
+      for (int64_t i = i0; i < i1; ++i) {
+        for (int c = 0; c < 3; ++c) {
+          for (int m = 0; m < 5; ++m) {
+            float* o = v.data() + m * Wo;
+            const float* base = Hf.data() + ((m * 3 + c) * H + i) * Wo;
+            for (int64_t j = 0; j < Wo; ++j) o[j] = g[0] * base[j];
+            for (int t = 1; t < WIN; ++t) {
+              const float gt = g[t];
+              const float* it = base + t * Wo;
+              for (int64_t j = 0; j < Wo; ++j) o[j] = o[j] + gt * it[j];
+            }
+          }
+          const float *mx = v.data(), *my = mx + Wo, *exx = my + Wo, *eyy = exx + Wo,
+                      *exy = eyy + Wo;
+          float* pa = want_grad ? P.data() + ((0 * 3 + c) * Hp + i + HALF) * Wp + HALF : nullptr;
+          float* pb = want_grad ? P.data() + ((1 * 3 + c) * Hp + i + HALF) * Wp + HALF : nullptr;
+          float* pc = want_grad ? P.data() + ((2 * 3 + c) * Hp + i + HALF) * Wp + HALF : nullptr;
+          for (int64_t j = 0; j < Wo; ++j) {
+            const double ux = mx[j], uy = my[j];
+            const double sxx = double(exx[j]) - ux * ux, syy = double(eyy[j]) - uy * uy;
+            const double sxy = double(exy[j]) - ux * uy;
+            const double a1 = 2.0 * ux * uy + SSIM_C1, a2 = 2.0 * sxy + SSIM_C2;
+            const double b1 = ux * ux + uy * uy + SSIM_C1, b2 = sxx + syy + SSIM_C2;
+            const double den = b1 * b2;
+            const double s = (a1 * a2) / den;
+            acc += s;
+            if (want_grad) {
+              const double d_a1 = a2 / den, d_a2 = a1 / den;
+              const double d_b1 = -s / b1, d_b2 = -s / b2;
+              pa[j] = float(K * (2.0 * uy * (d_a1 - d_a2) + 2.0 * ux * (d_b1 - d_b2)));
+              pb[j] = float(K * d_b2);
+              pc[j] = float(K * 2.0 * d_a2);
+            }
+          }
+        }
+      }
+      ssim_part[size_t(k)] = acc;
+    });
+
+    // phase 3: transposed filtering of the gradient maps, vertical then horizontal, and
+    // grad += where(mask, Gt(a) + 2 x Gt(b) + y Gt(c), 0) (by chunks of image rows)
+    if (want_grad) {
+      parallel_chunks(row_chunks, nthreads, [&](int64_t k) {
+        const int64_t r0 = k * ROWS, r1 = std::min(H, r0 + ROWS);
+        std::vector<float> t(static_cast<size_t>(Wp)), u(static_cast<size_t>(3 * W));
+        for (int64_t r = r0; r < r1; ++r) {
+          for (int c = 0; c < 3; ++c) {
+            for (int m = 0; m < 3; ++m) {
+              // t[j] = sum_k g[k] P[r - k + HALF][j]  (padded rows: zero outside the image)
+              const float* base = P.data() + (m * 3 + c) * Hp * Wp;
+              for (int64_t j = 0; j < Wp; ++j) t[size_t(j)] = g[0] * base[(r + HALF) * Wp + j];
+              for (int kk = 1; kk < WIN; ++kk) {
+                const float gk = g[kk];
+                const float* row = base + (r - kk + HALF) * Wp;
+                for (int64_t j = 0; j < Wp; ++j) t[size_t(j)] = t[size_t(j)] + gk * row[j];
+              }
+              // u[col] = sum_k g[k] t[col - k + HALF]
+              float* o = u.data() + m * W;
+              for (int64_t j = 0; j < W; ++j) o[j] = g[0] * t[size_t(j + HALF)];
+              for (int kk = 1; kk < WIN; ++kk) {
+                const float gk = g[kk];
+                const float* tk = t.data() + HALF - kk;
+                for (int64_t j = 0; j < W; ++j) o[j] = o[j] + gk * tk[j];
+              }
+            }
+            const float* x = X.data() + (c * H + r) * W;
+            const float* y = Y.data() + (c * H + r) * W;
+            const float *ua = u.data(), *ub = ua + W, *uc = ub + W;
+            for (int64_t j = 0; j < W; ++j) {
+              const int64_t p = r * W + j;
+              if (mask && !mask[p]) continue;
+              const float gs = ua[j] + 2.0f * x[j] * ub[j] + y[j] * uc[j];
+              grad[p * 3 + c] = grad[p * 3 + c] + gs;
+            }
+          }
+        }
+      });
+    }
+    double l1 = 0.0, ss = 0.0;
+    for (int64_t k = 0; k < row_chunks; ++k) l1 += l1_part[size_t(k)];
+    for (int64_t k = 0; k < out_chunks; ++k) ss += ssim_part[size_t(k)];
+    out[0] = l1 / 3.0;
+    out[1] = double(std::max<int64_t>(count, 1));
+    out[2] = ss;
+    out[3] = double(3 * Ho * Wo);
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 2;
+  }
+}
+
+// torch.optim.Adam's single-tensor update, in place, for n tensors in one call, with the
+// roundings of torch's vectorised CPU kernels (lerp_ and addcmul_ are fused multiply-adds
+// there, addcdiv_ is p + (value * m) / denom):
+//   m = fma(w1, g - m, m);  v = fma(w2 * g, g, v * b2);
+//   p = p + (neg_step * m) / (sqrt(v) / bias2_sqrt + eps)
+// (an explicit fma, not a contraction; builds without -mfma use a multiply and an add).
+// scalars [n][5] (float): w1 = 1 - beta1, b2 = beta2, w2 = 1 - beta2, bias2_sqrt =
+// sqrt(1 - beta2^step), eps; neg_step [n] (float) = -lr / (1 - beta1^step).
+int sg_adam_f32(int64_t n, const int64_t* sizes, float* const* params, const float* const* grads,
+                float* const* exp_avg, float* const* exp_avg_sq, const float* scalars,
+                const float* neg_step, int nthreads) {
+  try {
+    std::vector<int64_t> first(size_t(n) + 1, 0);  // first chunk of every tensor
+    for (int64_t i = 0; i < n; ++i) first[size_t(i) + 1] = first[size_t(i)] + n_chunks(sizes[i], ADAM_CHUNK);
+    const int64_t total = first[size_t(n)];
+    parallel_chunks(total, nthreads, [&](int64_t k) {
+      const int64_t i = std::upper_bound(first.begin(), first.end(), k) - first.begin() - 1;
+      const int64_t e0 = (k - first[size_t(i)]) * ADAM_CHUNK;
+      const int64_t e1 = std::min(sizes[i], e0 + ADAM_CHUNK);
+      const float* sc = scalars + 5 * i;
+      const float w1 = sc[0], b2 = sc[1], w2 = sc[2], bias2 = sc[3], eps = sc[4];
+      const float step = neg_step[i];
+      float* p = params[i];
+      const float* gr = grads[i];
+      float* m = exp_avg[i];
+      float* v = exp_avg_sq[i];
+      for (int64_t e = e0; e < e1; ++e) {
+        const float ge = gr[e];
+        const float me = madd(w1, ge - m[e], m[e]);
+        const float ve = madd(w2 * ge, ge, v[e] * b2);
+        m[e] = me;
+        v[e] = ve;
+        p[e] = p[e] + (step * me) / (std::sqrt(ve) / bias2 + eps);
+      }
+    });
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 2;
+  }
+}
+
+}  // extern "C"
