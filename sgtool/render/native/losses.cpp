@@ -12,8 +12,8 @@
 // from pixels outside the mask (they enter the sums multiplied by 0, as in torch).
 //
 // Determinism: work is split into chunks whose boundaries depend only on the sizes (never on
-// the thread count); each chunk writes its own outputs and its own partial sum (double), and
-// partial sums are added in chunk order. So the same inputs give bitwise the same outputs for
+// the thread count); each chunk writes its own outputs and its own partial sum (double; L1
+// sums float lanes over blocks of 64 pixels first), and partial sums are added in chunk order. So the same inputs give bitwise the same outputs for
 // any number of threads. Threads: OpenMP when compiled with -fopenmp (libgomp's pool, shared
 // with torch, as rasterize.cpp), else std::thread with an atomic chunk counter.
 
@@ -84,8 +84,11 @@ void parallel_chunks(int64_t n, int nt, Body&& body) {
 
 int64_t n_chunks(int64_t n, int64_t chunk) { return (n + chunk - 1) / chunk; }
 
-// torch's sgn: +1, -1, 0 (signed zero kept), NaN for NaN
-inline float sgn(float d) { return d > 0.0f ? 1.0f : (d < 0.0f ? -1.0f : d); }
+// torch's sgn: +1, -1, 0 for 0, NaN for NaN; branch-free (selects), so loops vectorise
+inline float sgn(float d) {
+  const float s = float(d > 0.0f) - float(d < 0.0f);
+  return d == d ? s : d;
+}
 
 int64_t count_mask(const uint8_t* mask, int64_t npix) {
   if (!mask) return npix;
@@ -100,23 +103,72 @@ inline float l1_scale(int64_t count, int64_t C) {
   return (1.0f / denom) / float(C);
 }
 
-// Sum over pixels [p0, p1) of mask * sum_c |pred - target| (double, pixel order), and the
-// gradient  scale * mask * sgn(pred - target)  into grad (when not null).
-double l1_chunk(const float* pred, const float* target, const uint8_t* mask, int64_t C,
-                int64_t p0, int64_t p1, float scale, float* grad) {
+constexpr int LANES = 8;   // independent float partial sums of the L1 kernels
+constexpr int BLOCK = 64;  // pixels summed in float (LANES lanes) before the double sum
+
+// Sum over pixels [p0, p1) of mask * sum_c |pred - target| (float partial sums over blocks of
+// BLOCK pixels in LANES lanes, added to a double in a fixed order), and the gradient
+// scale * mask * sgn(pred - target) into grad (when not null). A pixel outside the mask enters
+// the sum as |d| * 0 (NaN stays NaN, as in torch).
+template <int CC, bool GRAD, bool MASK>
+double l1_chunk_t(const float* pred, const float* target, const uint8_t* mask, int64_t Cdyn,
+                  int64_t p0, int64_t p1, float scale, float* grad) {
+  const int64_t C = CC > 0 ? CC : Cdyn;
   double acc = 0.0;
-  for (int64_t p = p0; p < p1; ++p) {
-    const float mf = mask ? float(mask[p] != 0) : 1.0f;
-    const float gs = scale * mf;
-    float row = 0.0f;  // |d| summed over the channels of one pixel (float, as torch's mean)
-    for (int64_t c = 0; c < C; ++c) {
-      const float d = pred[p * C + c] - target[p * C + c];
-      row += std::fabs(d);
-      if (grad) grad[p * C + c] = gs * sgn(d);
+  float tmp[BLOCK], mfs[BLOCK];
+  for (int64_t b0 = p0; b0 < p1; b0 += BLOCK) {
+    const int64_t nb = std::min<int64_t>(p1 - b0, BLOCK);
+    const float* pp = pred + b0 * C;
+    const float* tt = target + b0 * C;
+    float* gg = GRAD ? grad + b0 * C : nullptr;
+    // the mask as floats first: byte loads inside the loop below would alias its stores
+    for (int64_t q = 0; q < nb; ++q) mfs[q] = MASK ? float(mask[b0 + q] != 0) : 1.0f;
+    for (int64_t q = 0; q < nb; ++q) {
+      const float mf = mfs[q];
+      const float gs = scale * mf;
+      float row = 0.0f;
+      for (int64_t c = 0; c < C; ++c) {
+        const float d = pp[q * C + c] - tt[q * C + c];
+        row += std::fabs(d);
+        if (GRAD) gg[q * C + c] = gs * sgn(d);
+      }
+      tmp[q] = row * mf;
     }
-    acc += double(row * mf);
+    for (int64_t q = nb; q < BLOCK; ++q) tmp[q] = 0.0f;
+    float lanes[LANES] = {0, 0, 0, 0, 0, 0, 0, 0};
+    for (int q = 0; q < BLOCK; q += LANES)
+      for (int j = 0; j < LANES; ++j) lanes[j] += tmp[q + j];
+    const float block = ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3])) +
+                        ((lanes[4] + lanes[5]) + (lanes[6] + lanes[7]));
+    acc += double(block);
   }
   return acc;
+}
+
+template <bool GRAD, bool MASK>
+double l1_chunk_c(const float* pred, const float* target, const uint8_t* mask, int64_t C,
+                  int64_t p0, int64_t p1, float scale, float* grad) {
+  if (C == 1) return l1_chunk_t<1, GRAD, MASK>(pred, target, mask, C, p0, p1, scale, grad);
+  if (C == 3) return l1_chunk_t<3, GRAD, MASK>(pred, target, mask, C, p0, p1, scale, grad);
+  if (C == 16) return l1_chunk_t<16, GRAD, MASK>(pred, target, mask, C, p0, p1, scale, grad);
+  return l1_chunk_t<0, GRAD, MASK>(pred, target, mask, C, p0, p1, scale, grad);
+}
+
+double l1_chunk(const float* pred, const float* target, const uint8_t* mask, int64_t C,
+                int64_t p0, int64_t p1, float scale, float* grad) {
+  if (grad) {
+    return mask ? l1_chunk_c<true, true>(pred, target, mask, C, p0, p1, scale, grad)
+                : l1_chunk_c<true, false>(pred, target, mask, C, p0, p1, scale, grad);
+  }
+  return mask ? l1_chunk_c<false, true>(pred, target, mask, C, p0, p1, scale, grad)
+              : l1_chunk_c<false, false>(pred, target, mask, C, p0, p1, scale, grad);
+}
+
+// Threads worth using for `elements` of light per-element work: 1 below MIN_PARALLEL (as
+// torch's grain size: waking a second thread costs more than it saves). Never changes results.
+constexpr int64_t MIN_PARALLEL = 65536;
+inline int threads_for(int64_t elements, int nthreads) {
+  return elements < MIN_PARALLEL ? 1 : nthreads;
 }
 
 // The normalised 1-D Gaussian of the SSIM window (torch builds the 2-D window as its outer
@@ -154,7 +206,7 @@ int sg_l1_f32(int64_t npix, int64_t C, const float* pred, const float* target,
     const float scale = l1_scale(count, C);
     const int64_t nk = n_chunks(npix, L1_CHUNK);
     std::vector<double> part(size_t(std::max<int64_t>(nk, 1)), 0.0);
-    parallel_chunks(nk, nthreads, [&](int64_t k) {
+    parallel_chunks(nk, threads_for(npix * C, nthreads), [&](int64_t k) {
       const int64_t p0 = k * L1_CHUNK, p1 = std::min(npix, p0 + L1_CHUNK);
       part[size_t(k)] = l1_chunk(pred, target, mask, C, p0, p1, scale, grad);
     });
@@ -180,7 +232,7 @@ int sg_tracking_l1_f32(int64_t npix, const float* rgb, const float* depth, const
     const float s_rgb = (w_rgb / denom) / 3.0f, s_depth = (w_depth / denom) / 1.0f;
     const int64_t nk = n_chunks(npix, L1_CHUNK);
     std::vector<double> part(size_t(2 * std::max<int64_t>(nk, 1)), 0.0);
-    parallel_chunks(nk, nthreads, [&](int64_t k) {
+    parallel_chunks(nk, threads_for(npix * 4, nthreads), [&](int64_t k) {
       const int64_t p0 = k * L1_CHUNK, p1 = std::min(npix, p0 + L1_CHUNK);
       part[size_t(2 * k)] = l1_chunk(rgb, t_rgb, mask, 3, p0, p1, s_rgb, g_rgb);
       part[size_t(2 * k + 1)] = l1_chunk(depth, t_depth, mask, 1, p0, p1, s_depth, g_depth);
@@ -233,15 +285,18 @@ int sg_ssim_l1_f32(int64_t H, int64_t W, const float* pred, const float* target,
       const int64_t r0 = k * ROWS, r1 = std::min(H, r0 + ROWS);
       l1_part[size_t(k)] =
           l1_chunk(pred, target, mask, 3, r0 * W, r1 * W, s_l1, want_grad ? grad : nullptr);
-      std::vector<float> prod(size_t(5 * W));
+      std::vector<float> prod(size_t(6 * W));
+      float* keep = prod.data() + 5 * W;  // the mask row as floats (byte loads would alias)
       for (int64_t r = r0; r < r1; ++r) {
+        for (int64_t j = 0; j < W; ++j) keep[j] = mask ? float(mask[r * W + j] != 0) : 1.0f;
         for (int c = 0; c < 3; ++c) {
           float* x = X.data() + (c * H + r) * W;
           float* y = Y.data() + (c * H + r) * W;
+          const float* pr = pred + r * W * 3;
+          const float* tr = target + r * W * 3;
           for (int64_t j = 0; j < W; ++j) {
-            const int64_t p = r * W + j;
-            const float t = target[p * 3 + c];
-            x[j] = (!mask || mask[p]) ? pred[p * 3 + c] : t;
+            const float t = tr[j * 3 + c];
+            x[j] = keep[j] != 0.0f ? pr[j * 3 + c] : t;
             y[j] = t;
           }
           float* px = prod.data();
@@ -318,8 +373,10 @@ int sg_ssim_l1_f32(int64_t H, int64_t W, const float* pred, const float* target,
     if (want_grad) {
       parallel_chunks(row_chunks, nthreads, [&](int64_t k) {
         const int64_t r0 = k * ROWS, r1 = std::min(H, r0 + ROWS);
-        std::vector<float> t(static_cast<size_t>(Wp)), u(static_cast<size_t>(3 * W));
+        std::vector<float> t(static_cast<size_t>(Wp)), u(static_cast<size_t>(4 * W));
+        float* keep = u.data() + 3 * W;  // the mask row as floats
         for (int64_t r = r0; r < r1; ++r) {
+          for (int64_t j = 0; j < W; ++j) keep[j] = mask ? float(mask[r * W + j] != 0) : 1.0f;
           for (int c = 0; c < 3; ++c) {
             for (int m = 0; m < 3; ++m) {
               // t[j] = sum_k g[k] P[r - k + HALF][j]  (padded rows: zero outside the image)
@@ -342,11 +399,10 @@ int sg_ssim_l1_f32(int64_t H, int64_t W, const float* pred, const float* target,
             const float* x = X.data() + (c * H + r) * W;
             const float* y = Y.data() + (c * H + r) * W;
             const float *ua = u.data(), *ub = ua + W, *uc = ub + W;
+            float* gr = grad + r * W * 3;
             for (int64_t j = 0; j < W; ++j) {
-              const int64_t p = r * W + j;
-              if (mask && !mask[p]) continue;
               const float gs = ua[j] + 2.0f * x[j] * ub[j] + y[j] * uc[j];
-              grad[p * 3 + c] = grad[p * 3 + c] + gs;
+              gr[j * 3 + c] = keep[j] != 0.0f ? gr[j * 3 + c] + gs : gr[j * 3 + c];
             }
           }
         }
