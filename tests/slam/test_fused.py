@@ -326,3 +326,42 @@ def test_fused_adam_non_contiguous_and_float64_use_torch():
         a.step()
         b.step()
     assert torch.equal(ref, p) and torch.equal(ref64, p64)
+
+
+def test_bench_losses_cli_rows():
+    import json
+
+    from typer.testing import CliRunner
+
+    from sgtool.cli import app
+
+    args = ["bench", "losses", "--resolution", "24x17", "--gaussians", "300", "--repeats", "3"]
+    result = CliRunner().invoke(app, [*args, "--json"])
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in result.output.strip().splitlines()]
+    cases = ["tracking_loss", "rgb_mapping_loss", "depth_l1", "feature_l1_f16", "adam_step"]
+    assert [r["case"] for r in rows] == cases
+    assert [r["size"] for r in rows] == ["24x17"] * 4 + ["300 gaussians"]
+    for r in rows:
+        assert r["torch_ms"] > 0 and r["fused_ms"] > 0 and r["native"] and r["repeats"] == 3
+        assert r["speedup"] == pytest.approx(r["torch_ms"] / r["fused_ms"], rel=0.02)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--resolution", "160"], "is not WxH"),
+        (["--resolution", "10x120"], "at least 11"),
+        (["--gaussians", "0"], "--gaussians must be at least 1"),
+        (["--repeats", "0"], "--repeats must be at least 1"),
+    ],
+)
+def test_bench_losses_cli_rejects_bad_options(args, message):
+    from typer.testing import CliRunner
+
+    from sgtool.cli import app
+    from sgtool.errors import ConfigError
+
+    result = CliRunner().invoke(app, ["bench", "losses", *args])
+    assert isinstance(result.exception, ConfigError)
+    assert message in str(result.exception)
