@@ -6,9 +6,10 @@ takes an Adam step on
 
     L = w_f L1(feature) + w_ce CE(labels) + w_rgb ((1-l) L1 + l (1 - SSIM))(rgb) + w_d L1(depth)
 
-over valid-depth pixels (feature / CE only on labelled pixels). The optimiser (torch's fused
-Adam) is rebuilt on every call, so adding or removing Gaussians between calls needs no
-optimiser-state surgery.
+over valid-depth pixels (feature / CE only on labelled pixels). The L1 and L1 + SSIM terms
+and the Adam step are the fused native kernels of :mod:`sgtool.slam.fused` on CPU (torch's
+losses and fused Adam on CUDA). The optimiser is rebuilt on every call, so adding or removing
+Gaussians between calls needs no optimiser-state surgery.
 """
 
 from __future__ import annotations
@@ -21,13 +22,9 @@ from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import render
+from sgtool.slam.fused import FusedAdam, l1_loss, rgb_mapping_loss
 from sgtool.slam.keyframes import Keyframe
-from sgtool.slam.losses import (
-    cross_entropy_loss,
-    feature_l1_loss,
-    l1_loss,
-    rgb_mapping_loss,
-)
+from sgtool.slam.losses import cross_entropy_loss
 from sgtool.slam.timing import PhaseTimer
 
 _LR_FIELDS = {
@@ -51,12 +48,20 @@ def mapping_loss(
     loss = cfg.rgb_weight * terms["rgb"] + cfg.depth_weight * terms["depth"]
     if classifier is not None and view.labels is not None:
         labelled = view.labels >= 0
-        terms["feature"] = feature_l1_loss(out.features, view.feature_target, labelled & valid)
+        terms["feature"] = l1_loss(out.features, view.feature_target, labelled & valid)
         logits = classifier(out.features)
         labels = torch.where(valid, view.labels, torch.full_like(view.labels, -1))
         terms["ce"] = cross_entropy_loss(logits, labels)
         loss = loss + cfg.feature_weight * terms["feature"] + cfg.ce_weight * terms["ce"]
     return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def make_adam(groups: list[dict], device: torch.device) -> torch.optim.Optimizer:
+    """Adam over ``groups``: :class:`~sgtool.slam.fused.FusedAdam` (one native call per step)
+    on CPU, torch's fused Adam on CUDA (never the native kernels on CUDA tensors)."""
+    if device.type == "cpu":
+        return FusedAdam(groups)
+    return torch.optim.Adam(groups, fused=device.type == "cuda")
 
 
 class Mapper:
@@ -99,8 +104,7 @@ class Mapper:
             groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
             if classifier is not None:
                 groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
-            # fused: one kernel over every tensor (CPU and CUDA), ~2x the per-tensor loop
-            opt = torch.optim.Adam(groups, fused=gmap.device.type in ("cpu", "cuda"))
+            opt = make_adam(groups, gmap.device)
         w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
         views = [current] + list(window)
         last: dict[str, float] = {}

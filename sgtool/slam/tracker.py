@@ -34,7 +34,7 @@ from sgtool.geometry.se3 import (
 )
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import render
-from sgtool.slam.losses import tracking_loss
+from sgtool.slam.fused import tracking_loss  # native on CPU float32, else torch
 from sgtool.slam.timing import PhaseTimer
 
 
