@@ -106,6 +106,14 @@ def _native_ok(preds: tuple[Tensor, ...], targets: tuple[Tensor, ...], mask: Ten
     return mask is None or (mask.device.type == "cpu" and mask.dtype == torch.bool)
 
 
+def _scaled(grad: Tensor | None, g: Tensor) -> Tensor | None:
+    """The saved gradient times the upstream scalar ``g``; the saved tensor itself when g is 1
+    (autograd clones before accumulating into a leaf when another reference exists)."""
+    if grad is None:
+        return None
+    return grad if float(g) == 1.0 else grad * g
+
+
 def _mask_ptr(mask: Tensor | None) -> tuple[Tensor | None, int | None]:
     if mask is None:
         return None, None
@@ -136,7 +144,7 @@ class _L1(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g):  # type: ignore[override]
         (grad,) = ctx.saved_tensors
-        return (None if grad is None else grad * g), None, None
+        return _scaled(grad, g), None, None
 
 
 def _l1_shapes_ok(pred: Tensor, target: Tensor, mask: Tensor | None) -> bool:
@@ -178,11 +186,7 @@ class _TrackingL1(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g):  # type: ignore[override]
         g_rgb, g_depth = ctx.saved_tensors
-        return (
-            None if g_rgb is None else g_rgb * g,
-            None if g_depth is None else g_depth * g,
-            None, None, None, None, None,
-        )  # fmt: skip
+        return _scaled(g_rgb, g), _scaled(g_depth, g), None, None, None, None, None
 
 
 def tracking_loss(
@@ -241,7 +245,7 @@ class _RgbMapping(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g):  # type: ignore[override]
         (grad,) = ctx.saved_tensors
-        return (None if grad is None else grad * g), None, None, None
+        return _scaled(grad, g), None, None, None
 
 
 def rgb_mapping_loss(

@@ -365,3 +365,24 @@ def test_bench_losses_cli_rejects_bad_options(args, message):
     result = CliRunner().invoke(app, ["bench", "losses", *args])
     assert isinstance(result.exception, ConfigError)
     assert message in str(result.exception)
+
+
+def test_backward_twice_with_retain_graph_accumulates():
+    """The backward hands out the saved gradient itself when the upstream gradient is 1; a
+    retained graph must still give the same gradient on every call (3 calls = 3x)."""
+    g = _gen(29)
+    pred, target = torch.rand(20, 22, 3, generator=g), torch.rand(20, 22, 3, generator=g)
+    mask = torch.rand(20, 22, generator=g) > 0.5
+    for fn in (
+        lambda p: fused.l1_loss(p, target, mask),
+        lambda p: fused.rgb_mapping_loss(p, target, mask, 0.2),
+        lambda p: fused.tracking_loss(p, p[..., 0], target, target[..., 1], mask),
+    ):
+        once = pred.clone().requires_grad_()
+        fn(once).backward()
+        thrice = pred.clone().requires_grad_()
+        loss = fn(thrice)
+        for _ in range(3):
+            loss.backward(retain_graph=True)
+        assert torch.allclose(thrice.grad, 3 * once.grad, rtol=1e-6, atol=0)
+        assert once.grad.abs().max() > 0
