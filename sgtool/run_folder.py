@@ -69,6 +69,7 @@ class SlamRecord:
     scene_radius: float = 0.0  # metres (max first-frame depth / 3)
     ba_seconds: float = 0.0
     elapsed_s: float = 0.0
+    timing_s: dict[str, float] = field(default_factory=dict)  # seconds per phase so far
     initialised: bool = False
     backend: str = ""  # resolved render backend
     semantics: str = ""  # semantics.source

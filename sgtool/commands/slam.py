@@ -74,10 +74,12 @@ def run_slam(
     quiet: bool = False,
     force: bool = False,
     frame_hook: Callable[[Any, Any], None] | None = None,
+    profile: bool = False,
 ) -> tuple[Path, dict[str, Any] | None]:
     """:func:`sgtool.api.run_slam` with a progress bar and the notes printed to stderr.
 
-    ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer).
+    ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer);
+    ``profile`` synchronises CUDA at every phase boundary so ``timing_s`` is exact there.
     Returns (run folder, public metrics); metrics is None when ``resume`` finds the run
     already finished (and ``force`` is not set): then nothing is rewritten."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -130,7 +132,7 @@ def run_slam(
         return api_run_slam(
             seq_path, out, cfg, fmt=fmt, resume=resume, checkpoint=checkpoint,
             semantics_explicit=semantics_explicit, force=force, on_start=on_start,
-            on_frame=on_frame, notify=notify,
+            on_frame=on_frame, notify=notify, profile=profile,
         )  # fmt: skip
     finally:
         stop_bar()
@@ -149,6 +151,22 @@ def print_summary(metrics: dict[str, Any], out: Path, title: str = "sgtool slam"
             continue
         t.add_row(escape(label), fmt.format(int(v)) if fmt == "{:d}" else fmt.format(v))
     console.print(t)
+
+
+def print_profile(metrics: dict[str, Any]) -> None:
+    """The ``timing_s`` table of a run (``--profile``); on stderr with ``--json``-safe stdout."""
+    from sgtool.slam.timing import format_table
+
+    timing = metrics.get("timing_s")
+    if not timing:
+        err_console.print("note: this run's metrics.json has no timing_s (made before 0.1.0)")
+        return
+    err_console.print(
+        f"time per phase ({metrics.get('frames', 0)} frames):\n"
+        + format_table(timing, int(metrics.get("frames", 0))),
+        markup=False,
+        highlight=False,
+    )
 
 
 def slam(
@@ -232,6 +250,15 @@ def slam(
             rich_help_panel=PANEL_RUN,
         ),
     ] = False,
+    profile: Annotated[
+        bool,
+        typer.Option(
+            "--profile",
+            help="Print seconds per phase (track/map render, loss, backward, optimiser, ...) at "
+            "the end (metrics.json timing_s has them always).",
+            rich_help_panel=PANEL_RUN,
+        ),
+    ] = False,
     view: Annotated[
         bool,
         typer.Option(
@@ -293,6 +320,7 @@ def slam(
         run_dir, metrics = run_slam(
             seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
             semantics_explicit=semantics is not None, force=force, frame_hook=live,
+            profile=profile,
         )  # fmt: skip
     except BaseException:
         if live is not None:
@@ -312,6 +340,8 @@ def slam(
         console.print_json(json.dumps(metrics))
     else:
         print_summary(metrics, run_dir)
+    if profile:
+        print_profile(metrics)
     if live is not None:
         linger(live, run_dir)
 

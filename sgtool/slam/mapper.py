@@ -6,8 +6,10 @@ takes an Adam step on
 
     L = w_f L1(feature) + w_ce CE(labels) + w_rgb ((1-l) L1 + l (1 - SSIM))(rgb) + w_d L1(depth)
 
-over valid-depth pixels (feature / CE only on labelled pixels). The optimiser is rebuilt on
-every call, so adding or removing Gaussians between calls needs no optimiser-state surgery.
+over valid-depth pixels (feature / CE only on labelled pixels). The L1 and L1 + SSIM terms
+and the Adam step are the fused native kernels of :mod:`sgtool.slam.fused` on CPU (torch's
+losses and fused Adam on CUDA). The optimiser is rebuilt on every call, so adding or removing
+Gaussians between calls needs no optimiser-state surgery.
 """
 
 from __future__ import annotations
@@ -20,13 +22,10 @@ from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import Renderer
+from sgtool.slam.fused import FusedAdam, l1_loss, rgb_mapping_loss
 from sgtool.slam.keyframes import Keyframe
-from sgtool.slam.losses import (
-    cross_entropy_loss,
-    feature_l1_loss,
-    l1_loss,
-    rgb_mapping_loss,
-)
+from sgtool.slam.losses import cross_entropy_loss
+from sgtool.slam.timing import PhaseTimer
 
 
 def mapping_loss(
@@ -41,7 +40,7 @@ def mapping_loss(
     loss = cfg.rgb_weight * terms["rgb"] + cfg.depth_weight * terms["depth"]
     if classifier is not None and view.labels is not None:
         labelled = view.labels >= 0
-        terms["feature"] = feature_l1_loss(out.features, view.feature_target, labelled & valid)
+        terms["feature"] = l1_loss(out.features, view.feature_target, labelled & valid)
         logits = classifier(out.features)
         labels = torch.where(valid, view.labels, torch.full_like(view.labels, -1))
         terms["ce"] = cross_entropy_loss(logits, labels)
@@ -49,11 +48,26 @@ def mapping_loss(
     return loss, {k: float(v.detach()) for k, v in terms.items()}
 
 
+def make_adam(groups: list[dict], device: torch.device) -> torch.optim.Optimizer:
+    """Adam over ``groups``: :class:`~sgtool.slam.fused.FusedAdam` (one native call per step)
+    on CPU, torch's fused Adam on CUDA (never the native kernels on CUDA tensors)."""
+    if device.type == "cpu":
+        return FusedAdam(groups)
+    return torch.optim.Adam(groups, fused=device.type == "cuda")
+
+
 class Mapper:
-    def __init__(self, cfg: MappingConfig, camera: Camera, renderer: Renderer):
+    def __init__(
+        self,
+        cfg: MappingConfig,
+        camera: Camera,
+        renderer: Renderer,
+        timer: PhaseTimer | None = None,
+    ):
         self.cfg = cfg
         self.camera = camera
         self.renderer = renderer
+        self.timer = timer or PhaseTimer()  # map_* phases (the pipeline shares its own)
 
     def optimize(
         self,
@@ -68,17 +82,19 @@ class Mapper:
         """Run ``iterations`` Adam steps in place on ``gmap`` (and ``classifier``);
         ``lr_means`` overrides the configured learning rate of the centres."""
         cfg = self.cfg
+        tm = self.timer
         if iterations <= 0 or len(gmap) == 0:
             return {"iterations": 0}
-        for v in gmap.params.values():
-            v.requires_grad_(True)
-        lrs = cfg.param_lrs()
-        if lr_means is not None:
-            lrs["means"] = lr_means
-        groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
-        if classifier is not None:
-            groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
-        opt = torch.optim.Adam(groups)
+        with tm("map_optimizer"):
+            for v in gmap.params.values():
+                v.requires_grad_(True)
+            lrs = cfg.param_lrs()
+            if lr_means is not None:
+                lrs["means"] = lr_means
+            groups = [{"params": [gmap.params[k]], "lr": lr} for k, lr in lrs.items()]
+            if classifier is not None:
+                groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
+            opt = make_adam(groups, gmap.device)
         w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
         views = [current] + list(window)
         last: dict[str, float] = {}
@@ -88,15 +104,20 @@ class Mapper:
             else:
                 j = 0
             view = views[j]
-            out = self.renderer.render_map(
-                gmap, self.camera, w2cs[j], features=classifier is not None
-            )
-            loss, last = mapping_loss(out, view, cfg, classifier)
-            if not torch.isfinite(loss):
+            with tm("map_render"):
+                out = self.renderer.render_map(
+                    gmap, self.camera, w2cs[j], features=classifier is not None
+                )
+            with tm("map_loss"):
+                loss, last = mapping_loss(out, view, cfg, classifier)
+                finite = bool(torch.isfinite(loss))
+            if not finite:
                 break
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            with tm("map_backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+            with tm("map_optimizer"):
+                opt.step()
         for k in list(gmap.params):
             gmap.params[k] = gmap.params[k].detach()
         last["iterations"] = iterations

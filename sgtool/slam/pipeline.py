@@ -57,6 +57,7 @@ from sgtool.slam.frames import SlamFrame, check_opened, prepare_frame
 from sgtool.slam.keyframes import Keyframe, select_window
 from sgtool.slam.mapper import Mapper
 from sgtool.slam.state import FrameStats, SlamState
+from sgtool.slam.timing import PhaseTimer
 from sgtool.slam.tracker import Tracker
 from sgtool.slam.trajectory import propagate_corrections, spread
 
@@ -85,7 +86,13 @@ class SlamPipeline:
         sequence_format: recorded in the checkpoint ("replica", "tum", ...).
     """
 
-    def __init__(self, config: SlamConfig, sequence: Sequence, sequence_format: str = ""):
+    def __init__(
+        self,
+        config: SlamConfig,
+        sequence: Sequence,
+        sequence_format: str = "",
+        profile: bool = False,
+    ):
         self.cfg = config
         self.sequence = sequence
         self.sequence_format = sequence_format or getattr(sequence, "format_name", "")
@@ -106,8 +113,10 @@ class SlamPipeline:
             config.seed, self.device, str(sequence.path), config.semantics.seg_model,
             config.semantics.backbone_weights,
         )  # fmt: skip
-        self.tracker = Tracker(config.tracking, self.camera, self.renderer)
-        self.mapper = Mapper(config.mapping, self.camera, self.renderer)
+        # per-phase seconds (metrics.json timing_s); --profile synchronises CUDA per phase
+        self.timer = PhaseTimer(sync=profile and self.device.type == "cuda")
+        self.tracker = Tracker(config.tracking, self.camera, self.renderer, self.timer)
+        self.mapper = Mapper(config.mapping, self.camera, self.renderer, self.timer)
         self.densify = config.densify.strategy()
         self.prune = config.prune.strategy()
         self.state = SlamState(
@@ -195,7 +204,8 @@ class SlamPipeline:
             ref = float(np.median(self.track_losses[-10:])) if len(self.track_losses) >= 3 else None
             guesses = [("velocity", torch.from_numpy(guess))]
             if self.cfg.tracking.odometry != "off":
-                odo = self._odometry_guess(frame, guess, st)
+                with self.timer("odometry"):
+                    odo = self._odometry_guess(frame, guess, st)
                 if odo is not None:
                     guesses.append(("odometry", torch.from_numpy(odo)))
             if len(guesses) == 1:
@@ -245,17 +255,20 @@ class SlamPipeline:
                 st.added, st.removed = self._map(frame, pose, rng, self.cfg.mapping.iterations)
                 st.mapped = True
             if i % self.cfg.keyframes.every == 0:
-                self.keyframes.append(self._keyframe_of(frame, pose))
+                with self.timer("keyframes"):
+                    self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
         bc = self.cfg.ba
         if (
             bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe
             and not st.held_out and not st.track_failed
         ):  # fmt: skip
-            self.ba_frames.append(self._keyframe_of(frame, pose))
+            with self.timer("keyframes"):
+                self.ba_frames.append(self._keyframe_of(frame, pose))
         due = i % bc.every == 0 or (bc.final and i == len(self) - 1)
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
-            self._bundle_adjust()
+            with self.timer("ba"):
+                self._bundle_adjust()
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
         st.seconds = time.perf_counter() - t0
@@ -309,29 +322,35 @@ class SlamPipeline:
             lr_means=mc.first_lr_means,
         )  # fmt: skip
         if self.cfg.prune.enabled:
-            self.prune.step_post_mapping(self.gmap, self.scene_radius)
+            with self.timer("prune"):
+                self.prune.step_post_mapping(self.gmap, self.scene_radius)
 
     def _map(self, frame: SlamFrame, pose: np.ndarray, rng, iterations: int) -> tuple[int, int]:
-        cur = self._keyframe_of(frame, pose)
+        tm = self.timer
+        with tm("keyframes"):
+            cur = self._keyframe_of(frame, pose)
         added = removed = 0
         if self.cfg.densify.enabled:
-            with torch.no_grad():
-                out = self.renderer.render_map(
-                    self.gmap, self.camera, c2w_to_w2c(cur.c2w), features=False
-                )
-            added = self.densify.step_pre_mapping(
-                self.gmap, out.silhouette, out.depth, cur.rgb, cur.depth, cur.feature_target,
-                self.camera, cur.c2w,
-            )  # fmt: skip
+            with tm("densify"):
+                with torch.no_grad():
+                    out = self.renderer.render_map(
+                        self.gmap, self.camera, c2w_to_w2c(cur.c2w), features=False
+                    )
+                added = self.densify.step_pre_mapping(
+                    self.gmap, out.silhouette, out.depth, cur.rgb, cur.depth, cur.feature_target,
+                    self.camera, cur.c2w,
+                )  # fmt: skip
         kc = self.cfg.keyframes
-        sel = select_window(
-            cur.depth, cur.c2w, self.keyframes, self.camera, kc.window, kc.overlap_samples,
-            kc.min_overlap, rng,
-        )  # fmt: skip
+        with tm("keyframes"):
+            sel = select_window(
+                cur.depth, cur.c2w, self.keyframes, self.camera, kc.window, kc.overlap_samples,
+                kc.min_overlap, rng,
+            )  # fmt: skip
         window = [self.keyframes[j] for j in sel]
         self.mapper.optimize(self.gmap, self.classifier, cur, window, iterations, rng)
         if self.cfg.prune.enabled:
-            removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
+            with tm("prune"):
+                removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
         return added, removed
 
     def _bundle_adjust(self) -> None:
@@ -378,16 +397,24 @@ class SlamPipeline:
         frame) the state of the last completed frame is checkpointed before it propagates."""
         every = self.cfg.checkpoint.every
         while self.next_frame < len(self):
+            t0 = time.perf_counter()
             snap = self.state.snapshot()
+            timing_snap = self.timer.state()
+            self.elapsed += time.perf_counter() - t0  # phase "other"
             try:
-                st = self.step(self.load_frame(self.next_frame))
+                t0 = time.perf_counter()
+                frame = self.load_frame(self.next_frame)
+                self._add_io(time.perf_counter() - t0)
+                st = self.step(frame)
             except KeyboardInterrupt:
                 self.state.restore(snap)
+                self.timer.load(timing_snap)
                 if run_dir is not None:
                     self.save_checkpoint(run_dir)
                 raise
             except SgtoolError:  # e.g. a corrupt frame: keep the frames done for --resume
                 self.state.restore(snap)
+                self.timer.load(timing_snap)
                 if run_dir is not None and self.next_frame > 0:
                     self.save_checkpoint(run_dir)
                 raise
@@ -397,6 +424,15 @@ class SlamPipeline:
                 self.save_checkpoint(run_dir)
         if run_dir is not None:
             self.save_checkpoint(run_dir)
+
+    def _add_io(self, seconds: float) -> None:
+        """Reading frames and writing checkpoints count in ``seconds`` (phase ``io``)."""
+        self.timer.add("io", seconds)
+        self.elapsed += seconds
+
+    def timing(self) -> dict[str, float]:
+        """Seconds per phase (:data:`sgtool.slam.timing.PHASES`), adding up to ``elapsed``."""
+        return self.timer.table(self.elapsed)
 
     # checkpoints --------------------------------------------------------------------------
     def checkpoint(self) -> Checkpoint:
@@ -440,6 +476,7 @@ class SlamPipeline:
                 self.cfg.semantics.source,
                 self.semantics.prototypes,
                 self.cfg.seed,
+                self.timer.state(),
             ),  # fmt: skip
         )
 
@@ -450,7 +487,10 @@ class SlamPipeline:
     def save_checkpoint(self, run_dir: Path) -> Path:
         from sgtool.run_folder import save_checkpoint
 
-        return save_checkpoint(Path(run_dir), self.checkpoint())
+        t0 = time.perf_counter()
+        path = save_checkpoint(Path(run_dir), self.checkpoint())
+        self._add_io(time.perf_counter() - t0)
+        return path
 
     def load_checkpoint(self, ck: Checkpoint | dict[str, Any]) -> None:
         """Restore the state saved by :meth:`checkpoint` (a :class:`Checkpoint` or its dict;
@@ -464,6 +504,7 @@ class SlamPipeline:
             if st.classifier is not None and ck.classifier is not None:
                 st.classifier.load_state_dict(ck.classifier)
             st.restore_record(rec, ck.c2w, ck.timestamps)
+            self.timer.load(rec.timing_s)
             st.next_frame = ck.next_frame
             st.keyframes = []
             for j, idx in enumerate(ck.keyframes):

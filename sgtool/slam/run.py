@@ -86,6 +86,7 @@ def run_slam(
     on_start: Callable[[Any], None] | None = None,
     on_frame: Callable[[Any, Any], None] | None = None,
     notify: Callable[[str], None] | None = None,
+    profile: bool = False,
 ) -> tuple[Path, dict[str, Any] | None]:
     """Open the sequence, run the pipeline, write the run folder.
 
@@ -102,6 +103,8 @@ def run_slam(
         on_start: ``on_start(pipeline)`` once before the first frame is processed.
         on_frame: ``on_frame(pipeline, frame_stats)`` after every frame (progress, viewer).
         notify: receives one-line notes and warnings for the user (default: the log).
+        profile: synchronise CUDA at every phase boundary so ``timing_s`` is exact there
+            (``metrics.json`` has ``timing_s`` either way).
 
     Returns:
         (run folder, public metrics of metrics.json); metrics is None when ``resume`` finds
@@ -131,7 +134,9 @@ def run_slam(
     out = Path(out)
     if not resume:
         check_new_run_folder(out)
-    pipe = SlamPipeline(cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""))
+    pipe = SlamPipeline(
+        cfg, seq, sequence_format=fmt or getattr(seq, "format_name", ""), profile=profile
+    )
     if checkpoint is not None:
         if checkpoint.get("sequence", {}).get("path") not in (None, str(seq.path)):
             say(f"note: resuming a run made on {checkpoint['sequence']['path']} with {seq.path}")

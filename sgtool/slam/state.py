@@ -96,8 +96,17 @@ class SlamState:
             setattr(self, f.name, getattr(snap, f.name))
         self.classifier = clf
 
-    def record(self, holdout: list[int], backend: str, semantics: str, prototypes, seed: int):
-        """The checkpoint's ``extra`` for this state (:class:`~sgtool.run_folder.SlamRecord`)."""
+    def record(
+        self,
+        holdout: list[int],
+        backend: str,
+        semantics: str,
+        prototypes,
+        seed: int,
+        timing_s: dict[str, float] | None = None,
+    ):
+        """The checkpoint's ``extra`` for this state (:class:`~sgtool.run_folder.SlamRecord`);
+        ``timing_s`` is the pipeline's per-phase seconds so far."""
         return SlamRecord(
             holdout=[i for i in holdout if i < len(self.poses)],
             frame_stats=[vars(s).copy() for s in self.stats],
@@ -106,6 +115,7 @@ class SlamState:
             scene_radius=self.scene_radius,
             ba_seconds=self.ba_seconds,
             elapsed_s=self.elapsed,
+            timing_s=dict(timing_s or {}),
             initialised=self.initialised,
             backend=backend,
             semantics=semantics,
