@@ -74,9 +74,15 @@ class TrackingConfig:
     max_jump_deg: float = 20.0  # rotation farther than this from the guess = failure
     explode_factor: float = 20.0  # loss above this x the running median = failure
     use_gt_first_pose: bool = True  # anchor frame 0 at its ground-truth pose when known
-    odometry: str = "off"  # second initial guess: "off" or "previous" (Open3D RGB-D odometry
-    # of the frame against the last well-tracked frame, at the SLAM resolution)
-    odometry_method: str = "point_to_plane"  # hybrid | point_to_plane | intensity
+    odometry: str = "off"  # more initial guesses from Open3D RGB-D odometry at the SLAM
+    # resolution: "off", "previous" (against the last well-tracked frame), "model" (against
+    # the map rendered at the constant-velocity guess) or "both"
+    odometry_method: list[str] = field(default_factory=lambda: ["point_to_plane"])  # one
+    # guess per method (hybrid | point_to_plane | intensity); the rendered loss picks
+    odometry_downscale: float = 0.0  # odometry images: the source scaled by this (same
+    # crop and depth cut); 0 = the SLAM resolution
+    start: str = "lowest_loss"  # lowest_loss: start from the guess with the lowest rendered
+    # loss; odometry: from the odometry guesses in order, constant velocity only as the retry
     odometry_min_fitness: float = 0.3  # odometry with fewer matched pixels is not a guess
     backtrack: float = 0.0  # a step that raises the loss is undone and the learning rates
     # multiplied by this (0 = off: plain Adam with the exponential decay)
@@ -359,6 +365,10 @@ def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
     raise ConfigError(f"{source}: {key} = {value!r} is not a valid {tname}; fix the value")
 
 
+def _odometry_methods_ok(names: list[str]) -> bool:
+    return bool(names) and all(m in ("hybrid", "point_to_plane", "intensity") for m in names)
+
+
 def validate(cfg: SlamConfig) -> None:
     """Range checks that a type check cannot do."""
     from sgtool.render import BACKENDS
@@ -372,12 +382,18 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
         (cfg.tracking.no_velocity_passes >= 1, "tracking.no_velocity_passes must be >= 1"),
         (
-            cfg.tracking.odometry in ("off", "previous"),
-            "tracking.odometry must be off or previous",
+            cfg.tracking.odometry in ("off", "previous", "model", "both"),
+            "tracking.odometry must be off, previous, model or both",
         ),
         (
-            cfg.tracking.odometry_method in ("hybrid", "point_to_plane", "intensity"),
-            "tracking.odometry_method must be hybrid, point_to_plane or intensity",
+            _odometry_methods_ok(cfg.tracking.odometry_method),
+            "tracking.odometry_method must list hybrid, point_to_plane or intensity (e.g. "
+            "point_to_plane,hybrid)",
+        ),
+        (cfg.tracking.odometry_downscale >= 0, "tracking.odometry_downscale must be >= 0"),
+        (
+            cfg.tracking.start in ("lowest_loss", "odometry"),
+            "tracking.start must be lowest_loss or odometry",
         ),
         (0.0 <= cfg.tracking.backtrack < 1.0, "tracking.backtrack must be in [0, 1)"),
         (cfg.tracking.converge_patience >= 0, "tracking.converge_patience must be >= 0"),

@@ -27,6 +27,7 @@ resumed from a checkpoint repeats the uninterrupted run exactly on CPU.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -143,7 +144,11 @@ class SlamPipeline:
         self.ba_seconds = 0.0
         self.elapsed = 0.0
         self.next_frame = 0
-        self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry cache
+        self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
+        self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
+        od = config.tracking.odometry_downscale  # intrinsics of the odometry images:
+        odc = dataclasses.replace(d, downscale=od)
+        self.odometry_camera = slam_camera(sequence.camera, odc) if od else self.camera
 
     # frames -----------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -219,17 +224,22 @@ class SlamPipeline:
         else:
             ref = float(np.median(self.track_losses[-10:])) if len(self.track_losses) >= 3 else None
             guesses = [("velocity", torch.from_numpy(guess))]
+            fitness: dict[str, float] = {}  # odometry guess name -> matched share
             if self.cfg.tracking.odometry != "off":
-                odo = self._odometry_guess(frame, guess, st)
-                if odo is not None:
-                    guesses.append(("odometry", torch.from_numpy(odo)))
+                odo, fitness = self._odometry_guesses(frame, guess)
+                guesses += [(name, torch.from_numpy(c2w)) for name, c2w in odo]
             if len(guesses) == 1:
                 res = self.tracker.track(
                     self.gmap, frame.rgb, frame.depth, guesses[0][1], reference_loss=ref
                 )
                 res.start = "velocity"
             else:
-                res = self.tracker.track_from(self.gmap, frame.rgb, frame.depth, guesses, ref)
+                if self.cfg.tracking.start == "odometry":  # odometry first, velocity the retry
+                    guesses = guesses[1:] + guesses[:1]
+                res = self.tracker.track_from(
+                    self.gmap, frame.rgb, frame.depth, guesses, ref,
+                    by_loss=self.cfg.tracking.start == "lowest_loss",
+                )  # fmt: skip
             passes = self.cfg.tracking.no_velocity_passes if len(self.poses) < 2 else 1
             for _ in range(passes - 1):  # the static guess may be far: re-pick the pixels
                 if res.failed:
@@ -243,6 +253,8 @@ class SlamPipeline:
             st.track_loss, st.track_initial_loss = res.loss, res.initial_loss
             st.track_start, st.track_iterations = res.start, res.iterations
             st.track_inlier_share = res.inlier_share
+            if fitness:  # of the odometry the track started from, else of the first method
+                st.odometry_fitness = fitness.get(res.start, next(iter(fitness.values())))
             if res.failed:
                 st.track_reason = res.reason if len(guesses) == 1 else res.first_reason
                 if len(guesses) > 1 and res.reason != st.track_reason:
@@ -259,8 +271,8 @@ class SlamPipeline:
                     log.info(msg)
                 self.track_losses.append(res.loss)
             pose = res.c2w.cpu().numpy().astype(np.float64)
-        if self.cfg.tracking.odometry != "off" and not bad and not st.track_failed:
-            self._odo_ref = (i, frame.rgb.cpu().numpy(), frame.depth.cpu().numpy())
+        if self.cfg.tracking.odometry in ("previous", "both") and not bad and not st.track_failed:
+            self._odo_ref = (i, *self._odometry_images(frame))
         self.poses.append(pose)
         self.timestamps.append(frame.timestamp)
         self.gt_poses.append(frame.gt_c2w)
@@ -288,32 +300,79 @@ class SlamPipeline:
         self.stats.append(st)
         return st
 
-    def _odometry_guess(
-        self, frame: SlamFrame, guess: np.ndarray, st: FrameStats
-    ) -> np.ndarray | None:
-        """[4, 4] c2w from Open3D RGB-D odometry of ``frame`` against the last frame that was
-        tracked (or initialised) without failure, started at the constant-velocity ``guess``;
-        None when the odometry fails or matches fewer than ``odometry_min_fitness`` pixels."""
+    def _odometry_guesses(
+        self, frame: SlamFrame, guess: np.ndarray
+    ) -> tuple[list[tuple[str, np.ndarray]], dict[str, float]]:
+        """Initial guesses from Open3D RGB-D odometry of ``frame``, one per method of
+        ``tracking.odometry_method`` (a list: methods suit different scenes, and the
+        rendered loss picks among the guesses) and per reference of ``tracking.odometry``:
+
+        - ``previous``: against the last frame tracked (or initialised) without failure,
+          started at the constant-velocity ``guess``;
+        - ``model``: against the map rendered at ``guess`` (colour, depth / silhouette where
+          the silhouette > 0.9), frame-to-model, as KinectFusion's ICP;
+        - ``both``: each of the two.
+
+        Returns ``[(name, [4, 4] c2w)]`` for the odometries that converged with at least
+        ``odometry_min_fitness`` matched pixels, and every odometry's matched share by name.
+        Names: ``odometry`` for one method against the previous frame; otherwise
+        ``odometry`` + ``:<method>`` when several methods, + ``@model`` against the map."""
         from sgtool.slam.odometry import rgbd_odometry
 
-        good = [s.index for s in self.stats if not (s.skipped or s.track_failed)]
-        if not good:
-            return None
-        j = good[-1]
-        if self._odo_ref is None or self._odo_ref[0] != j:
-            ref = self.load_frame(j)
-            self._odo_ref = (j, ref.rgb.cpu().numpy(), ref.depth.cpu().numpy())
-        _, ref_rgb, ref_depth = self._odo_ref
         tc = self.cfg.tracking
-        res = rgbd_odometry(
-            frame.rgb.cpu().numpy(), frame.depth.cpu().numpy(), ref_rgb, ref_depth,
-            self.camera, init=np.linalg.inv(self.poses[j]) @ guess,
-            depth_max_m=float(frame.depth.max()) + 0.01, method=tc.odometry_method,
-        )  # fmt: skip
-        st.odometry_fitness = res.fitness
-        if not res.ok or res.fitness < tc.odometry_min_fitness:
-            return None
-        return self.poses[j] @ res.source_to_target
+        methods = list(tc.odometry_method)
+        refs = []  # (suffix, rgb, depth, c2w of the reference camera)
+        if tc.odometry in ("previous", "both"):
+            good = [s.index for s in self.stats if not (s.skipped or s.track_failed)]
+            if good:
+                j = good[-1]
+                if self._odo_ref is None or self._odo_ref[0] != j:
+                    self._odo_ref = (j, *self._odometry_images(self.load_frame(j)))
+                cur = self._odometry_images(frame)
+                refs.append(("", *cur, *self._odo_ref[1:], self.poses[j], self.odometry_camera))
+        if tc.odometry in ("model", "both"):  # the map renders at the SLAM resolution
+            cur = (frame.rgb.cpu().numpy(), frame.depth.cpu().numpy())
+            refs.append(("@model", *cur, *self._model_view(guess), guess, self.camera))
+        out, fitness = [], {}
+        for suffix, rgb, depth, ref_rgb, ref_depth, ref_c2w, cam in refs:
+            for m in methods:
+                name = "odometry" + (f":{m}" if len(methods) > 1 else "") + suffix
+                res = rgbd_odometry(
+                    rgb, depth, ref_rgb, ref_depth, cam, init=np.linalg.inv(ref_c2w) @ guess,
+                    depth_max_m=float(depth.max()) + 0.01, method=m,
+                )  # fmt: skip
+                fitness[name] = res.fitness
+                if res.ok and res.fitness >= tc.odometry_min_fitness:
+                    out.append((name, ref_c2w @ res.source_to_target))
+        return out, fitness
+
+    def _odometry_images(self, frame: SlamFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Colour [h, w, 3] and depth [h, w] of ``frame`` at the odometry resolution: the SLAM
+        frame itself, or with ``tracking.odometry_downscale`` > 0 the source frame prepared
+        at that scale (same crop and depth cut), cached for the current frame."""
+        d = self.cfg.tracking.odometry_downscale
+        if not d or d == self.cfg.data.downscale:
+            return frame.rgb.cpu().numpy(), frame.depth.cpu().numpy()
+        if self._odo_cur is None or self._odo_cur[0] != frame.index:
+            dc = dataclasses.replace(self.cfg.data, downscale=d)
+            raw = self.sequence[self.source_ids[frame.index]]
+            f = prepare_frame(raw, frame.index, self.sequence.camera, dc, torch.device("cpu"))
+            self._odo_cur = (frame.index, f.rgb.numpy(), f.depth.numpy())
+        return self._odo_cur[1], self._odo_cur[2]
+
+    def _model_view(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The map rendered at ``c2w``: colour [H, W, 3] float32 and depth [H, W] metres
+        (rendered depth / silhouette where the silhouette > 0.9, else 0)."""
+        with torch.no_grad():
+            means, radii, colors, opacity, _ = self.gmap.render_inputs()
+            w2c = torch.from_numpy(np.linalg.inv(c2w)).float().to(self.device)
+            out = render(
+                means, radii, colors, opacity, None, self.camera, w2c, backend=self.backend,
+                near=self.cfg.render.near,
+            )  # fmt: skip
+            sil = out.silhouette
+            depth = torch.where(sil > 0.9, out.depth / sil.clamp_min(1e-6), 0.0)
+        return out.rgb.clamp(0, 1).cpu().numpy(), depth.cpu().numpy().astype(np.float32)
 
     def _initialise(self, frame: SlamFrame, pose: np.ndarray) -> None:
         labels, feat = self._targets(frame)

@@ -203,10 +203,13 @@ class Tracker:
         depth: Tensor,  # [H, W] metres
         guesses: list[tuple[str, Tensor]],  # (name, [4, 4] float64 c2w), first = default
         reference_loss: float | None = None,
+        by_loss: bool = True,  # False: try the guesses in the given order
     ) -> TrackResult:
         """Track from the guess with the lowest rendered loss; on failure retry from the
         others (in order of their loss). The returned result is the first success or, when
-        every start failed, the last failure (``c2w`` = the best-loss guess).
+        every start failed, the last failure (``c2w`` = the best-loss guess). With
+        ``by_loss`` False the guesses are tried in the given order (no loss renders) and a
+        result that failed everywhere keeps the first guess.
 
         A guess closer than 1 mm and 0.05 deg to an earlier one counts as the same start."""
         starts: list[tuple[float, int, str, Tensor]] = []
@@ -214,7 +217,8 @@ class Tracker:
             c2w = c2w.double()
             if any(_close(c2w, s[3]) for s in starts):
                 continue
-            starts.append((self.initial_loss(gmap, rgb, depth, c2w), k, name, c2w))
+            loss = self.initial_loss(gmap, rgb, depth, c2w) if by_loss else 0.0
+            starts.append((loss, k, name, c2w))
         starts.sort(key=lambda s: (s[0], s[1]))
         first: TrackResult | None = None
         res = None

@@ -200,3 +200,74 @@ def test_odometry_guess_is_bitwise_repeatable_and_accurate():
     gt = np.linalg.inv(a.c2w) @ b.c2w  # source (frame 1) to target (frame 0) camera
     err = np.linalg.inv(gt) @ runs[0].source_to_target
     assert np.linalg.norm(err[:3, 3]) < 0.001 and rotation_angle_deg(err, np.eye(4)) < 0.05
+
+
+@pytest.mark.slow
+def test_odometry_guesses_per_method_and_reference_land_near_the_pose():
+    """``tracking.odometry=both`` with two methods gives four guesses (previous frame and the
+    map rendered at the constant-velocity guess, each point-to-plane and hybrid); each lands
+    within 3 mm / 0.2 deg of the true pose from a guess 2 cm / 2 deg off."""
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    c2w0 = orbit_trajectory(build_room(5).size, 1, 5)[0]
+    c2w1 = _moved(c2w0, 0.01, 1.0)
+    c2w2 = _moved(c2w1, 0.02, 2.0)
+    seq = RoomSequence([c2w0, c2w1, c2w2], 160, 120)
+    extra = ["tracking.odometry=both", "tracking.odometry_method=point_to_plane,hybrid"]
+    p = SlamPipeline(load_config(None, ROBUST + extra), seq)
+    for i in range(2):
+        p.step(p.load_frame(i))
+    frame = p.load_frame(2)
+    guess = p.guess_pose(2)  # constant velocity: 1 cm / 1 deg short of frame 2
+    assert 0.005 < np.linalg.norm(guess[:3, 3] - c2w2[:3, 3]) < 0.02
+    guesses, fitness = p._odometry_guesses(frame, guess)
+    names = ["odometry:point_to_plane", "odometry:hybrid"]
+    names += [n + "@model" for n in names]
+    assert [n for n, _ in guesses] == names and sorted(fitness) == sorted(names)
+    for name, c2w in guesses:
+        err_m = float(np.linalg.norm(c2w[:3, 3] - c2w2[:3, 3]))
+        assert err_m < 0.003 and rotation_angle_deg(c2w, c2w2) < 0.2, (name, err_m)
+        assert 0.3 < fitness[name] <= 1.0, (name, fitness[name])
+    st = p.step(frame)
+    assert st.track_start in names + ["velocity"] and not st.track_failed
+    assert st.odometry_fitness == fitness.get(st.track_start, fitness[names[0]])
+
+
+def test_odometry_settings_are_checked():
+    from sgtool.errors import ConfigError
+
+    assert load_config(None, ["tracking.odometry_method=point_to_plane, hybrid"])
+    with pytest.raises(ConfigError, match="point_to_plane,hybrid"):
+        load_config(None, ["tracking.odometry_method=point_to_plane,icp"])
+    with pytest.raises(ConfigError, match="off, previous, model or both"):
+        load_config(None, ["tracking.odometry=keyframes"])
+
+
+@pytest.mark.slow
+def test_odometry_at_its_own_resolution_is_the_first_start():
+    """``tracking.odometry_downscale`` runs the odometry on the source frames at that scale
+    (here 160x120 while SLAM runs at 80x60); ``tracking.start=odometry`` starts from it
+    without comparing rendered losses, and with no tracking iterations the pose is the
+    odometry's own."""
+    from sgtool.slam.odometry import rgbd_odometry
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    c2w0 = orbit_trajectory(build_room(5).size, 1, 5)[0]
+    seq = RoomSequence([c2w0, _moved(c2w0, 0.02, 2.0)], 160, 120)
+    extra = ["data.downscale=0.5", "tracking.odometry_downscale=1.0", "tracking.start=odometry"]
+    p = SlamPipeline(load_config(None, ROBUST + extra + ["tracking.iterations=0"]), seq)
+    assert (p.camera.width, p.camera.height) == (80, 60)
+    assert (p.odometry_camera.width, p.odometry_camera.height) == (160, 120)
+    p.run()
+    st = p.stats[1]
+    assert st.track_start == "odometry" and st.track_iterations == 0 and not st.track_failed
+    err_m, err_deg = _pose_error(p, 1)
+    assert err_m < 0.002 and err_deg < 0.1, (err_m, err_deg)
+    a, b = seq[0], seq[1]
+    direct = rgbd_odometry(
+        b.rgb, b.depth_m, a.rgb, a.depth_m, seq.camera, depth_max_m=float(b.depth_m.max()) + 0.01,
+        method="point_to_plane",
+    )  # fmt: skip
+    np.testing.assert_allclose(p.poses[1], c2w0 @ direct.source_to_target, atol=1e-6)
