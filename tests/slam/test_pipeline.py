@@ -95,10 +95,20 @@ ROBUST_RESUME = [  # odometry guess (its reference frame is reloaded on resume),
     "tracking.min_inlier_share=0.3",
 ]
 
+ODOMETRY_RESUME = [  # odometry images at their own size (both cached), the map as reference
+    "tracking.odometry=both",
+    "tracking.odometry_method=point_to_plane,hybrid",
+    "tracking.odometry_downscale=2.0",
+    "tracking.start=odometry",
+    "tracking.iterations=3",
+]
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "extra", [[], BA_RESUME, ROBUST_RESUME], ids=["no-ba", "ba", "robust-tracking"]
+    "extra",
+    [[], BA_RESUME, ROBUST_RESUME, ODOMETRY_RESUME],
+    ids=["no-ba", "ba", "robust-tracking", "odometry-first"],
 )
 def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread, extra):
     # with BA the checkpoint at frame 3 also holds the kept non-keyframe frame 1, which the
