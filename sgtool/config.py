@@ -52,7 +52,8 @@ RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
 
 # string choices (``typing.get_args`` lists them; :func:`validate` checks them) ------------
 BackendName = Literal["auto", "reference", "native", "gsplat", "dense"]
-OdometryMode = Literal["off", "previous"]
+OdometryMode = Literal["off", "previous", "model", "both"]
+TrackingStart = Literal["lowest_loss", "odometry"]
 OdometryMethod = Literal["hybrid", "point_to_plane", "intensity"]
 SemanticsSource = Literal["gt", "none", "net"]
 BASelection = Literal["covisible", "recent"]
@@ -103,9 +104,16 @@ class TrackingConfig:
     max_jump_deg: float = 20.0  # rotation farther than this from the guess = failure
     explode_factor: float = 20.0  # loss above this x the running median = failure
     use_gt_first_pose: bool = True  # anchor frame 0 at its ground-truth pose when known
-    odometry: OdometryMode = "off"  # second initial guess: "off" or "previous" (Open3D
-    # RGB-D odometry of the frame against the last well-tracked frame, at the SLAM resolution)
-    odometry_method: OdometryMethod = "point_to_plane"  # hybrid | point_to_plane | intensity
+    odometry: OdometryMode = "off"  # more initial guesses from Open3D RGB-D odometry at the
+    # SLAM resolution: "off", "previous" (against the last well-tracked frame), "model"
+    # (against the map rendered at the constant-velocity guess) or "both"
+    odometry_method: list[str] = field(default_factory=lambda: ["point_to_plane"])  # one
+    # guess per method (hybrid | point_to_plane | intensity); the rendered loss picks
+    odometry_downscale: float = 0.0  # odometry images: the source scaled by this (same
+    # crop and depth cut); 0 = the SLAM resolution
+    start: TrackingStart = "lowest_loss"  # lowest_loss: start from the guess with the lowest
+    # rendered loss; odometry: from the odometry guesses in order, constant velocity only as
+    # the retry
     odometry_min_fitness: float = 0.3  # odometry with fewer matched pixels is not a guess
     backtrack: float = 0.0  # a step that raises the loss is undone and the learning rates
     # multiplied by this (0 = off: plain Adam with the exponential decay)
@@ -432,6 +440,10 @@ def _choices(hint: Any) -> str:
     return ", ".join(names[:-1]) + f" or {names[-1]}" if len(names) > 1 else names[0]
 
 
+def _odometry_methods_ok(names: list[str]) -> bool:
+    return bool(names) and all(m in typing.get_args(OdometryMethod) for m in names)
+
+
 def validate(cfg: SlamConfig) -> None:
     """Choices of the ``Literal`` fields and range checks that a type check cannot do."""
     backends = typing.get_args(BackendName)
@@ -450,8 +462,14 @@ def validate(cfg: SlamConfig) -> None:
             f"tracking.odometry must be {_choices(OdometryMode)}",
         ),
         (
-            cfg.tracking.odometry_method in typing.get_args(OdometryMethod),
-            f"tracking.odometry_method must be {_choices(OdometryMethod)}",
+            _odometry_methods_ok(cfg.tracking.odometry_method),
+            f"tracking.odometry_method must list {_choices(OdometryMethod)} (e.g. "
+            "point_to_plane,hybrid)",
+        ),
+        (cfg.tracking.odometry_downscale >= 0, "tracking.odometry_downscale must be >= 0"),
+        (
+            cfg.tracking.start in typing.get_args(TrackingStart),
+            f"tracking.start must be {_choices(TrackingStart)}",
         ),
         (0.0 <= cfg.tracking.backtrack < 1.0, "tracking.backtrack must be in [0, 1)"),
         (cfg.tracking.converge_patience >= 0, "tracking.converge_patience must be >= 0"),

@@ -200,3 +200,82 @@ def test_odometry_guess_is_bitwise_repeatable_and_accurate():
     gt = np.linalg.inv(a.c2w) @ b.c2w  # source (frame 1) to target (frame 0) camera
     err = np.linalg.inv(gt) @ runs[0].source_to_target
     assert np.linalg.norm(err[:3, 3]) < 0.001 and rotation_angle_deg(err, np.eye(4)) < 0.05
+
+
+@pytest.mark.slow
+def test_odometry_guesses_per_method_and_reference():
+    """``tracking.odometry=both`` with two methods gives four guesses: the previous frame and
+    the map rendered at the constant-velocity guess, each point-to-plane and hybrid. Frame 1
+    is placed by its odometry alone (no refinement), so the map is right; from a guess 1 cm /
+    1 deg short of frame 2, point-to-plane against frame 1 lands within 1 mm (measured 0.2 mm),
+    the other three closer than 0.7 x the guess's error (measured 4-6 mm of 10 mm: the
+    five-step map at 160x120 renders a compositing-biased depth)."""
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    c2w0 = orbit_trajectory(build_room(5).size, 1, 5)[0]
+    c2w1 = _moved(c2w0, 0.01, 1.0)
+    c2w2 = _moved(c2w1, 0.02, 2.0)
+    seq = RoomSequence([c2w0, c2w1, c2w2], 160, 120)
+    extra = ["tracking.odometry=both", "tracking.odometry_method=point_to_plane,hybrid"]
+    extra += ["tracking.iterations=0", "tracking.start=odometry"]
+    p = SlamPipeline(load_config(None, ROBUST + extra), seq)
+    for i in range(2):
+        p.step(p.load_frame(i))
+    assert p.stats[1].track_start == "odometry:point_to_plane"
+    assert _pose_error(p, 1)[0] < 0.001
+    frame = p.load_frame(2)
+    guess = p.guess_pose(2)  # constant velocity: 1 cm / 1 deg short of frame 2
+    guess_err = float(np.linalg.norm(guess[:3, 3] - c2w2[:3, 3]))
+    assert 0.005 < guess_err < 0.02
+    guesses, fitness = p._odometry_guesses(frame, guess)
+    names = ["odometry:point_to_plane", "odometry:hybrid"]
+    names += [n + "@model" for n in names]
+    assert [n for n, _ in guesses] == names and sorted(fitness) == sorted(names)
+    errs = {n: float(np.linalg.norm(c[:3, 3] - c2w2[:3, 3])) for n, c in guesses}
+    assert errs["odometry:point_to_plane"] < 0.001, errs
+    assert rotation_angle_deg(guesses[0][1], c2w2) < 0.05
+    assert all(e < 0.7 * guess_err for e in errs.values()), (errs, guess_err)
+    assert all(0.5 < f <= 1.0 for f in fitness.values()), fitness
+    st = p.step(frame)
+    assert st.track_start == "odometry:point_to_plane" and not st.track_failed
+    assert st.odometry_fitness == fitness["odometry:point_to_plane"]
+
+
+def test_odometry_settings_are_checked():
+    from sgtool.errors import ConfigError
+
+    assert load_config(None, ["tracking.odometry_method=point_to_plane, hybrid"])
+    with pytest.raises(ConfigError, match="point_to_plane,hybrid"):
+        load_config(None, ["tracking.odometry_method=point_to_plane,icp"])
+    with pytest.raises(ConfigError, match="off, previous, model or both"):
+        load_config(None, ["tracking.odometry=keyframes"])
+
+
+@pytest.mark.slow
+def test_odometry_at_its_own_resolution_is_the_first_start():
+    """``tracking.odometry_downscale`` runs the odometry on the source frames at that scale
+    (here 160x120 while SLAM runs at 80x60); ``tracking.start=odometry`` starts from it
+    without comparing rendered losses, and with no tracking iterations the pose is the
+    odometry's own."""
+    from sgtool.slam.odometry import rgbd_odometry
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    c2w0 = orbit_trajectory(build_room(5).size, 1, 5)[0]
+    seq = RoomSequence([c2w0, _moved(c2w0, 0.02, 2.0)], 160, 120)
+    extra = ["data.downscale=0.5", "tracking.odometry_downscale=1.0", "tracking.start=odometry"]
+    p = SlamPipeline(load_config(None, ROBUST + extra + ["tracking.iterations=0"]), seq)
+    assert (p.camera.width, p.camera.height) == (80, 60)
+    assert (p.odometry_camera.width, p.odometry_camera.height) == (160, 120)
+    p.run()
+    st = p.stats[1]
+    assert st.track_start == "odometry" and st.track_iterations == 0 and not st.track_failed
+    err_m, err_deg = _pose_error(p, 1)
+    assert err_m < 0.002 and err_deg < 0.1, (err_m, err_deg)
+    a, b = seq[0], seq[1]
+    direct = rgbd_odometry(
+        b.rgb, b.depth_m, a.rgb, a.depth_m, seq.camera, depth_max_m=float(b.depth_m.max()) + 0.01,
+        method="point_to_plane",
+    )  # fmt: skip
+    np.testing.assert_allclose(p.poses[1], c2w0 @ direct.source_to_target, atol=1e-6)
