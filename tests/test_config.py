@@ -127,7 +127,7 @@ def test_choice_fields_are_literals_checked_by_validate():
     hints = typing.get_type_hints(BAConfig)
     assert typing.get_args(hints["selection"]) == ("covisible", "recent")
     for key, value, msg in [
-        ("tracking.odometry", "always", "tracking.odometry must be off or previous"),
+        ("tracking.odometry", "always", "tracking.odometry must be off, previous, model or both"),
         ("tracking.odometry_method", "icp", "hybrid, point_to_plane or intensity"),
         ("semantics.source", "labels", "semantics.source must be gt, none or net"),
         ("ba.selection", "newest", "ba.selection = 'newest'; use covisible or recent"),

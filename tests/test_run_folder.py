@@ -97,7 +97,8 @@ def test_typed_checkpoint_round_trip_and_old_extra():
     extra = {
         "holdout": [2], "frame_stats": [{"index": 0}, {"index": 1, "skipped": True}, {"index": 2}],
         "track_losses": [0.5], "gt_c2w": gt, "scene_radius": 1.5, "ba_seconds": 0.25,
-        "elapsed_s": 3.0, "initialised": True, "backend": "native", "semantics": "gt",
+        "elapsed_s": 3.0, "timing_s": {"io": 0.5}, "initialised": True, "backend": "native",
+        "semantics": "gt",
         "prototypes": torch.eye(3), "rng": {"seed": 4}, "keyframe_c2w": [torch.eye(4)],
         "ba_frames": [1],
     }  # fmt: skip

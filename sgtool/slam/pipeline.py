@@ -341,17 +341,38 @@ class SlamPipeline:
         if not d or d == self.cfg.data.downscale:
             return frame.rgb.cpu().numpy(), frame.depth.cpu().numpy()
         if self._odo_cur is None or self._odo_cur[0] != frame.index:
-            if self._odo_sequence is None:  # the same frames, resized at the odometry scale
+            if self._odo_sequence is None and Path(self.sequence.path).is_dir():
+                # a dataset on disk: the same frames, resized from the source at that scale
                 from sgtool.slam.frames import open_slam_sequence
 
                 dc = dataclasses.replace(self.cfg.data, downscale=d)
                 fmt = self.sequence_format or None
                 self._odo_sequence = open_slam_sequence(self.sequence.path, fmt, dc)
                 self.odometry_camera = self._odo_sequence.camera
-            raw = self._odo_sequence[frame.index]
+            if self._odo_sequence is not None:
+                raw = self._odo_sequence[frame.index]
+            else:  # an in-memory sequence (opened at scale 1): resize its own frames
+                raw = self._resized_source_frame(frame.index, d)
             f = prepare_frame(raw, frame.index, "cpu", self.cfg.data.depth_max_m)
             self._odo_cur = (frame.index, f.rgb.numpy(), f.depth.numpy())
         return self._odo_cur[1], self._odo_cur[2]
+
+    def _resized_source_frame(self, i: int, scale: float):
+        """Frame ``i`` of an in-memory sequence resized by ``scale`` with the data layer's
+        resize rules (colour area, depth block mean, labels nearest); sets the odometry
+        camera. Only for sequences that :func:`check_opened` accepted at downscale 1."""
+        from sgtool.data.resize import area_resize, downscale_depth
+
+        cam = self.sequence.camera.scaled(scale)
+        self.odometry_camera = cam
+        fr = self.sequence[i]
+        return dataclasses.replace(
+            fr,
+            rgb=area_resize(fr.rgb, cam.width, cam.height),
+            depth_m=downscale_depth(fr.depth_m, cam.width, cam.height),
+            labels=None,
+            eval_labels=None,
+        )
 
     def _model_view(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The map rendered at ``c2w``: colour [H, W, 3] float32 and depth [H, W] metres
