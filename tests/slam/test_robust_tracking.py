@@ -233,10 +233,10 @@ def test_odometry_guesses_per_method_and_reference():
     is placed by its odometry alone (no refinement), so the map is right; from a guess 1 cm /
     1 deg short of frame 2, point-to-plane against frame 1 lands within 1 mm (measured 0.2 mm),
     the other three within 0.9 x the guess's error (hybrid 4.0 mm, point-to-plane@model
-    6.1 mm; hybrid@model 6.0 mm on the issue-13b branch, 8.3 mm after the merge with the
-    structure and speed branches, 8.7 mm with the fused kernels: the five-step map at 160x120
-    renders a compositing-biased depth, and the map-referenced hybrid guess, which also uses
-    the map's colour, is the weak one; which merged change moved it is not yet known)."""
+    6.1 mm; hybrid@model 6.0 mm with the conv2d SSIM in mapping, 8.3 mm with the banded-matmul
+    SSIM (equal in float64, not in float32 rounding) and 8.7 mm with the fused native SSIM:
+    the five-step map at 160x120 renders a compositing-biased depth, and the map-referenced
+    hybrid guess, which also uses the map's colour, is sensitive to that rounding)."""
     from sgtool.synth.scene import build_room
     from sgtool.synth.trajectory import orbit_trajectory
 
