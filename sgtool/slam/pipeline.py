@@ -126,8 +126,22 @@ class SlamPipeline:
         )
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
         self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
-        self._odo_sequence: Sequence | None = None  # opened at tracking.odometry_downscale
+        # odometry images at tracking.odometry_downscale: a dataset on disk is reopened at that
+        # scale (the same frames resized from the source); an in-memory sequence (opened at
+        # scale 1) has its own frames resized (_resized_source_frame)
+        self._odo_sequence: Sequence | None = None
         self.odometry_camera = self.camera  # intrinsics of the odometry images
+        od = config.tracking.odometry_downscale
+        if od and od != d.downscale:
+            if Path(sequence.path).is_dir():
+                from sgtool.slam.frames import open_slam_sequence
+
+                fmt = self.sequence_format or None
+                dc = dataclasses.replace(d, downscale=od)
+                self._odo_sequence = open_slam_sequence(sequence.path, fmt, dc)
+                self.odometry_camera = self._odo_sequence.camera
+            else:
+                self.odometry_camera = sequence.camera.scaled(od)
 
     @property
     def backend(self) -> str:
@@ -341,30 +355,20 @@ class SlamPipeline:
         if not d or d == self.cfg.data.downscale:
             return frame.rgb.cpu().numpy(), frame.depth.cpu().numpy()
         if self._odo_cur is None or self._odo_cur[0] != frame.index:
-            if self._odo_sequence is None and Path(self.sequence.path).is_dir():
-                # a dataset on disk: the same frames, resized from the source at that scale
-                from sgtool.slam.frames import open_slam_sequence
-
-                dc = dataclasses.replace(self.cfg.data, downscale=d)
-                fmt = self.sequence_format or None
-                self._odo_sequence = open_slam_sequence(self.sequence.path, fmt, dc)
-                self.odometry_camera = self._odo_sequence.camera
             if self._odo_sequence is not None:
                 raw = self._odo_sequence[frame.index]
             else:  # an in-memory sequence (opened at scale 1): resize its own frames
-                raw = self._resized_source_frame(frame.index, d)
+                raw = self._resized_source_frame(frame.index)
             f = prepare_frame(raw, frame.index, "cpu", self.cfg.data.depth_max_m)
             self._odo_cur = (frame.index, f.rgb.numpy(), f.depth.numpy())
         return self._odo_cur[1], self._odo_cur[2]
 
-    def _resized_source_frame(self, i: int, scale: float):
-        """Frame ``i`` of an in-memory sequence resized by ``scale`` with the data layer's
-        resize rules (colour area, depth block mean, labels nearest); sets the odometry
-        camera. Only for sequences that :func:`check_opened` accepted at downscale 1."""
+    def _resized_source_frame(self, i: int):
+        """Frame ``i`` of an in-memory sequence resized to :attr:`odometry_camera` with the
+        data layer's resize rules (colour area, depth block mean); labels dropped."""
         from sgtool.data.resize import area_resize, downscale_depth
 
-        cam = self.sequence.camera.scaled(scale)
-        self.odometry_camera = cam
+        cam = self.odometry_camera
         fr = self.sequence[i]
         return dataclasses.replace(
             fr,
