@@ -4,6 +4,7 @@ cleanly when absent (docs/data.md says where to download it)."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,31 @@ def shared_data(name: str) -> Path:
             f"real data {path} is absent: download it as docs/data.md says and set SGTOOL_DATA"
         )
     return path
+
+
+def run_sgtool(args: list[str], capsys) -> tuple[int, str, str]:
+    """Run the real console entry point ``sgtool.cli.main`` (which maps SgtoolError to
+    ``error: ...`` and exit 2) with ``args``; returns (exit code, stdout, stderr)."""
+    from sgtool.cli import main
+
+    old = sys.argv
+    sys.argv = ["sgtool", *args]
+    code = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
+    finally:
+        sys.argv = old
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def sgtool_cli(capsys):
+    """``sgtool_cli(*args) -> (exit code, stdout, stderr)``: the console script in-process
+    (arguments may be paths; exit-code mapping as in a shell)."""
+    return lambda *args: run_sgtool([str(a) for a in args], capsys)
 
 
 @pytest.fixture

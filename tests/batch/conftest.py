@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,20 +15,6 @@ CHEAP = (
     "device=cpu",
 )
 FRAMES = 3
-
-
-def cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    """Run ``sgtool ARGS`` in-process; (exit code, stdout, stderr)."""
-    from sgtool.cli import main
-
-    monkeypatch.setattr(sys, "argv", ["sgtool", *args])
-    try:
-        main()
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def set_args(overrides=CHEAP) -> list[str]:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import FRAMES, cli, set_args
+from .conftest import FRAMES, set_args
 
 
 @pytest.fixture(scope="module")
@@ -42,13 +42,13 @@ def _rows(out: Path) -> dict[str, dict[str, str]]:
 
 @pytest.mark.slow
 def test_two_finish_one_fails_exit_1_and_rerun_skips_the_two(
-    local_ray, tiny_seqs, tmp_path, monkeypatch, capsys
+    sgtool_cli, local_ray, tiny_seqs, tmp_path
 ):
     out = tmp_path / "batch"
     seqs = [str(tiny_seqs[k]) for k in ("a", "b", "broken")]
     args = ["batch", *seqs, "--out", str(out), "--recipe", "synthetic", *set_args(),
             "--cpus-per-run", "1"]  # fmt: skip
-    code, stdout, err = cli(monkeypatch, capsys, *args)
+    code, stdout, err = sgtool_cli(*args)
     assert code == 1, err
     assert err.strip().splitlines()[-1].startswith("error: 1 of 3 sequences failed")
     assert "Ray: local, 2 CPUs; 3 sequences to run" in stdout
@@ -73,7 +73,7 @@ def test_two_finish_one_fails_exit_1_and_rerun_skips_the_two(
         assert "1 torch threads" in (out / "logs" / f"{name}.log").read_text()
 
     stamps = {n: (out / n / "checkpoint.pt").stat().st_mtime_ns for n in ("room", "room-2")}
-    code, stdout, err = cli(monkeypatch, capsys, *args)
+    code, stdout, err = sgtool_cli(*args)
     assert code == 1, err
     assert "2 of 3 sequences already finished; skipping them" in stdout
     assert "1 sequences to run" in stdout

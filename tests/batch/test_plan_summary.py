@@ -15,8 +15,6 @@ from sgtool.batch.plan import make_specs, parse_exports, read_list, run_names
 from sgtool.batch.summary import csv_text, markdown_text, write_summary
 from sgtool.errors import ConfigError, DataError
 
-from .conftest import cli
-
 
 def test_run_names_come_from_folder_names_deduplicated(tmp_path):
     seqs = [tmp_path / "a" / "office0", tmp_path / "b" / "office0", tmp_path / "office0-2",
@@ -111,9 +109,9 @@ def test_summary_markdown_escapes_and_counts(tmp_path):
     assert csv_path.read_text() == csv_text(_results())
 
 
-def test_cli_without_ray_says_so_in_one_line(monkeypatch, capsys, tmp_path):
+def test_cli_without_ray_says_so_in_one_line(sgtool_cli, monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
-    code, _, err = cli(monkeypatch, capsys, "batch", str(tmp_path), "--out", str(tmp_path / "o"))
+    code, _, err = sgtool_cli("batch", str(tmp_path), "--out", str(tmp_path / "o"))
     assert code == 2
     assert err.strip() == (
         "error: sgtool batch needs Ray, an optional extra: pip install 'sgtool[ray]' "
@@ -121,7 +119,7 @@ def test_cli_without_ray_says_so_in_one_line(monkeypatch, capsys, tmp_path):
     )
 
 
-def test_cli_bad_input_is_one_line_exit_2_before_any_work(monkeypatch, capsys, tmp_path):
+def test_cli_bad_input_is_one_line_exit_2_before_any_work(sgtool_cli, tmp_path):
     out = tmp_path / "o"
     for args, msg in [
         ((), "no sequences"),
@@ -133,19 +131,19 @@ def test_cli_bad_input_is_one_line_exit_2_before_any_work(monkeypatch, capsys, t
         ((str(tmp_path), "--local-cpus", "2", "--address", "auto"), "only without --address"),
         (("--list", str(tmp_path / "none.txt")), "no such file"),
     ]:
-        code, _, err = cli(monkeypatch, capsys, "batch", *args, "--out", str(out))
+        code, _, err = sgtool_cli("batch", *args, "--out", str(out))
         assert code == 2, (args, err)
         assert err.startswith("error: ") and msg in err, (args, err)
         assert len(err.strip().splitlines()) == 1
     assert not out.exists()
 
 
-def test_ctrl_c_in_a_batch_exits_130(monkeypatch, capsys, tmp_path):
+def test_ctrl_c_in_a_batch_exits_130(sgtool_cli, monkeypatch, tmp_path):
     import sgtool.commands.batch as batch_cmd
 
     def interrupted(**_):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(batch_cmd, "run_batch", interrupted)
-    code, _, _ = cli(monkeypatch, capsys, "batch", str(tmp_path), "--out", str(tmp_path / "o"))
+    code, _, _ = sgtool_cli("batch", str(tmp_path), "--out", str(tmp_path / "o"))
     assert code == 130

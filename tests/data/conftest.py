@@ -3,36 +3,11 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-
-
-def run_sgtool(args: list[str], capsys) -> tuple[int, str, str]:
-    """Run the real console entry point ``sgtool.cli.main`` (which maps SgtoolError to
-    ``error: ...`` and exit 2) with ``args``; returns (exit code, stdout, stderr)."""
-    from sgtool.cli import main
-
-    old = sys.argv
-    sys.argv = ["sgtool", *args]
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-@pytest.fixture
-def sgtool_cli(capsys):
-    """``sgtool_cli(*args) -> (exit code, stdout, stderr)``, in-process."""
-    return lambda *args: run_sgtool([str(a) for a in args], capsys)
 
 
 def assert_one_line_error(code: int, err: str, *needles: str) -> None:

@@ -13,17 +13,6 @@ import pytest
 from sgtool.cli import main
 
 
-def _cli(monkeypatch, capsys, *args) -> tuple[int, str, str]:
-    monkeypatch.setattr(sys, "argv", ["sgtool", *[str(a) for a in args]])
-    try:
-        main()
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
 def _lines(text: str) -> list[str]:
     return [ln for ln in text.splitlines() if ln.strip()]
 
@@ -58,8 +47,7 @@ def _copy(run, tmp_path):
     return dst
 
 
-def test_resume_of_a_finished_run_rewrites_nothing(monkeypatch, capsys, scene, finished_run,
-                                                   tmp_path):  # fmt: skip
+def test_resume_of_a_finished_run_rewrites_nothing(sgtool_cli, scene, finished_run, tmp_path):
     run = _copy(finished_run, tmp_path)
     # one drawing, one name: plots/trajectory.png is report/trajectory.png's drawing, and the
     # slam-only curves have their own name (report/per_frame.png is eval's)
@@ -69,39 +57,40 @@ def test_resume_of_a_finished_run_rewrites_nothing(monkeypatch, capsys, scene, f
     m["lpips"] = 0.125  # as `sgtool eval` adds
     (run / "metrics.json").write_text(json.dumps(m))
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
-    code, out, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run, "--resume")
+    code, out, err = sgtool_cli("slam", scene, "--out", run, "--resume")
     assert code == 0, err
     assert "already finished (4 frames); nothing was rewritten" in err
     assert "--force" in err
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
     assert "ATE RMSE" in out  # the stored summary is still shown
-    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run, "--resume", "--force")
+    code, _, err = sgtool_cli("slam", scene, "--out", run, "--resume", "--force")
     assert code == 0, err
     redone = json.loads((run / "metrics.json").read_text())
     assert "lpips" not in redone and redone["frames"] == 4
     assert redone["ate_rmse_cm"] == m["ate_rmse_cm"]  # same state, same numbers
 
 
-def test_force_without_resume_is_a_one_line_error(monkeypatch, capsys, scene, tmp_path):
-    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", tmp_path / "r", "--force")
+def test_force_without_resume_is_a_one_line_error(sgtool_cli, scene, tmp_path):
+    code, _, err = sgtool_cli("slam", scene, "--out", tmp_path / "r", "--force")
     assert code == 2 and _lines(err) == [err.strip()] and "--force only goes with --resume" in err
 
 
-def test_out_that_is_not_a_run_is_refused(monkeypatch, capsys, scene, tmp_path):
+def test_out_that_is_not_a_run_is_refused(sgtool_cli, scene, tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep\n")
-    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", mine)
+    code, _, err = sgtool_cli("slam", scene, "--out", mine)
     assert code == 2 and len(_lines(err)) == 1
     assert "not empty and not a run folder (it holds notes.txt)" in err
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
-    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", mine / "notes.txt")
+    code, _, err = sgtool_cli("slam", scene, "--out", mine / "notes.txt")
     assert code == 2 and "is a file, not a folder" in err
     assert (mine / "notes.txt").read_text() == "keep\n"
 
 
-def test_disk_full_while_resuming_keeps_the_checkpoint(monkeypatch, capsys, scene, finished_run,
-                                                       tmp_path):  # fmt: skip
+def test_disk_full_while_resuming_keeps_the_checkpoint(
+    sgtool_cli, monkeypatch, scene, finished_run, tmp_path
+):
     from sgtool import files
 
     run = _copy(finished_run, tmp_path)
@@ -111,14 +100,14 @@ def test_disk_full_while_resuming_keeps_the_checkpoint(monkeypatch, capsys, scen
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(files.os, "fsync", full)
-    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run, "--resume", "--force")
+    code, _, err = sgtool_cli("slam", scene, "--out", run, "--resume", "--force")
     assert code == 2 and len(_lines(err)) == 1, err
     assert err.startswith(f"error: {run}") and "No space left on device" in err
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
 
 
 def test_corrupt_frame_keeps_the_checkpoint_and_says_how_to_resume(
-    monkeypatch, capsys, scene, finished_run, tmp_path
+    sgtool_cli, scene, finished_run, tmp_path
 ):
     seq = tmp_path / "s"
     shutil.copytree(scene, seq)
@@ -126,12 +115,12 @@ def test_corrupt_frame_keeps_the_checkpoint_and_says_how_to_resume(
     good = depth.read_bytes()
     depth.write_bytes(good[: len(good) // 3])  # a truncated PNG
     run = tmp_path / "run"
-    code, _, err = _cli(monkeypatch, capsys, "slam", seq, "--out", run)
+    code, _, err = sgtool_cli("slam", seq, "--out", run)
     assert code == 2 and len(_lines(err)) == 1, err
     assert "depth000002.png" in err and "keeps frames 0-1" in err
     assert f"sgtool slam {seq} --out {run} --resume" in err
     depth.write_bytes(good)
-    code, _, err = _cli(monkeypatch, capsys, "slam", seq, "--out", run, "--resume")
+    code, _, err = sgtool_cli("slam", seq, "--out", run, "--resume")
     assert code == 0, err
     m = json.loads((run / "metrics.json").read_text())
     ref = json.loads((finished_run / "metrics.json").read_text())
@@ -139,7 +128,7 @@ def test_corrupt_frame_keeps_the_checkpoint_and_says_how_to_resume(
     assert m["ate_rmse_cm"] == pytest.approx(ref["ate_rmse_cm"], abs=1e-9)
 
 
-def test_ctrl_c_prints_one_resume_line_and_exits_130(monkeypatch, capsys, scene, tmp_path):
+def test_ctrl_c_prints_one_resume_line_and_exits_130(sgtool_cli, monkeypatch, scene, tmp_path):
     from sgtool.slam.pipeline import SlamPipeline
 
     real = SlamPipeline.step
@@ -151,7 +140,7 @@ def test_ctrl_c_prints_one_resume_line_and_exits_130(monkeypatch, capsys, scene,
 
     monkeypatch.setattr(SlamPipeline, "step", step)
     run = tmp_path / "run"
-    code, _, err = _cli(monkeypatch, capsys, "slam", scene, "--out", run)
+    code, _, err = sgtool_cli("slam", scene, "--out", run)
     assert code == 130
     assert _lines(err) == [
         f"interrupted after 1 frame; checkpoint saved. Continue with: "

@@ -3,23 +3,9 @@
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
-
-from sgtool.cli import main
-
-
-def _cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    monkeypatch.setattr(sys, "argv", ["sgtool", *args])
-    try:
-        main()
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.fixture(scope="module")
@@ -31,38 +17,36 @@ def scene(tmp_path_factory):
     return path
 
 
-def test_recipe_typo_is_one_line_exit_2(monkeypatch, capsys, scene, tmp_path):
-    code, _, err = _cli(monkeypatch, capsys, "slam", str(scene), "--out", str(tmp_path / "r"),
+def test_recipe_typo_is_one_line_exit_2(sgtool_cli, scene, tmp_path):
+    code, _, err = sgtool_cli("slam", str(scene), "--out", str(tmp_path / "r"),
                         "--recipe", "synthtic")  # fmt: skip
     assert code == 2
     assert err.startswith("error: unknown recipe 'synthtic' (did you mean synthetic?)")
     assert len(err.strip().splitlines()) == 1
-    code, _, err = _cli(monkeypatch, capsys, "slam", str(scene), "--set", "mapping.iteratios=3")
+    code, _, err = sgtool_cli("slam", str(scene), "--set", "mapping.iteratios=3")
     assert code == 2 and "did you mean mapping.iterations" in err
 
 
-def test_missing_sequence_and_resume_without_run(monkeypatch, capsys, tmp_path):
-    code, _, err = _cli(
-        monkeypatch, capsys, "slam", str(tmp_path / "nope"), "--out", str(tmp_path / "r")
-    )
+def test_missing_sequence_and_resume_without_run(sgtool_cli, tmp_path):
+    code, _, err = sgtool_cli("slam", str(tmp_path / "nope"), "--out", str(tmp_path / "r"))
     assert code == 2 and err.startswith("error: ")
     (tmp_path / "empty").mkdir()
     empty = str(tmp_path / "empty")
-    code, _, err = _cli(monkeypatch, capsys, "slam", str(tmp_path), "--out", empty, "--resume")
+    code, _, err = sgtool_cli("slam", str(tmp_path), "--out", empty, "--resume")
     assert code == 2 and "checkpoint.pt" in err
 
 
-def test_labels_required_for_explicit_gt(monkeypatch, capsys, tmp_path, tum_fr1_xyz):
-    code, _, err = _cli(monkeypatch, capsys, "slam", str(tum_fr1_xyz), "--out", str(tmp_path / "r"),
+def test_labels_required_for_explicit_gt(sgtool_cli, tmp_path, tum_fr1_xyz):
+    code, _, err = sgtool_cli("slam", str(tum_fr1_xyz), "--out", str(tmp_path / "r"),
                         "--semantics", "gt", "--max-frames", "2")  # fmt: skip
     assert code == 2 and "no semantic labels" in err
 
 
 @pytest.mark.slow
-def test_ten_synthetic_frames_end_to_end(monkeypatch, capsys, scene, tmp_path):
+def test_ten_synthetic_frames_end_to_end(sgtool_cli, scene, tmp_path):
     """CI end-to-end: 10 frames of `sgtool synth` at 160x120 through `sgtool slam`."""
     run = tmp_path / "run"
-    code, out, err = _cli(monkeypatch, capsys, "slam", str(scene), "--out", str(run),
+    code, out, err = sgtool_cli("slam", str(scene), "--out", str(run),
                           "--recipe", "synthetic", "--json", "--profile")  # fmt: skip
     assert code == 0, err
     assert json.loads(out)["frames"] == 10  # --profile keeps stdout JSON, its table is on stderr

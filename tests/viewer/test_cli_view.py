@@ -12,8 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from sgtool.cli import main
-
 from ..export.make_run import corner_run
 
 pytest.importorskip("viser", reason="the viewer needs viser (pip install 'sgtool[viz]')")
@@ -24,18 +22,6 @@ SGTOOL = Path(sys.executable).with_name("sgtool")
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     return corner_run(tmp_path_factory.mktemp("cliview") / "run")[0]
-
-
-def _cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    """Run the console script's main() in-process (exit-code mapping included)."""
-    monkeypatch.setattr(sys, "argv", ["sgtool", *args])
-    try:
-        main()
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def _one_error_line(code: int, err: str) -> str:
@@ -74,9 +60,9 @@ def test_view_serves_the_page_and_ctrl_c_exits_130(run_dir):
     assert err.strip() == "viewer stopped" and "Traceback" not in err
 
 
-def test_not_a_run_folder_is_one_line_exit_2(monkeypatch, capsys, tmp_path):
+def test_not_a_run_folder_is_one_line_exit_2(sgtool_cli, tmp_path):
     def view(*args: str) -> str:
-        return _one_error_line(*_cli(monkeypatch, capsys, "view", *args, "--port", "0")[::2])
+        return _one_error_line(*sgtool_cli("view", *args, "--port", "0")[::2])
 
     line = view(str(tmp_path / "nope"))
     assert str(tmp_path / "nope") in line and "no such run folder" in line
@@ -91,11 +77,11 @@ def test_not_a_run_folder_is_one_line_exit_2(monkeypatch, capsys, tmp_path):
     assert "--max-frustums must be at least 1" in view(run, "--max-frustums", "0")
 
 
-def test_port_in_use_is_one_line_naming_the_port(monkeypatch, capsys, run_dir):
+def test_port_in_use_is_one_line_naming_the_port(sgtool_cli, run_dir):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        code, _, err = _cli(monkeypatch, capsys, "view", str(run_dir), "--port", str(port))
+        code, _, err = sgtool_cli("view", str(run_dir), "--port", str(port))
     line = _one_error_line(code, err)
     assert f"port {port} on 127.0.0.1 is in use" in line and "--port" in line

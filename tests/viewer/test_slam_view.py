@@ -4,7 +4,6 @@ after it until Ctrl-C, and a taken port stops the command before any frame is pr
 from __future__ import annotations
 
 import socket
-import sys
 import urllib.request
 
 import pytest
@@ -13,19 +12,6 @@ pytest.importorskip("viser", reason="the viewer needs viser (pip install 'sgtool
 
 FAST = ["--set", "tracking.iterations=3", "--set", "mapping.iterations=3",
         "--set", "mapping.first_iterations=5"]  # fmt: skip
-
-
-def _cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    from sgtool.cli import main
-
-    monkeypatch.setattr(sys, "argv", ["sgtool", *args])
-    try:
-        main()
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +24,9 @@ def tiny_scene(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_slam_view_feeds_the_viewer_and_lingers_until_ctrl_c(monkeypatch, capsys, tiny_scene,
-                                                             tmp_path):  # fmt: skip
+def test_slam_view_feeds_the_viewer_and_lingers_until_ctrl_c(
+    sgtool_cli, monkeypatch, tiny_scene, tmp_path
+):
     import sgtool.commands.slam as slam_cmd
     import sgtool.commands.view as view_cmd
 
@@ -62,7 +49,7 @@ def test_slam_view_feeds_the_viewer_and_lingers_until_ctrl_c(monkeypatch, capsys
         raise KeyboardInterrupt
 
     monkeypatch.setattr(view_cmd, "serve_forever", fake_serve_forever)
-    code, out, err = _cli(monkeypatch, capsys, "slam", str(tiny_scene), "--out",
+    code, out, err = sgtool_cli("slam", str(tiny_scene), "--out",
                           str(tmp_path / "r"), *FAST, "--view", "--port", "0",
                           "--view-every", "2")  # fmt: skip
     assert code == 0, err
@@ -75,17 +62,17 @@ def test_slam_view_feeds_the_viewer_and_lingers_until_ctrl_c(monkeypatch, capsys
     assert (tmp_path / "r" / "checkpoint.pt").is_file()
 
 
-def test_slam_view_port_in_use_fails_before_slam(monkeypatch, capsys, tiny_scene, tmp_path):
+def test_slam_view_port_in_use_fails_before_slam(sgtool_cli, tiny_scene, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        code, _, err = _cli(monkeypatch, capsys, "slam", str(tiny_scene), "--out",
+        code, _, err = sgtool_cli("slam", str(tiny_scene), "--out",
                             str(tmp_path / "r"), "--view", "--port", str(port))  # fmt: skip
     assert code == 2 and err.strip() == (
         f"error: port {port} on 127.0.0.1 is in use (Address already in use); pass another --port"
     )
     assert not (tmp_path / "r").exists()
-    code, _, err = _cli(monkeypatch, capsys, "slam", str(tiny_scene), "--view", "--port", "0",
+    code, _, err = sgtool_cli("slam", str(tiny_scene), "--view", "--port", "0",
                         "--view-every", "0")  # fmt: skip
     assert code == 2 and "--view-every must be at least 1" in err
