@@ -12,6 +12,8 @@ from typing import Annotated
 
 import typer
 
+from sgtool.commands.common import recipe_option, set_option
+
 _INPUT = "Sequences"
 _WORK = "Work per sequence"
 _RAY = "Ray"
@@ -36,21 +38,8 @@ def batch(
             "--out", help="Batch folder: a run folder per sequence, summary.csv and summary.md."
         ),
     ] = ...,
-    recipe: Annotated[
-        str | None,
-        typer.Option(
-            help="Recipe name or .toml path (default: the one matching each sequence, as slam).",
-            rich_help_panel=_WORK,
-        ),
-    ] = None,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--set",
-            help="Override a recipe key, e.g. --set tracking.iterations=60.",
-            rich_help_panel=_WORK,
-        ),
-    ] = None,  # fmt: skip
+    recipe: Annotated[str | None, recipe_option(_WORK)] = None,
+    set_: Annotated[list[str] | None, set_option(_WORK)] = None,
     evaluate: Annotated[
         bool,
         typer.Option("--eval", help="Run `sgtool eval` on each run.", rich_help_panel=_WORK),

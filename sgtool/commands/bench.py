@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from sgtool.commands.common import console, resolve_device
+from sgtool.commands.common import console, recipe_option, resolve_device, set_option
 from sgtool.errors import ConfigError
 
 bench_app = typer.Typer(
@@ -230,12 +230,8 @@ def bench_slam_cmd(
             "--peer", help="Also run this system on the same frames (repeatable): open3d."
         ),
     ] = None,
-    recipe: Annotated[
-        str | None, typer.Option(help="Recipe name or .toml path (default: as sgtool slam).")
-    ] = None,
-    set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Override a recipe key (key=value).")
-    ] = None,
+    recipe: Annotated[str | None, recipe_option()] = None,
+    set_: Annotated[list[str] | None, set_option()] = None,
     max_frames: Annotated[int | None, typer.Option(help="Use at most N frames.")] = None,
     format_: Annotated[
         str | None, typer.Option("--format", help="Dataset format (default: detected).")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import typer
 from rich.console import Console
 
 from sgtool.errors import ConfigError
@@ -15,6 +16,24 @@ if TYPE_CHECKING:  # torch loads inside the commands that need it (`sgtool --hel
 # soft_wrap: piped output is not wrapped at 80 columns mid-word (tables still fit the width)
 console = Console(soft_wrap=True)
 err_console = Console(stderr=True, soft_wrap=True)
+
+
+def recipe_option(panel: str | None = None) -> typer.models.OptionInfo:
+    """The ``--recipe`` option of every command that runs SLAM (slam, batch, bench slam)."""
+    return typer.Option(
+        help="Recipe name (synthetic, tum, replica, scannet) or .toml path "
+        "(default: the one matching the sequence format).",
+        rich_help_panel=panel,
+    )
+
+
+def set_option(panel: str | None = None) -> typer.models.OptionInfo:
+    """The repeatable ``--set key=value`` recipe override of those commands."""
+    return typer.Option(
+        "--set",
+        help="Override a recipe key, e.g. --set tracking.iterations=60 (repeatable).",
+        rich_help_panel=panel,
+    )
 
 
 @dataclass

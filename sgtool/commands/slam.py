@@ -9,7 +9,15 @@ from typing import Annotated, Any
 
 import typer
 
-from sgtool.commands.common import STATE, console, err_console, plural, resolve_device
+from sgtool.commands.common import (
+    STATE,
+    console,
+    err_console,
+    plural,
+    recipe_option,
+    resolve_device,
+    set_option,
+)
 
 PANEL_RUN = "Run"
 PANEL_CFG = "Configuration"
@@ -177,21 +185,8 @@ def slam(
             "--out", help="Run folder (default runs/<sequence>-<time>).", rich_help_panel=PANEL_RUN
         ),
     ] = None,
-    recipe: Annotated[
-        str | None,
-        typer.Option(
-            help="Recipe name (synthetic, tum, replica, scannet) or .toml path.",
-            rich_help_panel=PANEL_CFG,
-        ),
-    ] = None,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--set",
-            help="Override a recipe key, e.g. --set tracking.iterations=60.",
-            rich_help_panel=PANEL_CFG,
-        ),
-    ] = None,
+    recipe: Annotated[str | None, recipe_option(PANEL_CFG)] = None,
+    set_: Annotated[list[str] | None, set_option(PANEL_CFG)] = None,
     semantics: Annotated[
         str | None,
         typer.Option(
