@@ -256,23 +256,23 @@ class MapViewer:
 
     def set_class_visible(self, class_id: int, visible: bool) -> None:
         """Show or hide the splats of one class; the class checkbox's callback."""
-        with self._lock:
-            self.class_visible[class_id] = visible
-            box = self._class_boxes.get(class_id)
-            if box is not None and box.value != visible:
-                box.value = visible
-            node = self._splat_nodes.get(class_id)
-            if node is not None:
-                node.visible = visible
+        self._set_visible(
+            self.class_visible, self._class_boxes, self._splat_nodes, class_id, visible
+        )
 
     def set_layer_visible(self, name: str, visible: bool) -> None:
         """Show or hide a trajectory (by its name) or ``objects``."""
+        self._set_visible(self.layer_visible, self._layer_boxes, self._layer_nodes, name, visible)
+
+    def _set_visible(self, state: dict, boxes: dict, nodes: dict, key, visible: bool) -> None:
+        """Record ``key``'s visibility, tick its checkbox to match (its callback then returns
+        here with nothing to change) and show or hide its scene node."""
         with self._lock:
-            self.layer_visible[name] = visible
-            box = self._layer_boxes.get(name)
+            state[key] = visible
+            box = boxes.get(key)
             if box is not None and box.value != visible:
                 box.value = visible
-            node = self._layer_nodes.get(name)
+            node = nodes.get(key)
             if node is not None:
                 node.visible = visible
 
