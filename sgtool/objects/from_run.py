@@ -48,13 +48,17 @@ def objects_from_run(
 ) -> list[ObjectInstance]:
     """The object instances of a loaded run (see :mod:`sgtool.objects.instances`)."""
     from sgtool.objects.surface import surface_positions
+    from sgtool.objects.views import render_views
 
     options = options or ExtractOptions()
     options.check()
     names = require_semantics(run)
     m = run.map
+    views = None
+    if len(m) and (options.surface or options.join_gaps):
+        views = render_views(run, max_views=options.max_views, backend=backend, device=device)
     if options.surface and len(m):
-        sp = surface_positions(run, max_views=options.max_views, backend=backend, device=device)
+        sp = surface_positions(run, views=views)
         points, pad = sp.points, sp.pad
     else:
         points, pad = m.means.detach().cpu().numpy(), m.radii.detach().cpu().numpy()
@@ -65,6 +69,7 @@ def objects_from_run(
         gaussian_probs(run),
         names,
         options,
+        views=views,
     )
 
 

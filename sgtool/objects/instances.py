@@ -26,8 +26,10 @@ import numpy as np
 from sgtool.errors import ConfigError
 from sgtool.objects.boxes import aabb_of, obb_of, point_normals
 from sgtool.objects.clustering import METHODS, split
+from sgtool.objects.gaps import GapOptions, join_unseen_gaps
 from sgtool.objects.schema import ObjectInstance
 from sgtool.objects.support import SupportOptions, support_points
+from sgtool.objects.views import ViewStack
 
 #: class names kept as structure, not objects (case-insensitive)
 STRUCTURE_CLASSES = ("wall", "floor", "ceiling")
@@ -48,6 +50,7 @@ class ExtractOptions:
     tangent_pad: bool = True  # grow points only within their tangent plane (PCA normals)
     support: bool = True  # extend box sides onto a wall / floor right behind them
     support_gap: float = 0.05  # metres; furthest such a plane may lie beyond the side
+    join_gaps: bool = True  # join flat coplanar instances across a gap no view observed
     structure: tuple[str, ...] = STRUCTURE_CLASSES
 
     def check(self) -> None:
@@ -97,9 +100,12 @@ def extract_instances(
     probs: np.ndarray,  # [N, C] classifier softmax
     class_names: list[str],
     options: ExtractOptions | None = None,
+    views: ViewStack | None = None,
 ) -> list[ObjectInstance]:
     """Instances of every non-structure class, ids 0.. by class id then decreasing size.
 
+    ``views``: the run's renders; with them (and ``options.join_gaps``) flat coplanar
+    instances of a class whose gap no view observed are one (:mod:`sgtool.objects.gaps`).
     ``members`` of each instance index the input Gaussians.
     """
     options = options or ExtractOptions()
@@ -125,7 +131,10 @@ def extract_instances(
         ]
         group = _merge_touching(boxes, options.eps)
         found = [idx[np.isin(parts, np.nonzero(group == g)[0])] for g in np.unique(group)]
-        found = sorted((m for m in found if len(m) >= options.min_gaussians), key=len)[::-1]
+        found = [m for m in found if len(m) >= options.min_gaussians]
+        if views is not None and options.join_gaps and len(found) > 1:
+            found = join_unseen_gaps(means, found, c, views, GapOptions(trim=options.trim))
+        found = sorted(found, key=len)[::-1]
         for members in found:
             name = class_names[c] if c < len(class_names) else f"class_{c}"
             out.append(

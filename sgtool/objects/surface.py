@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sgtool.objects.views import ViewStack, render_views
 from sgtool.run_folder import Run
 
 
@@ -40,25 +41,23 @@ def surface_positions(
     max_shift_sigma: float = 3.0,
     backend: str = "auto",
     device: str = "cpu",
+    views: ViewStack | None = None,
 ) -> SurfacePositions:
-    """Move every Gaussian of ``run`` onto the rendered surface (see the module docstring)."""
-    from sgtool.export.mesh import render_view
-    from sgtool.floorplan.occupancy import view_indices
-    from sgtool.render import Renderer
+    """Move every Gaussian of ``run`` onto the rendered surface (see the module docstring).
 
-    cam = run.camera
+    ``views``: the renders to use (:func:`sgtool.objects.views.render_views`); without them
+    up to ``max_views`` frames are rendered here."""
+    if views is None:
+        views = render_views(run, max_views=max_views, backend=backend, device=device, labels=False)
+    cam = views.camera
     mu = run.map.means.detach().cpu().numpy().astype(np.float64)
     r = run.map.radii.detach().cpu().numpy().astype(np.float64)
     n = len(mu)
     acc = np.zeros((n, 3))
     foot = np.zeros(n)
     cnt = np.zeros(n)
-    gmap = run.map.to(device)
-    renderer = Renderer.resolve(backend, gmap.device)
-    for k in view_indices(len(run.c2w), max_views):
-        c2w = run.c2w[k]
+    for c2w, depth in zip(views.c2w, views.depth, strict=True):
         w2c = np.linalg.inv(c2w)
-        depth, _ = render_view(gmap, cam, w2c, renderer=renderer)
         pc = mu @ w2c[:3, :3].T + w2c[:3, 3]
         z = pc[:, 2]
         ok = z > 0.05
