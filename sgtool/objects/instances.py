@@ -5,8 +5,10 @@ named in ``structure`` (walls, floor, ceiling) are kept out. Each remaining clas
 are split in 3D (:mod:`sgtool.objects.clustering`) by their positions (the centres, or the
 centres moved onto the rendered surface, :mod:`sgtool.objects.surface`) into parts of at least
 ``min_part`` Gaussians; parts whose boxes are closer than ``eps`` are one instance (the ground
-truth's definition, :mod:`sgtool.synth.objects`: it joins a lamp's thin pole to its shade); an
-instance with at least ``min_gaussians`` Gaussians has
+truth's definition, :mod:`sgtool.synth.objects`: it joins a lamp's thin pole to its shade);
+with the run's renders, flat coplanar instances whose gap no view observed are one (a rug seen
+only at its two ends, :mod:`sgtool.objects.gaps`); an instance with at least
+``min_gaussians`` Gaussians has
 
     aabb / obb    boxes around each position grown by its ``pad`` (what one point stands
                   for: half a pixel footprint on the surface, or the Gaussian's radius) within
