@@ -50,6 +50,42 @@ def test_instances_of_the_room(room):
     assert sum(o.num_gaussians for o in objs) == sum(len(o.members) for o in objs)
 
 
+def test_rendered_views_give_depth_and_the_class_of_what_is_seen(room):
+    """The renders behind the surface step and the gap test: the first camera looks at the
+    wall x = 3 over the floor; rendered labels agree with the mesh's class at the pixel."""
+    from sgtool.objects.views import render_views
+
+    run = load_run(room.run_dir)
+    views = render_views(run, max_views=4)
+    assert len(views) == 4 and views.depth.shape == (4, run.camera.height, run.camera.width)
+    np.testing.assert_array_equal(views.frames, np.arange(4))
+    seen = views.depth > 0
+    assert seen.mean() > 0.9
+    assert np.all((views.labels >= 0) == seen)
+    # ray-cast the GT mesh at the first view: where it hits, the rendered class mostly agrees
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from sgtool.export.meshio import to_open3d_tensor
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(to_open3d_tensor(room.mesh))
+    cam, c2w = run.camera, views.c2w[0]
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1)
+    d = d.reshape(-1, 3) @ c2w[:3, :3].T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = np.concatenate([np.broadcast_to(c2w[:3, 3], d.shape), d], 1).astype(np.float32)
+    prim = scene.cast_rays(o3c.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
+    hit = prim < len(room.mesh.faces)
+    gt_lab = np.full(len(prim), -1)
+    gt_lab[hit] = room.mesh.labels[room.mesh.faces[prim[hit], 0]]
+    both = hit & seen[0].reshape(-1)
+    assert both.mean() > 0.8
+    agree = np.mean(views.labels[0].reshape(-1)[both] == gt_lab[both])
+    assert agree > 0.9
+
+
 def test_objects_cli_writes_json_and_plys_and_scores(room, tmp_path):
     from plyfile import PlyData
 
