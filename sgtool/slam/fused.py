@@ -35,6 +35,7 @@ __all__ = [
     "mapping_loss_terms",
     "native_available",
     "rgb_mapping_loss",
+    "semantic_loss",
     "tracking_loss",
 ]
 
@@ -42,7 +43,7 @@ log = logging.getLogger(__name__)
 
 
 #: C ABI version of the loss kernels (sg_losses_abi_version() in losses.cpp)
-LOSSES_ABI_VERSION = 1
+LOSSES_ABI_VERSION = 2
 
 _state: dict[str, Any] = {"lib": None, "tried": False}
 
@@ -61,7 +62,9 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.sg_tracking_l1_f32.argtypes = [i64] + [ptr] * 5 + [f32, f32] + [ptr] * 3 + [i32]
     lib.sg_ssim_l1_f32.argtypes = [i64, i64, ptr, ptr, ptr, f32, f64, ptr, ptr, i32]
     lib.sg_adam_f32.argtypes = [i64] + [ptr] * 7 + [i32]
-    for fn in (lib.sg_l1_f32, lib.sg_tracking_l1_f32, lib.sg_ssim_l1_f32, lib.sg_adam_f32):
+    lib.sg_semantic_f32.argtypes = [i64] * 3 + [ptr] * 6 + [f32, f32] + [ptr] * 4 + [i32]
+    fns = (lib.sg_l1_f32, lib.sg_tracking_l1_f32, lib.sg_ssim_l1_f32, lib.sg_adam_f32)
+    for fn in (*fns, lib.sg_semantic_f32):
         fn.restype = ctypes.c_int
     return lib
 
@@ -294,6 +297,92 @@ def mapping_loss_terms(
             raise ValueError("mapping_loss_terms: features given without target_features")
         terms["feature"] = l1_loss(features, target_features, feature_mask)
     return terms
+
+
+class _Semantic(torch.autograd.Function):
+    """w_feature L1(features) + w_ce CE(classifier(features)): one native call for the value
+    and the gradients of the features and of the linear head (weight, bias)."""
+
+    @staticmethod
+    def forward(ctx, features, weight, bias, target, labels, mask, w_feature, w_ce):  # type: ignore[override]
+        features, target = features.contiguous(), target.contiguous()
+        weight = weight.contiguous()
+        bias = None if bias is None else bias.contiguous()
+        labels, m = labels.contiguous(), mask.contiguous()
+        f = features.shape[-1]
+        c = weight.shape[0]
+        npix = features.numel() // f
+        want = any(ctx.needs_input_grad[:3])
+        g_feat = torch.empty_like(features) if want else None
+        g_w = torch.empty_like(weight) if want else None
+        g_b = None if bias is None or not want else torch.empty_like(bias)
+        out = (ctypes.c_double * 3)()
+        rc = _library().sg_semantic_f32(
+            npix, f, c, features.data_ptr(), target.data_ptr(), labels.data_ptr(),
+            m.data_ptr(), weight.data_ptr(), None if bias is None else bias.data_ptr(),
+            w_feature, w_ce, out, None if g_feat is None else g_feat.data_ptr(),
+            None if g_w is None else g_w.data_ptr(), None if g_b is None else g_b.data_ptr(),
+            torch.get_num_threads(),
+        )  # fmt: skip
+        if rc == 3:
+            raise ValueError(f"semantic_loss: a label is >= the classifier's {c} classes")
+        _check(rc, "semantic_loss")
+        ctx.save_for_backward(g_feat, g_w, g_b)
+        feature, ce = out[0] / out[2], out[1] / out[2]
+        terms = features.new_tensor([feature, ce])
+        ctx.mark_non_differentiable(terms)
+        return features.new_tensor(w_feature * feature + w_ce * ce), terms
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g, _g_terms):  # type: ignore[override]
+        g_feat, g_w, g_b = ctx.saved_tensors
+        return _scaled(g_feat, g), _scaled(g_w, g), _scaled(g_b, g), None, None, None, None, None
+
+
+def semantic_loss(
+    features: Tensor,
+    target: Tensor,
+    labels: Tensor,
+    valid: Tensor,
+    classifier: torch.nn.Module,
+    feature_weight: float = 0.01,
+    ce_weight: float = 0.01,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`sgtool.slam.losses.semantic_loss`: ``(feature_weight * feature + ce_weight *
+    ce, feature, ce)`` with ``feature = l1_loss(features, target, (labels >= 0) & valid)`` and
+    ``ce = cross_entropy_loss(classifier(features), where(valid, labels, -1))``; features and
+    target [H, W, F], labels [H, W] int64 (-1 = unlabelled), valid [H, W] bool, classifier
+    Linear(F -> C). On CPU float32 with a Linear head, one native call gives the value and the
+    gradients of features, head weight and bias (the two terms are not differentiable then:
+    they are for logging).
+
+    Raises:
+        ValueError: a counted label is >= C (native path; torch raises its own error).
+    """
+    lin = isinstance(classifier, torch.nn.Linear)
+    ok = (
+        lin
+        and features.ndim == 3
+        and features.numel() > 0
+        and features.shape == target.shape
+        and labels.shape == valid.shape == features.shape[:2]
+        and labels.dtype == torch.int64
+        and labels.device.type == "cpu"
+        and classifier.weight.shape == (classifier.weight.shape[0], features.shape[-1])
+        and classifier.weight.dtype == torch.float32
+        and classifier.weight.device.type == "cpu"
+        and (classifier.bias is None or classifier.bias.dtype == torch.float32)
+    )
+    if ok and _native_ok((features,), (target,), valid):
+        total, terms = _Semantic.apply(
+            features, classifier.weight, classifier.bias, target, labels, valid,
+            float(feature_weight), float(ce_weight),
+        )  # fmt: skip
+        return total, terms[0], terms[1]
+    return _torch_losses.semantic_loss(
+        features, target, labels, valid, classifier, feature_weight, ce_weight
+    )
 
 
 class FusedAdam(torch.optim.Optimizer):

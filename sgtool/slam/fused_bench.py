@@ -56,6 +56,10 @@ def loss_cases(width: int, height: int, features: int, seed: int = 0):
     t_depth = depth.detach() + 0.01 * torch.randn(h, w, generator=g)
     t_feat = torch.rand(h, w, features, generator=g)
     mask = torch.rand(h, w, generator=g) < 0.8
+    classes = 13  # the synthetic room's
+    labels = torch.randint(0, classes, (h, w), generator=g)
+    labels[torch.rand(h, w, generator=g) < 0.1] = -1
+    head = torch.nn.Linear(features, classes)
     cases = {
         "tracking_loss": (
             lambda m: m.tracking_loss(rgb, depth, t_rgb, t_depth, mask, 0.5, 1.0),
@@ -64,6 +68,10 @@ def loss_cases(width: int, height: int, features: int, seed: int = 0):
         "rgb_mapping_loss": (lambda m: m.rgb_mapping_loss(rgb, t_rgb, mask, 0.2), [rgb]),
         "depth_l1": (lambda m: m.l1_loss(depth, t_depth, mask), [depth]),
         f"feature_l1_f{features}": (lambda m: m.l1_loss(feat, t_feat, mask), [feat]),
+        f"semantic_loss_f{features}_c{classes}": (
+            lambda m: m.semantic_loss(feat, t_feat, labels, mask, head, 0.01, 0.01)[0],
+            [feat, head.weight, head.bias],
+        ),
     }
     return [(name, *_loss_case(fn, leaves)) for name, (fn, leaves) in cases.items()]
 

@@ -116,6 +116,24 @@ def cross_entropy_loss(logits: Tensor, labels: Tensor, ignore_index: int = -1) -
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), flat, ignore_index=ignore_index)
 
 
+def semantic_loss(
+    features: Tensor,
+    target: Tensor,
+    labels: Tensor,
+    valid: Tensor,
+    classifier: torch.nn.Module,
+    feature_weight: float = 0.01,
+    ce_weight: float = 0.01,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The semantic part of the mapping loss, ``(feature_weight * feature + ce_weight * ce,
+    feature, ce)``: feature = L1 of features [H, W, F] against target [H, W, F] over labelled
+    (labels >= 0) valid pixels, ce = CE of ``classifier(features)`` against labels [H, W]
+    int64 over valid pixels (-1 = ignore); valid [H, W] bool."""
+    feature = l1_loss(features, target, (labels >= 0) & valid)
+    ce = cross_entropy_loss(classifier(features), torch.where(valid, labels, -1))
+    return feature_weight * feature + ce_weight * ce, feature, ce
+
+
 def feature_l1_loss(features: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
     """L1 between rendered features [H, W, F] and the feature target [H, W, F]."""
     return l1_loss(features, target, mask)

@@ -6,10 +6,11 @@ takes an Adam step on
 
     L = w_f L1(feature) + w_ce CE(labels) + w_rgb ((1-l) L1 + l (1 - SSIM))(rgb) + w_d L1(depth)
 
-over valid-depth pixels (feature / CE only on labelled pixels). The L1 and L1 + SSIM terms
-and the Adam step are the fused native kernels of :mod:`sgtool.slam.fused` on CPU (torch's
-losses and fused Adam on CUDA). The optimiser is rebuilt on every call, so adding or removing
-Gaussians between calls needs no optimiser-state surgery.
+over valid-depth pixels (feature / CE only on labelled pixels). The L1, L1 + SSIM and semantic
+(feature L1 + classifier cross-entropy) terms and the Adam step are the fused native kernels
+of :mod:`sgtool.slam.fused` on CPU (torch's losses and fused Adam on CUDA). The optimiser is
+rebuilt on every call, so adding or removing Gaussians between calls needs no optimiser-state
+surgery.
 """
 
 from __future__ import annotations
@@ -22,9 +23,8 @@ from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import Renderer
-from sgtool.slam.fused import FusedAdam, l1_loss, rgb_mapping_loss
+from sgtool.slam.fused import FusedAdam, l1_loss, rgb_mapping_loss, semantic_loss
 from sgtool.slam.keyframes import Keyframe
-from sgtool.slam.losses import cross_entropy_loss
 from sgtool.slam.timing import PhaseTimer
 
 
@@ -39,12 +39,11 @@ def mapping_loss(
     }
     loss = cfg.rgb_weight * terms["rgb"] + cfg.depth_weight * terms["depth"]
     if classifier is not None and view.labels is not None:
-        labelled = view.labels >= 0
-        terms["feature"] = l1_loss(out.features, view.feature_target, labelled & valid)
-        logits = classifier(out.features)
-        labels = torch.where(valid, view.labels, torch.full_like(view.labels, -1))
-        terms["ce"] = cross_entropy_loss(logits, labels)
-        loss = loss + cfg.feature_weight * terms["feature"] + cfg.ce_weight * terms["ce"]
+        sem, terms["feature"], terms["ce"] = semantic_loss(
+            out.features, view.feature_target, view.labels, valid, classifier,
+            cfg.feature_weight, cfg.ce_weight,
+        )  # fmt: skip
+        loss = loss + sem
     return loss, {k: float(v.detach()) for k, v in terms.items()}
 
 

@@ -208,6 +208,97 @@ def test_mapping_loss_terms_match_the_separate_losses():
         assert math.isclose(float(terms[k]), float(v), rel_tol=VALUE_RTOL), k
 
 
+def _semantic_inputs(h: int, w: int, f: int, c: int, g: torch.Generator, mask: str = "random"):
+    """Rendered features, their target, labels (-1 on ~20 % of pixels), valid depth and a
+    Linear(f -> c) head with logits of a few units (as SLAM's prototype head)."""
+    feat = torch.randn(h, w, f, generator=g)
+    target = torch.randn(h, w, f, generator=g)
+    labels = torch.randint(0, c, (h, w), generator=g)
+    labels[torch.rand(h, w, generator=g) < 0.2] = -1
+    valid = {
+        "random": torch.rand(h, w, generator=g) > 0.3,
+        "all": torch.ones(h, w, dtype=torch.bool),
+        "empty": torch.zeros(h, w, dtype=torch.bool),
+    }[mask]
+    head = torch.nn.Linear(f, c)
+    with torch.no_grad():
+        head.weight.copy_(torch.randn(c, f, generator=g) * 2.0)
+        head.bias.copy_(torch.randn(c, generator=g))
+    return feat, target, labels, valid, head
+
+
+def _semantic_oracle(feat, target, labels, valid, head, wf, wc):
+    """The mapper's torch formulation (sgtool.slam.losses) in float64."""
+    h64 = torch.nn.Linear(head.in_features, head.out_features, dtype=torch.float64)
+    with torch.no_grad():
+        h64.weight.copy_(head.weight.double())
+        h64.bias.copy_(head.bias.double())
+    f64 = feat.double().requires_grad_(True)
+    feature = losses.feature_l1_loss(f64, target.double(), (labels >= 0) & valid)
+    ce = losses.cross_entropy_loss(h64(f64), torch.where(valid, labels, -1))
+    (wf * feature + wc * ce).backward()
+    return float(feature.detach()), float(ce.detach()), f64.grad, h64.weight.grad, h64.bias.grad
+
+
+@pytest.mark.parametrize("size", [(1, 1), (7, 9), (120, 160)])
+@pytest.mark.parametrize("mask", ["random", "all", "empty"])
+@pytest.mark.parametrize("weights", [(0.01, 0.01), (1.0, 0.5)])
+@pytest.mark.parametrize("head", [(16, 13), (16, 16), (16, 17), (5, 3)])
+def test_semantic_loss_matches_torch(size, mask, weights, head):
+    """Value, the two terms and the gradients of features, head weight and bias (and a
+    non-unit upstream gradient) against torch autograd in float64; heads of 16 features and
+    up to 16 classes take the AVX2 path, the others the generic loop."""
+    h, w = size
+    g = _gen(h * 1000 + w)
+    feat, target, labels, valid, head = _semantic_inputs(h, w, *head, g, mask)
+    wf, wc = weights
+    fe = feat.clone().requires_grad_(True)
+    total, feature, ce = fused.semantic_loss(fe, target, labels, valid, head, wf, wc)
+    (total * 3.0).backward()
+    want_f, want_ce, g_feat, g_w, g_b = _semantic_oracle(feat, target, labels, valid, head, wf, wc)
+    assert total.dtype == torch.float32 and total.ndim == 0
+    assert math.isclose(float(feature), want_f, rel_tol=VALUE_RTOL, abs_tol=1e-12)
+    assert math.isclose(float(ce), want_ce, rel_tol=VALUE_RTOL, abs_tol=1e-12)
+    assert math.isclose(float(total), wf * want_f + wc * want_ce, rel_tol=VALUE_RTOL, abs_tol=1e-12)
+    for got, want in ((fe.grad, g_feat), (head.weight.grad, g_w), (head.bias.grad, g_b)):
+        assert _rel(got, 3.0 * want) < GRAD_RTOL
+    if mask == "empty":
+        assert float(total) == 0.0 and not fe.grad.any() and not head.weight.grad.any()
+
+
+def test_semantic_loss_without_bias_and_frozen_head():
+    g = _gen(21)
+    feat, target, labels, valid, head = _semantic_inputs(30, 40, 16, 5, g)
+    nobias = torch.nn.Linear(16, 5, bias=False)
+    with torch.no_grad():
+        nobias.weight.copy_(head.weight)
+        head.bias.zero_()
+    nobias.weight.requires_grad_(False)
+    fe = feat.clone().requires_grad_(True)
+    total, _, _ = fused.semantic_loss(fe, target, labels, valid, nobias, 0.1, 0.2)
+    total.backward()
+    assert nobias.weight.grad is None
+    _, _, g_feat, _, _ = _semantic_oracle(feat, target, labels, valid, head, 0.1, 0.2)
+    assert _rel(fe.grad, g_feat) < GRAD_RTOL
+
+
+def test_semantic_loss_rejects_a_label_beyond_the_head():
+    g = _gen(22)
+    feat, target, labels, valid, head = _semantic_inputs(8, 8, 16, 4, g, "all")
+    labels[3, 3] = 4
+    with pytest.raises(ValueError, match="label is >= the classifier's 4 classes"):
+        fused.semantic_loss(feat, target, labels, valid, head)
+
+
+def test_semantic_loss_float64_runs_torch():
+    g = _gen(23)
+    feat, target, labels, valid, head = _semantic_inputs(9, 12, 16, 6, g)
+    head = head.double()
+    total, feature, ce = fused.semantic_loss(feat.double(), target.double(), labels, valid, head)
+    want = losses.cross_entropy_loss(head(feat.double()), torch.where(valid, labels, -1))
+    assert total.dtype == torch.float64 and torch.equal(ce, want)
+
+
 def test_fallback_to_torch_off_cpu_float32(monkeypatch):
     """float64 inputs, or no library, run the torch functions (same graph, same values)."""
     g = _gen(13)
@@ -237,13 +328,22 @@ def _run_all(threads: int):
         fused.tracking_loss(pred, depth, target, target[..., 0], mask),
         fused.l1_loss(feat, torch.zeros_like(feat), mask),
     ]
+    _, ftarget, labels, valid, head = _semantic_inputs(h, w, 16, 13, g)
+    vals.append(fused.semantic_loss(feat, ftarget, labels, valid, head, 0.5, 0.5)[0])
     sum(vals).backward()
     p = torch.randn(50_000, 16, generator=g)
     opt = fused.FusedAdam([p], lr=1e-2)
     for _ in range(3):
         p.grad = torch.randn(50_000, 16, generator=g)
         opt.step()
-    return [v.detach() for v in vals] + [pred.grad, depth.grad, feat.grad, p.detach()]
+    return [v.detach() for v in vals] + [
+        pred.grad,
+        depth.grad,
+        feat.grad,
+        head.weight.grad,
+        head.bias.grad,
+        p.detach(),
+    ]
 
 
 def test_bitwise_deterministic_for_any_thread_count():
@@ -339,9 +439,10 @@ def test_bench_losses_cli_rows():
     result = CliRunner().invoke(app, [*args, "--json"])
     assert result.exit_code == 0, result.output
     rows = [json.loads(line) for line in result.output.strip().splitlines()]
-    cases = ["tracking_loss", "rgb_mapping_loss", "depth_l1", "feature_l1_f16", "adam_step"]
+    cases = ["tracking_loss", "rgb_mapping_loss", "depth_l1", "feature_l1_f16",
+             "semantic_loss_f16_c13", "adam_step"]  # fmt: skip
     assert [r["case"] for r in rows] == cases
-    assert [r["size"] for r in rows] == ["24x17"] * 4 + ["300 gaussians"]
+    assert [r["size"] for r in rows] == ["24x17"] * 5 + ["300 gaussians"]
     for r in rows:
         assert r["torch_ms"] > 0 and r["fused_ms"] > 0 and r["native"] and r["repeats"] == 3
         assert r["speedup"] == pytest.approx(r["torch_ms"] / r["fused_ms"], rel=0.02)

@@ -7,6 +7,8 @@
 //   sg_ssim_l1_f32  the same L1 (C = 3) plus the mean SSIM (Gaussian 11x11 window, sigma 1.5,
 //                   valid windows, C1 = 0.01^2, C2 = 0.03^2) of where(mask, pred, target)
 //                   against target, and the gradient of l1_w * L1 + ssim_w * (1 - SSIM);
+//   sg_semantic_f32 the feature L1 and the cross-entropy of the classifier head (linear) on
+//                   the rendered features, with the gradients of features and head;
 //   sg_adam_f32     torch.optim.Adam's update over any number of tensors in one call.
 // Semantics are those of sgtool/slam/losses.py (the torch oracle), including NaN propagation
 // from pixels outside the mask (they enter the sums multiplied by 0, as in torch).
@@ -26,6 +28,9 @@
 #include <system_error>
 #include <thread>
 #include <vector>
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -37,6 +42,7 @@ constexpr double SSIM_SIGMA = 1.5;
 constexpr double SSIM_C1 = 0.01 * 0.01;
 constexpr double SSIM_C2 = 0.03 * 0.03;
 constexpr int64_t ADAM_CHUNK = 16384;  // elements per chunk of the Adam step
+constexpr int64_t SEM_CHUNK = 1024;    // pixels per chunk of the semantic kernel
 
 // body(k) for k in [0, n) on up to nt threads; results never depend on who ran which k.
 template <typename Body>
@@ -183,6 +189,217 @@ void ssim_taps(float* g) {
   for (int k = 0; k < WIN; ++k) g[k] = float(w[k] / sum);
 }
 
+// Cephes' expf for x <= 0 (x = n ln2 + r, exp(r) = 1 + r + r^2 P(r); about 1 ulp); arguments
+// below -80 give exp(-80) (~1.8e-35: never subnormal, a softmax weight that changes nothing).
+constexpr float SEM_EXP_MIN = -80.0f;
+constexpr float SEM_LOG2E = 1.44269504088896341f, SEM_ROUND = 12582912.0f;  // 1.5 * 2^23
+constexpr float SEM_LN2_HI = 0.693359375f, SEM_LN2_LO = -2.12194440e-4f;
+constexpr float SEM_P[6] = {1.9875691500e-4f, 1.3981999507e-3f, 8.3334519073e-3f,
+                            4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f};
+inline float expf_neg(float x) {
+  x = x < SEM_EXP_MIN ? SEM_EXP_MIN : x;
+  const float n = (x * SEM_LOG2E + SEM_ROUND) - SEM_ROUND;  // round(x / ln 2)
+  float r = x - n * SEM_LN2_HI;
+  r = r - n * SEM_LN2_LO;
+  const float z = r * r;
+  float y = SEM_P[0];
+  for (int k = 1; k < 6; ++k) y = y * r + SEM_P[k];
+  y = y * z + r + 1.0f;
+  const int32_t bits = (int32_t(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return y * scale;
+}
+
+struct SemanticArgs {
+  int64_t F, C;
+  const float *E, *T;
+  const int64_t* labels;
+  const uint8_t* mask;
+  const float *W, *b;
+  float s_feat, s_ce;  // gradient scales: w_feature / count / F and w_ce / count
+  float* gE;
+};
+
+// One chunk [p0, p1) of sg_semantic_f32: sums = {sum_p sum_f |d|, sum_p ce_p} over counted
+// pixels; gE rows and the chunk's classifier gradient gcls ([C, F] then [C]) when a.gE is set.
+void semantic_chunk(const SemanticArgs& a, int64_t p0, int64_t p1, double* sums, float* gcls) {
+  const int64_t F = a.F, C = a.C;
+  const bool grad = a.gE != nullptr;
+  std::vector<float> wt(size_t(F * C));  // W transposed, [F][C]
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t f = 0; f < F; ++f) wt[size_t(f * C + c)] = a.W[c * F + f];
+  std::vector<float> z(static_cast<size_t>(C)), ez(static_cast<size_t>(C));
+  std::vector<float> ge(static_cast<size_t>(F));
+  double feat = 0.0, ce = 0.0;
+  for (int64_t p = p0; p < p1; ++p) {
+    const int64_t lab = a.labels[p];
+    float* out_g = grad ? a.gE + p * F : nullptr;
+    if (!(a.mask[p] && lab >= 0)) {
+      if (grad)
+        for (int64_t f = 0; f < F; ++f) out_g[f] = 0.0f;
+      continue;
+    }
+    const float* e = a.E + p * F;
+    const float* t = a.T + p * F;
+    float row = 0.0f;
+    for (int64_t f = 0; f < F; ++f) {
+      const float d = e[f] - t[f];
+      row += std::fabs(d);
+      ge[size_t(f)] = a.s_feat * sgn(d);
+    }
+    feat += double(row);
+    for (int64_t c = 0; c < C; ++c) z[size_t(c)] = 0.0f;
+    for (int64_t f = 0; f < F; ++f)
+      for (int64_t c = 0; c < C; ++c) z[size_t(c)] += wt[size_t(f * C + c)] * e[f];
+    float zmax = -INFINITY;
+    for (int64_t c = 0; c < C; ++c) {
+      if (a.b) z[size_t(c)] += a.b[c];
+      zmax = std::max(zmax, z[size_t(c)]);
+    }
+    float sum = 0.0f;
+    for (int64_t c = 0; c < C; ++c) {
+      ez[size_t(c)] = expf_neg(z[size_t(c)] - zmax);
+      sum += ez[size_t(c)];
+    }
+    ce += double(zmax) + std::log(double(sum)) - double(z[size_t(lab)]);
+    if (!grad) continue;
+    const float inv = 1.0f / sum;
+    for (int64_t c = 0; c < C; ++c) {
+      // d ce_p / d z_c = softmax_c - [c == label], times w_ce / count
+      const float dz = a.s_ce * (ez[size_t(c)] * inv - (c == lab ? 1.0f : 0.0f));
+      const float* w = a.W + c * F;
+      float* gw = gcls + c * F;
+      for (int64_t f = 0; f < F; ++f) {
+        ge[size_t(f)] += dz * w[f];
+        gw[f] += dz * e[f];
+      }
+      gcls[C * F + c] += dz;
+    }
+    for (int64_t f = 0; f < F; ++f) out_g[f] = ge[size_t(f)];
+  }
+  sums[0] = feat;
+  sums[1] = ce;
+}
+
+#if defined(__AVX2__)
+// exp of 8 lanes <= 0: expf_neg's operations lane by lane
+inline __m256 expf_neg8(__m256 x) {
+  const __m256 round = _mm256_set1_ps(SEM_ROUND);
+  x = _mm256_max_ps(x, _mm256_set1_ps(SEM_EXP_MIN));
+  const __m256 n = _mm256_sub_ps(
+      _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(SEM_LOG2E)), round), round);
+  __m256 r = _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(SEM_LN2_HI)));
+  r = _mm256_sub_ps(r, _mm256_mul_ps(n, _mm256_set1_ps(SEM_LN2_LO)));
+  const __m256 z = _mm256_mul_ps(r, r);
+  __m256 y = _mm256_set1_ps(SEM_P[0]);
+  for (int k = 1; k < 6; ++k) y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(SEM_P[k]));
+  y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(y, z), r), _mm256_set1_ps(1.0f));
+  const __m256i bits =
+      _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(y, _mm256_castsi256_ps(bits));
+}
+
+// sum of 8 lanes in a fixed order
+inline float hsum8f(__m256 x) {
+  alignas(32) float v[8];
+  _mm256_store_ps(v, x);
+  return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]));
+}
+
+// semantic_chunk for F == 16 and C <= 16 in AVX2 registers (classes in two 8-lane halves,
+// padded lanes masked out of the softmax): the same sums up to float rounding order.
+void semantic_chunk16(const SemanticArgs& a, int64_t p0, int64_t p1, double* sums, float* gcls) {
+  const int64_t C = a.C;
+  alignas(32) float wt[16][16] = {}, wc[16][16] = {}, bias[16] = {}, on[16] = {}, iota[16];
+  for (int64_t c = 0; c < C; ++c) {
+    on[c] = 1.0f;
+    bias[c] = a.b ? a.b[c] : 0.0f;
+    for (int f = 0; f < 16; ++f) wt[f][c] = wc[c][f] = a.W[c * 16 + f];
+  }
+  for (int c = 0; c < 16; ++c) iota[c] = float(c);
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+  const __m256 sign = _mm256_set1_ps(-0.0f);
+  const __m256 on0 = _mm256_load_ps(on), on1 = _mm256_load_ps(on + 8);
+  const __m256 b0 = _mm256_load_ps(bias), b1 = _mm256_load_ps(bias + 8);
+  const __m256 sf = _mm256_set1_ps(a.s_feat), sc = _mm256_set1_ps(a.s_ce);
+  const bool grad = a.gE != nullptr;
+  alignas(32) float gw[16][16] = {}, zs[16], dzs[16];
+  __m256 gb0 = zero, gb1 = zero;
+  double feat = 0.0, ce = 0.0;
+  for (int64_t p = p0; p < p1; ++p) {
+    const int64_t lab = a.labels[p];
+    float* out_g = grad ? a.gE + p * 16 : nullptr;
+    if (!(a.mask[p] && lab >= 0)) {
+      if (grad) {
+        _mm256_storeu_ps(out_g, zero);
+        _mm256_storeu_ps(out_g + 8, zero);
+      }
+      continue;
+    }
+    const float* e = a.E + p * 16;
+    const __m256 e0 = _mm256_loadu_ps(e), e1 = _mm256_loadu_ps(e + 8);
+    const __m256 d0 = _mm256_sub_ps(e0, _mm256_loadu_ps(a.T + p * 16));
+    const __m256 d1 = _mm256_sub_ps(e1, _mm256_loadu_ps(a.T + p * 16 + 8));
+    feat += double(hsum8f(_mm256_add_ps(_mm256_andnot_ps(sign, d0), _mm256_andnot_ps(sign, d1))));
+    __m256 z0 = zero, z1 = zero;
+    for (int f = 0; f < 16; ++f) {
+      const __m256 ef = _mm256_set1_ps(e[f]);
+      z0 = _mm256_add_ps(z0, _mm256_mul_ps(_mm256_load_ps(wt[f]), ef));
+      z1 = _mm256_add_ps(z1, _mm256_mul_ps(_mm256_load_ps(wt[f] + 8), ef));
+    }
+    z0 = _mm256_add_ps(z0, b0);
+    z1 = _mm256_add_ps(z1, b1);
+    _mm256_store_ps(zs, z0);
+    _mm256_store_ps(zs + 8, z1);
+    float zmax = -INFINITY;
+    for (int64_t c = 0; c < C; ++c) zmax = std::max(zmax, zs[c]);
+    const __m256 zm = _mm256_set1_ps(zmax);
+    const __m256 x0 = _mm256_and_ps(expf_neg8(_mm256_sub_ps(z0, zm)), _mm256_cmp_ps(on0, zero, _CMP_NEQ_OQ));
+    const __m256 x1 = _mm256_and_ps(expf_neg8(_mm256_sub_ps(z1, zm)), _mm256_cmp_ps(on1, zero, _CMP_NEQ_OQ));
+    const float sum = hsum8f(_mm256_add_ps(x0, x1));
+    ce += double(zmax) + std::log(double(sum)) - double(zs[lab]);
+    if (!grad) continue;
+    const __m256 inv = _mm256_set1_ps(1.0f / sum), lb = _mm256_set1_ps(float(lab));
+    const __m256 y0 = _mm256_and_ps(one, _mm256_cmp_ps(_mm256_load_ps(iota), lb, _CMP_EQ_OQ));
+    const __m256 y1 = _mm256_and_ps(one, _mm256_cmp_ps(_mm256_load_ps(iota + 8), lb, _CMP_EQ_OQ));
+    const __m256 dz0 = _mm256_mul_ps(sc, _mm256_sub_ps(_mm256_mul_ps(x0, inv), y0));
+    const __m256 dz1 = _mm256_mul_ps(sc, _mm256_sub_ps(_mm256_mul_ps(x1, inv), y1));
+    gb0 = _mm256_add_ps(gb0, dz0);
+    gb1 = _mm256_add_ps(gb1, dz1);
+    _mm256_store_ps(dzs, dz0);
+    _mm256_store_ps(dzs + 8, dz1);
+    // feature L1 gradient s_feat * sgn(d) (NaN stays NaN), then + sum_c dz_c W[c]
+    auto sgn8 = [&](__m256 d) {
+      const __m256 s = _mm256_sub_ps(_mm256_and_ps(one, _mm256_cmp_ps(d, zero, _CMP_GT_OQ)),
+                                     _mm256_and_ps(one, _mm256_cmp_ps(d, zero, _CMP_LT_OQ)));
+      return _mm256_blendv_ps(s, d, _mm256_cmp_ps(d, d, _CMP_UNORD_Q));
+    };
+    __m256 g0 = _mm256_mul_ps(sf, sgn8(d0)), g1 = _mm256_mul_ps(sf, sgn8(d1));
+    for (int64_t c = 0; c < C; ++c) {
+      const __m256 dz = _mm256_set1_ps(dzs[c]);
+      g0 = _mm256_add_ps(g0, _mm256_mul_ps(dz, _mm256_load_ps(wc[c])));
+      g1 = _mm256_add_ps(g1, _mm256_mul_ps(dz, _mm256_load_ps(wc[c] + 8)));
+      _mm256_store_ps(gw[c], _mm256_add_ps(_mm256_load_ps(gw[c]), _mm256_mul_ps(dz, e0)));
+      _mm256_store_ps(gw[c] + 8, _mm256_add_ps(_mm256_load_ps(gw[c] + 8), _mm256_mul_ps(dz, e1)));
+    }
+    _mm256_storeu_ps(out_g, g0);
+    _mm256_storeu_ps(out_g + 8, g1);
+  }
+  sums[0] = feat;
+  sums[1] = ce;
+  if (grad) {
+    alignas(32) float gbs[16];
+    _mm256_store_ps(gbs, gb0);
+    _mm256_store_ps(gbs + 8, gb1);
+    for (int64_t c = 0; c < C; ++c) {
+      for (int f = 0; f < 16; ++f) gcls[c * 16 + f] = gw[c][f];
+      gcls[C * 16 + c] = gbs[c];
+    }
+  }
+}
+#endif
+
 #if defined(__FMA__)
 inline float madd(float a, float b, float c) { return std::fma(a, b, c); }
 #else
@@ -193,7 +410,7 @@ inline float madd(float a, float b, float c) { return a * b + c; }
 
 extern "C" {
 
-int sg_losses_abi_version() { return 1; }
+int sg_losses_abi_version() { return 2; }
 
 // Masked L1 of pred/target [npix, C] (C >= 1), mask [npix] bytes or null (all pixels).
 // out[0] = sum of mask * mean_c |d| over pixels, out[1] = max(count, 1) (the loss is
@@ -456,6 +673,78 @@ int sg_adam_f32(int64_t n, const int64_t* sizes, float* const* params, const flo
         p[e] = p[e] + (step * me) / (std::sqrt(ve) / bias2 + eps);
       }
     });
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 2;
+  }
+}
+
+// Semantic terms of the mapping loss over the pixels p with mask[p] and labels[p] >= 0:
+//   feature = mean_p mean_f |E[p, f] - T[p, f]|,
+//   ce      = mean_p (logsumexp_c z[p, c] - z[p, labels[p]]),  z[p] = W E[p] + b,
+// E, T [npix, F], W [C, F], b [C] (or null: no bias), labels [npix] int64, mask [npix] bytes.
+// out = {feature sum, ce sum, max(count, 1)}; with gE not null, gE [npix, F] (0 off the mask),
+// gW [C, F] and gb [C] (gb ignored without b) = the gradients of
+// w_feature * feature + w_ce * ce. Chunks of SEM_CHUNK pixels keep their own loss sums and
+// classifier gradients (float within a chunk, double across chunks, added in chunk order):
+// bitwise the same for any thread count. AVX2 builds run F = 16, C <= 16 (the usual head) in
+// registers (semantic_chunk16), other sizes on the generic loop; the two differ by the order
+// of float sums only.
+// Returns 0; 2 out of memory; 3 a label >= C on a counted pixel.
+int sg_semantic_f32(int64_t npix, int64_t F, int64_t C, const float* E, const float* T,
+                    const int64_t* labels, const uint8_t* mask, const float* Wt, const float* b,
+                    float w_feature, float w_ce, double* out, float* gE, float* gW, float* gb,
+                    int nthreads) {
+  try {
+    int64_t count = 0;
+    for (int64_t p = 0; p < npix; ++p) {
+      if (mask[p] && labels[p] >= 0) {
+        if (labels[p] >= C) return 3;
+        ++count;
+      }
+    }
+    const float denom = float(std::max<int64_t>(count, 1));
+    const SemanticArgs a{F, C, E, T, labels, mask, Wt, b,
+                         (w_feature / denom) / float(F),  // torch: weight / count / F
+                         w_ce / denom, gE};
+    const bool want_grad = gE != nullptr;
+    const int64_t nk = n_chunks(npix, SEM_CHUNK);
+    const int64_t G = C * F + C;  // classifier gradient entries of one chunk
+    std::vector<double> part(size_t(2 * std::max<int64_t>(nk, 1)), 0.0);
+    std::vector<double> gpart(want_grad ? size_t(nk * G) : 0, 0.0);
+    parallel_chunks(nk, threads_for(npix * C * F, nthreads), [&](int64_t k) {
+      const int64_t p0 = k * SEM_CHUNK, p1 = std::min(npix, p0 + SEM_CHUNK);
+      std::vector<float> gcls(want_grad ? size_t(G) : 0, 0.0f);
+      double sums[2];
+#if defined(__AVX2__)
+      if (F == 16 && C <= 16)
+        semantic_chunk16(a, p0, p1, sums, gcls.data());
+      else
+#endif
+        semantic_chunk(a, p0, p1, sums, gcls.data());
+      part[size_t(2 * k)] = sums[0];
+      part[size_t(2 * k + 1)] = sums[1];
+      if (want_grad)
+        for (int64_t j = 0; j < G; ++j) gpart[size_t(k * G + j)] = double(gcls[size_t(j)]);
+    });
+    double feat = 0.0, ce = 0.0;
+    for (int64_t k = 0; k < nk; ++k) {
+      feat += part[size_t(2 * k)];
+      ce += part[size_t(2 * k + 1)];
+    }
+    out[0] = feat / double(F);
+    out[1] = ce;
+    out[2] = double(std::max<int64_t>(count, 1));
+    if (want_grad) {
+      for (int64_t j = 0; j < G; ++j) {
+        double acc = 0.0;
+        for (int64_t k = 0; k < nk; ++k) acc += gpart[size_t(k * G + j)];
+        if (j < C * F)
+          gW[j] = float(acc);
+        else if (gb)
+          gb[j - C * F] = float(acc);
+      }
+    }
     return 0;
   } catch (const std::bad_alloc&) {
     return 2;
