@@ -111,6 +111,10 @@ class TrackingConfig:
     # guess per method (hybrid | point_to_plane | intensity); the rendered loss picks
     odometry_downscale: float = 0.0  # odometry images: the source scaled by this (same
     # crop and depth cut); 0 = the SLAM resolution
+    odometry_reference_every: int = 1  # "previous": the reference frame is kept until a good
+    # frame at least this many frames later replaces it (1 = the last good frame); errors then
+    # add up once per reference, not once per frame. A rejected odometry against an older
+    # reference is retried against the last good frame.
     start: TrackingStart = "lowest_loss"  # lowest_loss: start from the guess with the lowest
     # rendered loss; odometry: from the odometry guesses in order, constant velocity only as
     # the retry
@@ -467,6 +471,10 @@ def validate(cfg: SlamConfig) -> None:
             "point_to_plane,hybrid)",
         ),
         (cfg.tracking.odometry_downscale >= 0, "tracking.odometry_downscale must be >= 0"),
+        (
+            cfg.tracking.odometry_reference_every >= 1,
+            "tracking.odometry_reference_every must be >= 1 (1 = the last good frame)",
+        ),
         (
             cfg.tracking.start in typing.get_args(TrackingStart),
             f"tracking.start must be {_choices(TrackingStart)}",

@@ -269,7 +269,10 @@ class SlamPipeline:
                     log.info(msg)
                 self.track_losses.append(res.loss)
             pose = res.c2w.cpu().numpy().astype(np.float64)
-        if self.cfg.tracking.odometry in ("previous", "both") and not bad and not st.track_failed:
+        if (
+            self.cfg.tracking.odometry in ("previous", "both") and not bad and not st.track_failed
+            and self._becomes_reference(self._odometry_reference(), i)
+        ):  # fmt: skip
             self._odo_ref = (i, *self._odometry_images(frame))
         self.poses.append(pose)
         self.timestamps.append(frame.timestamp)
@@ -309,7 +312,10 @@ class SlamPipeline:
         rendered loss picks among the guesses) and per reference of ``tracking.odometry``:
 
         - ``previous``: against the last frame tracked (or initialised) without failure,
-          started at the constant-velocity ``guess``;
+          started at the constant-velocity ``guess``; with ``odometry_reference_every`` = K
+          > 1 against the reference frame of :meth:`_odometry_reference` (a good frame kept
+          for at least K frames) and, when that odometry is rejected, against the last good
+          frame (name ``...@last``);
         - ``model``: against the map rendered at ``guess`` (colour, depth / silhouette where
           the silhouette > 0.9), frame-to-model, as KinectFusion's ICP;
         - ``both``: each of the two.
@@ -323,14 +329,16 @@ class SlamPipeline:
         tc = self.cfg.tracking
         methods = list(tc.odometry_method)
         refs = []  # (suffix, rgb, depth, c2w of the reference camera)
+        last = None  # the last good frame, when the reference is an older one
         if tc.odometry in ("previous", "both"):
-            good = [s.index for s in self.stats if not (s.skipped or s.track_failed)]
-            if good:
-                j = good[-1]
+            j = self._odometry_reference()
+            if j is not None:
                 if self._odo_ref is None or self._odo_ref[0] != j:
                     self._odo_ref = (j, *self._odometry_images(self.load_frame(j)))
                 cur = self._odometry_images(frame)
                 refs.append(("", *cur, *self._odo_ref[1:], self.poses[j], self.odometry_camera))
+                if self._last_good() != j:
+                    last = self._last_good()
         if tc.odometry in ("model", "both"):  # the map renders at the SLAM resolution
             cur = (frame.rgb.cpu().numpy(), frame.depth.cpu().numpy())
             refs.append(("@model", *cur, *self._model_view(guess), guess, self.camera))
@@ -345,7 +353,39 @@ class SlamPipeline:
                 fitness[name] = res.fitness
                 if res.ok and res.fitness >= tc.odometry_min_fitness:
                     out.append((name, ref_c2w @ res.source_to_target))
+                elif suffix == "" and last is not None:  # retry against the last good frame
+                    last_rgb, last_depth = self._odometry_images(self.load_frame(last))
+                    res = rgbd_odometry(
+                        rgb, depth, last_rgb, last_depth, cam,
+                        init=np.linalg.inv(self.poses[last]) @ guess,
+                        depth_max_m=float(depth.max()) + 0.01, method=m,
+                    )  # fmt: skip
+                    fitness[name + "@last"] = res.fitness
+                    if res.ok and res.fitness >= tc.odometry_min_fitness:
+                        out.append((name + "@last", self.poses[last] @ res.source_to_target))
         return out, fitness
+
+    def _last_good(self) -> int | None:
+        """Index of the last frame tracked (or initialised) without failure, None if none."""
+        for s in reversed(self.stats):
+            if not (s.skipped or s.track_failed):
+                return s.index
+        return None
+
+    def _odometry_reference(self) -> int | None:
+        """The frame the next frame's ``previous`` odometry is taken against: frame by frame
+        over the good frames, a good frame becomes the reference once it is at least
+        ``tracking.odometry_reference_every`` frames after the current one (1: the last good
+        frame). Derived from ``stats`` alone, so a resumed run picks the same frames."""
+        ref = None
+        for s in self.stats:
+            if not (s.skipped or s.track_failed) and self._becomes_reference(ref, s.index):
+                ref = s.index
+        return ref
+
+    def _becomes_reference(self, ref: int | None, i: int) -> bool:
+        """Whether good frame ``i`` replaces the odometry reference ``ref``."""
+        return ref is None or i - ref >= self.cfg.tracking.odometry_reference_every
 
     def _odometry_images(self, frame: SlamFrame) -> tuple[np.ndarray, np.ndarray]:
         """Colour [h, w, 3] and depth [h, w] of ``frame`` at the odometry resolution: the SLAM

@@ -103,12 +103,20 @@ ODOMETRY_RESUME = [  # odometry images at their own size (both cached), the map 
     "tracking.iterations=3",
 ]
 
+REFERENCE_RESUME = [  # the odometry reference is frame 0 for frames 1-3: the resumed run at
+    # frame 3 must take it against frame 0, not the last good frame 2
+    "tracking.odometry=previous",
+    "tracking.odometry_reference_every=3",
+    "tracking.start=odometry",
+    "tracking.iterations=0",
+]
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "extra",
-    [[], BA_RESUME, ROBUST_RESUME, ODOMETRY_RESUME],
-    ids=["no-ba", "ba", "robust-tracking", "odometry-first"],
+    [[], BA_RESUME, ROBUST_RESUME, ODOMETRY_RESUME, REFERENCE_RESUME],
+    ids=["no-ba", "ba", "robust-tracking", "odometry-first", "odometry-reference"],
 )
 def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread, extra):
     # with BA the checkpoint at frame 3 also holds the kept non-keyframe frame 1, which the

@@ -269,6 +269,66 @@ def test_odometry_guesses_per_method_and_reference():
     assert st.odometry_fitness == fitness["odometry:point_to_plane"]
 
 
+def test_odometry_reference_is_renewed_every_k_good_frames():
+    """``tracking.odometry_reference_every`` = 3: a good frame becomes the reference once it is
+    3 frames after the current one; failed and skipped frames never do."""
+    from sgtool.slam.state import FrameStats
+
+    p = SlamPipeline(
+        load_config(None, ROBUST + ["tracking.odometry_reference_every=3"]),
+        box_scene.BoxSequence(n=2, width=16, height=12),
+    )
+    assert p._odometry_reference() is None
+    bad = {3: "track_failed", 8: "skipped"}
+    refs = []
+    for i in range(11):
+        p.stats.append(FrameStats(index=i, **({bad[i]: True} if i in bad else {})))
+        refs.append(p._odometry_reference())
+    assert refs == [0, 0, 0, 0, 4, 4, 4, 7, 7, 7, 10]
+    assert p._last_good() == 10
+    p.stats.append(FrameStats(index=11, track_failed=True))
+    assert p._last_good() == 10 and p._odometry_reference() == 10
+
+
+@pytest.mark.slow
+def test_odometry_against_an_older_reference_falls_back_to_the_last_good_frame(monkeypatch):
+    """Frames 1 cm / 1 deg apart, reference every 3 frames: frames 1-3 take their odometry
+    against frame 0 (within 1 mm of the truth); when it is rejected (here: forced for frame
+    2), the guess comes from the last good frame (``odometry@last``)."""
+    import sgtool.slam.odometry as odometry
+    from sgtool.synth.scene import build_room
+    from sgtool.synth.trajectory import orbit_trajectory
+
+    poses = [orbit_trajectory(build_room(5).size, 1, 5)[0]]
+    for _ in range(4):
+        poses.append(_moved(poses[-1], 0.01, 1.0))
+    seq = RoomSequence(poses, 160, 120)
+    extra = ["tracking.odometry_reference_every=3", "tracking.start=odometry"]
+    p = SlamPipeline(load_config(None, ROBUST + extra + ["tracking.iterations=0"]), seq)
+    orig = odometry.rgbd_odometry
+    calls = []
+
+    def first_fails_on_frame_2(*a, **k):
+        calls.append(p.next_frame)
+        if p.next_frame == 2 and calls.count(2) == 1:
+            return odometry.OdometryResult(False, np.eye(4))
+        return orig(*a, **k)
+
+    monkeypatch.setattr(odometry, "rgbd_odometry", first_fails_on_frame_2)
+    refs = []
+    for i in range(5):
+        refs.append(p._odometry_reference())
+        p.step(p.load_frame(i))
+    assert refs == [None, 0, 0, 0, 3]
+    assert calls == [1, 2, 2, 3, 4]
+    starts = [s.track_start for s in p.stats[1:]]
+    assert starts == ["odometry", "odometry@last", "odometry", "odometry"]
+    for i in range(1, 5):
+        assert not p.stats[i].track_failed
+        err_m, err_deg = _pose_error(p, i)
+        assert err_m < 0.001 and err_deg < 0.05, (i, err_m, err_deg)
+
+
 def test_odometry_settings_are_checked():
     from sgtool.errors import ConfigError
 
@@ -277,6 +337,8 @@ def test_odometry_settings_are_checked():
         load_config(None, ["tracking.odometry_method=point_to_plane,icp"])
     with pytest.raises(ConfigError, match="off, previous, model or both"):
         load_config(None, ["tracking.odometry=keyframes"])
+    with pytest.raises(ConfigError, match="odometry_reference_every must be >= 1"):
+        load_config(None, ["tracking.odometry_reference_every=0"])
 
 
 @pytest.mark.slow
