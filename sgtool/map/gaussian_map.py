@@ -6,6 +6,10 @@ Stored (optimised) parameters, N Gaussians, F embedding channels:
     rgb             [N, 3] colour (nominally [0, 1]; not squashed, as in SplaTAM)
     opacity_logits  [N]    opacity = sigmoid(opacity_logits)
     embeddings      [N, F] semantic embedding (F = 16 by default)
+
+The derived radii and opacities are element-wise and independent of where an element sits in
+its tensor (``exp``, and :func:`sigmoid`, not ``torch.sigmoid``, whose scalar tail loop rounds
+differently from its vector loop), so a subset of the map renders bitwise like the full map.
 """
 
 from __future__ import annotations
@@ -16,6 +20,29 @@ import torch
 from torch import Tensor
 
 PARAM_NAMES = ("means", "log_radii", "rgb", "opacity_logits", "embeddings")
+
+
+class _Sigmoid(torch.autograd.Function):
+    """``1 / (1 + exp(-x))`` with torch's sigmoid backward, ``g (1 - s) s``."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        s = torch.reciprocal(torch.exp(-x) + 1.0)
+        ctx.save_for_backward(s)
+        return s
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        (s,) = ctx.saved_tensors
+        return torch.ops.aten.sigmoid_backward(grad, s)
+
+
+def sigmoid(x: Tensor) -> Tensor:
+    """The logistic function, element by element with the same operations wherever the
+    element sits (``torch.sigmoid`` computes the last few elements of a tensor, and of each
+    thread's chunk, in a scalar loop that rounds differently): a row's opacity does not depend
+    on which other rows are in the tensor. Differentiable (torch's sigmoid backward)."""
+    return _Sigmoid.apply(x)
 
 
 class GaussianMap:
@@ -99,7 +126,7 @@ class GaussianMap:
 
     @property
     def opacity(self) -> Tensor:
-        return torch.sigmoid(self.params["opacity_logits"])
+        return sigmoid(self.params["opacity_logits"])
 
     @property
     def embeddings(self) -> Tensor:

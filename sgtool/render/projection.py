@@ -74,3 +74,28 @@ def project_gaussians(
         radii_px=radii_px.detach(),
         visible=visible,
     )
+
+
+#: backends whose culling is exactly :func:`project_gaussians`' ``visible`` (a Gaussian they
+#: cull gets no pixel and a zero gradient); gsplat culls by its own rules
+CULLS_LIKE_PROJECTION = ("native", "reference", "dense")
+
+
+@torch.no_grad()
+def visible_in_any(
+    means: Tensor,  # [N, 3] world, metres
+    radii: Tensor,  # [N] metres
+    camera: Camera,
+    w2cs: list[Tensor],  # V [4, 4] world-to-camera
+    near: float = 0.01,
+) -> Tensor:
+    """[N] bool: Gaussians that :func:`project_gaussians` keeps (in front of ``near`` and with
+    a 3-sigma box overlapping the image) in at least one of the views ``w2cs``.
+
+    Bitwise the culling of the native, reference and dense renderers (the same operations in
+    the same order), so a Gaussian outside this mask adds nothing to any of these renders
+    and gets an exact zero gradient from them."""
+    keep = torch.zeros(means.shape[0], dtype=torch.bool, device=means.device)
+    for w2c in w2cs:
+        keep |= project_gaussians(means, radii, camera, w2c.to(means.dtype), near).visible
+    return keep

@@ -10,6 +10,16 @@ over valid-depth pixels (feature / CE only on labelled pixels). The L1 and L1 + 
 and the Adam step are the fused native kernels of :mod:`sgtool.slam.fused` on CPU (torch's
 losses and fused Adam on CUDA). The optimiser is rebuilt on every call, so adding or removing
 Gaussians between calls needs no optimiser-state surgery.
+
+Only the Gaussians some view of the call can see are optimised (``visible_subset``, with the
+native, reference and dense renderers): one culling pass per view picks them
+(:func:`~sgtool.render.projection.visible_in_any`), renders, backward passes and Adam run on
+that subset (:class:`~sgtool.map.subset.MapSubset`), and it is written back at the end. This
+is exact: every other Gaussian is culled in every view of the call, so its gradient is
+exactly zero at every step, and Adam, whose state starts at zero in each call, leaves such a
+parameter bitwise unchanged; the subset keeps the map's order, and the renderer's depth sort
+is stable, so every render is bitwise the full map's. Per-iteration work is then
+proportional to what the window sees, not to the map.
 """
 
 from __future__ import annotations
@@ -21,7 +31,9 @@ from sgtool.config import MappingConfig
 from sgtool.geometry.camera import Camera
 from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
+from sgtool.map.subset import MapSubset
 from sgtool.render import Renderer
+from sgtool.render.projection import CULLS_LIKE_PROJECTION, visible_in_any
 from sgtool.slam.fused import FusedAdam, l1_loss, rgb_mapping_loss
 from sgtool.slam.keyframes import Keyframe
 from sgtool.slam.losses import cross_entropy_loss
@@ -63,11 +75,15 @@ class Mapper:
         camera: Camera,
         renderer: Renderer,
         timer: PhaseTimer | None = None,
+        visible_subset: bool = True,
     ):
         self.cfg = cfg
         self.camera = camera
         self.renderer = renderer
         self.timer = timer or PhaseTimer()  # map_* phases (the pipeline shares its own)
+        # optimise only the Gaussians the call's views see (exact; see the module docstring)
+        self.visible_subset = visible_subset and renderer.backend in CULLS_LIKE_PROJECTION
+        self.last_subset_size = -1  # Gaussians optimised by the last call (-1: whole map)
 
     def optimize(
         self,
@@ -85,7 +101,14 @@ class Mapper:
         tm = self.timer
         if iterations <= 0 or len(gmap) == 0:
             return {"iterations": 0}
+        w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
+        full, subset = gmap, None
         with tm("map_optimizer"):
+            if self.visible_subset:
+                seen = visible_in_any(gmap.means, gmap.radii, self.camera, w2cs, self.renderer.near)
+                subset = MapSubset.take(gmap, seen)
+                gmap = subset.sub
+            self.last_subset_size = -1 if subset is None else len(subset)
             for v in gmap.params.values():
                 v.requires_grad_(True)
             lrs = cfg.param_lrs()
@@ -95,7 +118,6 @@ class Mapper:
             if classifier is not None:
                 groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
             opt = make_adam(groups, gmap.device)
-        w2cs = [c2w_to_w2c(current.c2w)] + [c2w_to_w2c(kf.c2w) for kf in window]
         views = [current] + list(window)
         last: dict[str, float] = {}
         for _ in range(iterations):
@@ -120,5 +142,8 @@ class Mapper:
                 opt.step()
         for k in list(gmap.params):
             gmap.params[k] = gmap.params[k].detach()
+        if subset is not None:
+            with tm("map_optimizer"):
+                subset.put_back(full)
         last["iterations"] = iterations
         return last
