@@ -54,18 +54,20 @@ def overlap_fractions(
     if pts.shape[0] > num_samples:
         sel = torch.from_numpy(rng.choice(pts.shape[0], num_samples, replace=False)).to(pts.device)
         pts = pts[sel]
-    out = []
-    for kf in keyframes:
-        w2c = torch.linalg.inv(kf.c2w.to(pts.dtype))
-        pc = pts @ w2c[:3, :3].T + w2c[:3, 3]
-        z = pc[:, 2]
-        zs = torch.where(z > 1e-6, z, torch.ones_like(z))
-        u = camera.fx * pc[:, 0] / zs + camera.cx
-        v = camera.fy * pc[:, 1] / zs + camera.cy
-        inside = (z > 1e-6) & (u >= -0.5) & (u <= camera.width - 0.5)
-        inside &= (v >= -0.5) & (v <= camera.height - 0.5)
-        out.append(inside.float().mean())
-    return torch.stack(out).cpu()
+    # all keyframes at once ([K, M]): the cost of a call stays a few torch ops as the number of
+    # keyframes grows with the sequence (one op chain per keyframe cost ~0.5 ms each)
+    w2c = torch.linalg.inv(torch.stack([kf.c2w.to(pts.dtype) for kf in keyframes]))  # [K, 4, 4]
+    w = w2c[:, :3, :, None]  # [K, 3, 4, 1]: rows of R | t, broadcast over the M points
+    p0, p1, p2 = pts[:, 0], pts[:, 1], pts[:, 2]
+    x, y, z = (
+        ((w[:, k, 0] * p0 + w[:, k, 1] * p1) + w[:, k, 2] * p2) + w[:, k, 3] for k in range(3)
+    )
+    zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+    u = camera.fx * x / zs + camera.cx
+    v = camera.fy * y / zs + camera.cy
+    inside = (z > 1e-6) & (u >= -0.5) & (u <= camera.width - 0.5)
+    inside &= (v >= -0.5) & (v <= camera.height - 0.5)
+    return inside.float().mean(1).cpu()
 
 
 def select_window(

@@ -63,3 +63,16 @@ def test_set_c2w_detaches_and_casts():
     kf.set_c2w(new * 1.0)
     assert kf.c2w.dtype == torch.float32 and not kf.c2w.requires_grad
     assert float(kf.c2w[0, 3]) == pytest.approx(0.3)
+
+
+def test_overlap_fractions_of_many_keyframes_are_each_keyframes_own():
+    """All keyframes in one batch give bitwise the fractions of one call per keyframe."""
+    gen = torch.Generator().manual_seed(0)
+    depth = torch.rand(16, 20, generator=gen) * 3 + 0.5
+    kfs = [_kf(i, _pose(tx=0.3 * float(torch.randn(1, generator=gen)), yaw_deg=37.0 * i))
+           for i in range(12)]  # fmt: skip
+    cur = _pose(yaw_deg=10).float()
+    frac = overlap_fractions(depth, cur, kfs, CAM, 200, np.random.default_rng(3))
+    one = [overlap_fractions(depth, cur, [k], CAM, 200, np.random.default_rng(3)) for k in kfs]
+    assert torch.equal(frac, torch.cat(one))
+    assert 0 < int((frac > 0).sum()) < len(kfs)
