@@ -216,7 +216,7 @@ class SlamPipeline:
             if self.cfg.tracking.use_gt_first_pose and frame.gt_c2w is not None and i == 0:
                 pose = frame.gt_c2w.copy()
             self._initialise(frame, pose)
-            st.added = len(self.gmap)
+            st.added, st.optimised = len(self.gmap), self.mapper.last_subset_size
             st.mapped = st.keyframe = True
         else:
             ref = float(np.median(self.track_losses[-10:])) if len(self.track_losses) >= 3 else None
@@ -278,6 +278,7 @@ class SlamPipeline:
         if not bad and not st.mapped and not st.held_out and not st.track_failed:
             if i % self.cfg.mapping.every == 0:
                 st.added, st.removed = self._map(frame, pose, rng, self.cfg.mapping.iterations)
+                st.optimised = self.mapper.last_subset_size
                 st.mapped = True
             if i % self.cfg.keyframes.every == 0:
                 with self.timer("keyframes"):

@@ -40,6 +40,8 @@ class FrameStats:
     held_out: bool = False
     added: int = 0
     removed: int = 0
+    optimised: int = 0  # Gaussians the frame's mapping call optimised (its views' visible
+    # subset; -1 = the whole map, gsplat; 0 = not mapped)
     num_gaussians: int = 0
     warnings: list[str] = field(default_factory=list)
 
