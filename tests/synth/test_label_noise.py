@@ -106,3 +106,24 @@ def test_slam_scores_against_the_clean_labels(tmp_path):
         cm.update(f.labels.numpy(), truth.numpy())
     assert metrics["miou_2d_input"] == pytest.approx(cm.miou(), abs=1e-9)
     assert metrics["miou_2d_input"] < 95.0 and 0.0 < metrics["miou"] <= 100.0
+
+
+def test_noise_strength_replays_what_synth_writes(tmp_path):
+    from sgtool.synth.noise_strength import input_mious
+
+    cfg = dict(frames=4, width=96, height=72, seed=4)
+    clean = write_scene(tmp_path / "clean", SynthConfig(**cfg))
+    noisy = write_scene(tmp_path / "noisy", SynthConfig(**cfg, label_noise=0.7))
+    # what the noisy scene's labels score against its exact ones, as slam scores them
+    seq = open_sequence(noisy, downscale=0.5)
+    cm = ConfusionMatrix(13)
+    for i in range(4):
+        f = seq[i]
+        cm.update(f.labels.clip(0, None), np.where(f.depth_m > 0, f.eval_labels, -1))
+    written = cm.miou()
+    assert written < 99.0
+    # replayed from the clean twin and from the noisy scene itself (its clean_labels/)
+    for scene in (clean, noisy):
+        got = input_mious(scene, [0.0, 0.7], every=1)
+        assert got[0.7] == pytest.approx(written, abs=1e-9)
+        assert got[0.0] == pytest.approx(100.0)
