@@ -46,6 +46,15 @@ def train_seg_cmd(
             rich_help_panel=_TRAIN,
         ),
     ] = 10,
+    val: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--val",
+            help="Validate on these whole sequences (repeatable; --val-every is then unused): "
+            "the mIoU on a new room, not on frames between training frames.",
+            rich_help_panel=_TRAIN,
+        ),
+    ] = None,
     downscale: Annotated[
         float,
         typer.Option(
@@ -85,6 +94,7 @@ def train_seg_cmd(
         seed=seed, backbone=backbone,
     )  # fmt: skip
     seqs = [open_sequence(p, fmt, downscale=downscale, stride=stride) for p in sequences]
+    val_seqs = [open_sequence(p, fmt, downscale=downscale, stride=stride) for p in val or []]
     torch.set_num_threads(max(1, torch.get_num_threads()))
     columns = [
         TextColumn("[bold]train-seg"),
@@ -106,7 +116,9 @@ def train_seg_cmd(
                 markup=False,
             )
 
-        model, report = train_segmenter(seqs, cfg, backbone_weights, progress, on_epoch)
+        model, report = train_segmenter(
+            seqs, cfg, backbone_weights, progress, on_epoch, val_seqs or None
+        )
     save_model(out, model, report.class_names, report=report.to_dict())
     report_path = out.with_name(out.name + ".report.json")
     atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1).encode())

@@ -4,8 +4,10 @@
 ``val_every``-th frame is held out for validation, the cross-entropy is class-frequency
 weighted (``w_c ~ freq_c^-power``, normalised to mean 1 over the classes seen, so rare classes
 such as lamp or rug are not drowned by wall and floor), and the 2D mIoU on the held-out frames
-is reported per epoch. With ``dinov2-head`` the backbone is frozen and its feature grids are
-computed once per frame, so only the head trains.
+is reported per epoch. Held-out frames neighbour training frames, so their mIoU says how well
+the model fits those rooms, not how it does on a new one: ``val_sequences`` validates on whole
+other sequences instead (``train-seg --val SEQ``). With ``dinov2-head`` the backbone is frozen
+and its feature grids are computed once per frame, so only the head trains.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ class TrainReport:
     class_weights: list[float] = field(default_factory=list)
     seconds: float = 0.0
     config: dict = field(default_factory=dict)
+    val_sequences: list[str] = field(default_factory=list)  # empty: held-out frames
 
     @property
     def final_val_miou(self) -> float | None:
@@ -153,8 +156,13 @@ def train_segmenter(
     backbone_weights: Path | None = None,
     progress: Callable[[int, int, str], None] | None = None,
     on_epoch: Callable[[EpochStats], None] | None = None,
+    val_sequences: list[Sequence] | None = None,
 ) -> tuple[SegModel, TrainReport]:
     """Train ``cfg.arch`` on the sequences; returns the model (eval mode) and its report.
+
+    With ``val_sequences`` every frame of ``sequences`` trains and the validation mIoU is over
+    every frame of ``val_sequences`` (same class list); else every ``cfg.val_every``-th frame
+    is held out.
 
     ``progress(done_steps, total_steps, info)`` is called after every optimiser step and
     ``on_epoch(stats)`` after every epoch (loss, validation mIoU, seconds).
@@ -163,8 +171,12 @@ def train_segmenter(
 
     started = time.perf_counter()
     torch.manual_seed(cfg.seed)
-    frames, names = labelled_frames(sequences)
-    train, val = split(frames, cfg.val_every)
+    frames, names = labelled_frames(list(sequences) + list(val_sequences or []))
+    if val_sequences:  # one class list and frame size for both (labelled_frames checks)
+        n_train = sum(len(seq) for seq in sequences)
+        train, val = frames[:n_train], frames[n_train:]
+    else:
+        train, val = split(frames, cfg.val_every)
     num_classes = len(names)
     config = {"size": cfg.backbone, "input_height": cfg.input_height}
     model = build_model(cfg.arch, num_classes, config if cfg.arch == "dinov2-head" else None)
@@ -182,6 +194,7 @@ def train_segmenter(
     report = TrainReport(
         cfg.arch, names, len(train), len(val), (int(w), int(h)),
         class_weights=[round(float(x), 4) for x in weights], config=asdict(cfg),
+        val_sequences=[str(v.path) for v in val_sequences or []],
     )  # fmt: skip
     steps_per_epoch = -(-len(train) // cfg.batch_size)
     total, done = cfg.epochs * steps_per_epoch, 0

@@ -156,3 +156,15 @@ def test_seg_with_a_bad_model_file_is_one_line(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(bad) in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+def test_validation_on_other_sequences_trains_on_every_frame(one_thread):
+    train_seq, val_seq = StripeSequence(n=6), StripeSequence(n=3)
+    cfg = TrainConfig(arch="cnn", epochs=2, batch_size=3, val_every=4, seed=0)
+    model, report = train_segmenter([train_seq], cfg, val_sequences=[val_seq])
+    assert report.train_frames == 6 and report.val_frames == 3  # val_every unused
+    assert report.val_sequences == ["stripes"]
+    cm = ConfusionMatrix(3)
+    for i in range(3):
+        cm.update(predict(model, val_seq[i])[0], val_seq[i].labels)
+    assert cm.miou() == pytest.approx(report.final_val_miou)
