@@ -88,13 +88,17 @@ def test_known_translation_shifts_pixels(shift_px):
 
 
 def test_forward_motion_and_ramp_sampling():
-    # a ramp image whose value is its own u coordinate samples back exactly the projected u
+    # a ramp image whose value is its own u coordinate samples back exactly the projected u;
+    # points up to the edge tolerance outside the image are valid and sample the border
+    # pixel (padding "border"), so the expected value is the projection clamped to the image
     ramp = pixel_grid(H, W)  # [H, W, 2] channels (u, v)
-    depth = 1.0 + 0.5 * torch.rand(H, W)
+    depth = 1.0 + 0.5 * torch.rand(H, W, generator=torch.Generator().manual_seed(3))
     pose_dst = _pose([0.02, 0.03, -0.01], [0.03, -0.02, 0.2], dtype=torch.float32)
     out = warp_to(depth, ramp, _K(), torch.eye(4), c2w_to_w2c(pose_dst))
     assert out.valid.sum() > H * W // 3
-    torch.testing.assert_close(out.warped[out.valid], out.uv[out.valid], atol=1e-4, rtol=0)
+    limit = torch.tensor([W - 1.0, H - 1.0])
+    expect = torch.minimum(out.uv.clamp(min=0.0), limit)
+    torch.testing.assert_close(out.warped[out.valid], expect[out.valid], atol=1e-4, rtol=0)
     # projected depth is the z of the moved point, computed independently here
     p = backproject(depth, _K()).reshape(-1, 3)
     p_dst = (torch.cat([p, torch.ones(len(p), 1)], 1) @ c2w_to_w2c(pose_dst).T)[:, 2]
