@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 
@@ -89,6 +91,9 @@ def novel_views(
     n: int,
     seed: int = 0,
     placement: str = "near",
+    seen_fraction: Callable[[np.ndarray], float] | None = None,
+    min_seen: float = 0.995,
+    max_tries: int = 50,
 ) -> np.ndarray:
     """``n`` held-out poses around the camera path (none of them is a path pose).
 
@@ -96,6 +101,9 @@ def novel_views(
     linearly, forward axis spherically, at a fraction in [0.25, 0.75]), then moved 3-8 cm and
     turned 1-4 degrees in yaw and +-2 in pitch: it looks at what the path saw, so a map of the
     path can be judged on it (the held-out-view protocol of SplaTAM-style evaluations).
+    With ``seen_fraction`` (``c2w -> fraction of the view the path saw``, see
+    :class:`sgtool.synth.coverage.PathCoverage`) a near candidate is redrawn until at least
+    ``min_seen`` of it was seen; after ``max_tries`` the best candidate is kept.
     ``far`` (the earlier default): a random path pose moved 0.15-0.3 m and
     turned 5-15 degrees; such views also see parts of the room the path never mapped.
 
@@ -110,24 +118,41 @@ def novel_views(
     hi = np.array([room_size[0] - 0.8, room_size[1] - 0.8, 1.8])
     far = placement == "far"
     for i in range(n):
-        if far or len(path_c2w) < 2:
-            base = path_c2w[rng.integers(len(path_c2w))]
-            centre, f = base[:3, 3], base[:3, 2]
-        else:
-            k = int(rng.integers(len(path_c2w) - 1))
-            u = rng.uniform(0.25, 0.75)
-            a, b = path_c2w[k], path_c2w[k + 1]
-            centre = (1 - u) * a[:3, 3] + u * b[:3, 3]
-            f = _slerp(a[:3, 2], b[:3, 2], u)
-        step = rng.normal(size=3)
-        step *= (rng.uniform(0.15, 0.3) if far else rng.uniform(0.03, 0.08)) / np.linalg.norm(step)
-        turn = rng.uniform(5, 15) if far else rng.uniform(1, 4)
-        tilt = 5.0 if far else 2.0
-        yaw = np.arctan2(f[1], f[0]) + np.deg2rad(turn) * rng.choice([-1, 1])
-        pitch = np.arcsin(np.clip(f[2], -1, 1)) + np.deg2rad(rng.uniform(-tilt, tilt))
-        out[i, :3, :3] = look_rotation(yaw, pitch)
-        out[i, :3, 3] = np.clip(centre + step, lo, hi)
+        best, best_seen = None, -1.0
+        for _ in range(1 if far or seen_fraction is None else max_tries):
+            c2w = _candidate(path_c2w, rng, far, lo, hi)
+            seen = 1.0 if far or seen_fraction is None else seen_fraction(c2w)
+            if seen > best_seen:
+                best, best_seen = c2w, seen
+            if seen >= min_seen:
+                break
+        out[i] = best
     return out
+
+
+def _candidate(
+    path_c2w: np.ndarray, rng: np.random.Generator, far: bool, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """One held-out pose drawn as :func:`novel_views` describes."""
+    if far or len(path_c2w) < 2:
+        base = path_c2w[rng.integers(len(path_c2w))]
+        centre, f = base[:3, 3], base[:3, 2]
+    else:
+        k = int(rng.integers(len(path_c2w) - 1))
+        u = rng.uniform(0.25, 0.75)
+        a, b = path_c2w[k], path_c2w[k + 1]
+        centre = (1 - u) * a[:3, 3] + u * b[:3, 3]
+        f = _slerp(a[:3, 2], b[:3, 2], u)
+    step = rng.normal(size=3)
+    step *= (rng.uniform(0.15, 0.3) if far else rng.uniform(0.03, 0.08)) / np.linalg.norm(step)
+    turn = rng.uniform(5, 15) if far else rng.uniform(1, 4)
+    tilt = 5.0 if far else 2.0
+    yaw = np.arctan2(f[1], f[0]) + np.deg2rad(turn) * rng.choice([-1, 1])
+    pitch = np.arcsin(np.clip(f[2], -1, 1)) + np.deg2rad(rng.uniform(-tilt, tilt))
+    c2w = np.eye(4)
+    c2w[:3, :3] = look_rotation(yaw, pitch)
+    c2w[:3, 3] = np.clip(centre + step, lo, hi)
+    return c2w
 
 
 def _slerp(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:

@@ -34,6 +34,7 @@ from sgtool.errors import ConfigError, OutputError, os_error_message
 from sgtool.files import make_dirs, replace_dir_atomic, temp_dir
 from sgtool.geometry.camera import Camera
 from sgtool.synth.appearance import APPEARANCES, vary_appearance
+from sgtool.synth.coverage import PathCoverage
 from sgtool.synth.label_noise import noisy_labels
 from sgtool.synth.objects import objects_json
 from sgtool.synth.render import RoomRenderer
@@ -245,7 +246,7 @@ def write_scene(
                 tmp / "novel",
                 renderer,
                 camera,
-                novel_views(poses, room.size, cfg.novel, cfg.seed, cfg.novel_placement),
+                _novel_poses(renderer, camera, poses, room, cfg),
                 cfg,
                 1,
                 None,
@@ -260,6 +261,17 @@ def write_scene(
         raise
     log.info("wrote %d frames of a synthetic room to %s", cfg.frames, out)
     return out
+
+
+def _novel_poses(
+    renderer: RoomRenderer, camera: Camera, poses: np.ndarray, room: Room, cfg: SynthConfig
+) -> np.ndarray:
+    """The held-out views: ``near`` ones redrawn until 99.5 % of what they see was seen by
+    the path (:class:`~sgtool.synth.coverage.PathCoverage`)."""
+    seen = None
+    if cfg.novel_placement == "near":
+        seen = PathCoverage(renderer, camera, poses).seen_fraction
+    return novel_views(poses, room.size, cfg.novel, cfg.seed, cfg.novel_placement, seen)
 
 
 def describe_room(room: Room) -> dict:

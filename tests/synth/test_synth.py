@@ -216,3 +216,25 @@ def test_novel_views_placement(placement, max_dist_m, max_turn_deg, min_median_d
         novel_views(path, room.size, 1, placement="middle")
     with pytest.raises(ConfigError, match="--novel-placement"):
         SynthConfig(novel_placement="middle").check()
+
+
+def test_path_coverage_tells_seen_from_unseen_views():
+    """A path pose is fully seen; the same pose turned to face the opposite wall (which a
+    60-frame path, about 80 degrees of yaw, never looks at) is mostly unseen; near views drawn
+    with the check are all >= 99.5 % seen, while some drawn without it are not."""
+    from sgtool.synth import RoomRenderer, novel_views, synth_camera
+    from sgtool.synth.coverage import PathCoverage
+    from sgtool.synth.trajectory import look_rotation
+
+    room = build_room(0)
+    path = orbit_trajectory(room.size, 60, seed=0)
+    cov = PathCoverage(RoomRenderer(room), synth_camera(160, 120), path)
+    assert cov.seen_fraction(path[30]) == 1.0
+    back = path[30].copy()
+    f = back[:3, 2]
+    back[:3, :3] = look_rotation(np.arctan2(f[1], f[0]) + np.pi, 0.0)
+    assert cov.seen_fraction(back) < 0.2
+    free = novel_views(path, room.size, 10, seed=0)
+    checked = novel_views(path, room.size, 10, seed=0, seen_fraction=cov.seen_fraction)
+    assert min(cov.seen_fraction(c) for c in free) < 0.99  # the leak the check closes
+    assert min(cov.seen_fraction(c) for c in checked) >= 0.995
