@@ -71,6 +71,14 @@ def train_seg_cmd(
         typer.Option("--format", help="Dataset format; default: detected.", rich_help_panel=_DATA),
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Random seed.", rich_help_panel=_TRAIN)] = 0,
+    augment: Annotated[
+        bool,
+        typer.Option(
+            "--augment/--no-augment",
+            help="cnn: random left-right flips, colour-channel permutations and gains.",
+            rich_help_panel=_TRAIN,
+        ),
+    ] = True,
 ) -> None:
     """Train a segmenter; writes the model file and MODEL.report.json (2D mIoU per epoch)."""
     import torch
@@ -91,7 +99,7 @@ def train_seg_cmd(
         raise ConfigError(f"--out {out} is a folder; give a file name such as {out / 'model.pt'}")
     cfg = TrainConfig(
         arch=arch, epochs=epochs, batch_size=batch_size, lr=lr, val_every=val_every,
-        seed=seed, backbone=backbone,
+        seed=seed, backbone=backbone, augment=augment,
     )  # fmt: skip
     seqs = [open_sequence(p, fmt, downscale=downscale, stride=stride) for p in sequences]
     val_seqs = [open_sequence(p, fmt, downscale=downscale, stride=stride) for p in val or []]

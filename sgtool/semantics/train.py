@@ -45,6 +45,7 @@ class TrainConfig:
     seed: int = 0
     backbone: str = "vits14"  # dinov2-head only: vits14 | vitb14
     input_height: int = 224  # dinov2-head only: backbone input height (multiple of 14)
+    augment: bool = True  # cnn only: random flips and colour changes (see augment_batch)
 
 
 @dataclass
@@ -209,8 +210,14 @@ def train_segmenter(
         losses = []
         for start in range(0, len(train), cfg.batch_size):
             idx = order[start : start + cfg.batch_size]
-            logits = _logits(model, inputs, idx, (h, w))
-            loss = F.cross_entropy(logits, labels[idx], weight=weights, ignore_index=IGNORE_LABEL)
+            batch = {k: v[idx] for k, v in inputs.items()}
+            target = labels[idx]
+            if cfg.augment and "grid" not in batch:
+                batch["rgb"], batch["depth"], target = augment_batch(
+                    batch["rgb"], batch["depth"], target, gen
+                )
+            logits = _logits(model, batch, (h, w))
+            loss = F.cross_entropy(logits, target, weight=weights, ignore_index=IGNORE_LABEL)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -241,10 +248,30 @@ def _training_inputs(model: SegModel, frames: list[Frame]) -> dict[str, Tensor]:
     return {"rgb": rgb, "depth": depth}
 
 
-def _logits(model: SegModel, inputs: dict[str, Tensor], idx: Tensor, size: tuple[int, int]):
-    if "grid" in inputs:
+def augment_batch(
+    rgb: Tensor, depth: Tensor, labels: Tensor, gen: torch.Generator
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Random training views of a batch, per frame: a left-right flip (p = 0.5), the colour
+    channels permuted, and each channel scaled by a gain in [0.6, 1.4] (then clipped to
+    [0, 1]). Colours of a class differ between rooms, so the model must not lean on them;
+    depth is only flipped. Shapes: rgb [B, 3, H, W], depth [B, 1, H, W], labels [B, H, W].
+    """
+    b = rgb.shape[0]
+    flip = torch.rand(b, generator=gen) < 0.5
+    rgb, depth, labels = rgb.clone(), depth.clone(), labels.clone()
+    rgb[flip] = rgb[flip].flip(-1)
+    depth[flip] = depth[flip].flip(-1)
+    labels[flip] = labels[flip].flip(-1)
+    perm = torch.stack([torch.randperm(3, generator=gen) for _ in range(b)])  # [B, 3]
+    rgb = torch.gather(rgb, 1, perm[:, :, None, None].expand_as(rgb))
+    gain = 0.6 + 0.8 * torch.rand(b, 3, 1, 1, generator=gen)
+    return (rgb * gain).clamp(0.0, 1.0), depth, labels
+
+
+def _logits(model: SegModel, batch: dict[str, Tensor], size: tuple[int, int]) -> Tensor:
+    if "grid" in batch:
         head = model.segmentation_conv  # type: ignore[attr-defined]
-        emb = head[1](head[0](inputs["grid"][idx]))
+        emb = head[1](head[0](batch["grid"]))
         emb = F.interpolate(emb, size=size, mode="bilinear", align_corners=False)
         return model.classifier(emb)
-    return model(inputs["rgb"][idx], inputs["depth"][idx])[1]
+    return model(batch["rgb"], batch["depth"])[1]

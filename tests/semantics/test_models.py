@@ -143,7 +143,7 @@ def test_authors_checkpoint_loads_with_its_layout(tmp_path):
 def test_cnn_round_trip_and_size(tmp_path):
     torch.manual_seed(0)
     model = UNetSeg(13)
-    assert 0.4e6 < sum(p.numel() for p in model.parameters()) < 0.6e6
+    assert 0.9e6 < sum(p.numel() for p in model.parameters()) < 1.1e6
     model.eval()
     rgb, depth = torch.rand(2, 3, 45, 61), torch.rand(2, 1, 45, 61) * 3
     emb, logits = model(rgb, depth)
@@ -240,3 +240,28 @@ def test_bench_seg_rows(capsys):
     assert [r.get("backbone", r["arch"]) for r in rows] == ["cnn", "vits14", "vitb14"]
     assert rows[1]["input"] == [42, 28] and rows[2]["parameters"] > 80e6
     assert all(r["seconds"] > 0 and r["threads"] == 1 for r in rows)
+
+
+def test_depth_features_are_tilt_not_distance():
+    """The log-depth gradient of a surface is the same at any distance (depth x 2 keeps it),
+    scales out the resolution (a plane sampled at twice the width gives about the same
+    value), and is 0 beside invalid pixels; the validity channel marks depth > 0."""
+    from sgtool.semantics.models.heads import depth_features
+
+    def ramp(w: int, h: int, scale: float) -> torch.Tensor:
+        # a plane tilted along x: depth = scale * (1 + 0.5 u / w), u in pixels
+        u = torch.arange(w, dtype=torch.float64)
+        return (scale * (1 + 0.5 * u / w)).expand(1, 1, h, w).clone()
+
+    f1 = depth_features(ramp(40, 8, 1.0), 3.0)
+    f2 = depth_features(ramp(40, 8, 2.0), 3.0)
+    f3 = depth_features(ramp(80, 16, 1.0), 3.0)
+    torch.testing.assert_close(f1[:, 2:], f2[:, 2:])  # distance-free
+    torch.testing.assert_close(f1[0, 2, 4, 20], f3[0, 2, 8, 40], rtol=0.02, atol=0)
+    assert float(f1[0, 2, 4, 20]) > 0.02 and float(f1[0, 3].abs().max()) < 1e-12  # flat in y
+    torch.testing.assert_close(f1[0, 0], ramp(40, 8, 1.0)[0, 0] / 3.0)
+    holed = ramp(40, 8, 1.0)
+    holed[..., 3, 10] = 0.0
+    f = depth_features(holed, 3.0)
+    assert f[0, 1, 3, 10] == 0 and f[0, 1].sum() == 40 * 8 - 1
+    assert f[0, 2, 3, 9] == 0 and f[0, 2, 3, 11] == 0 and f[0, 3, 2, 10] == 0

@@ -18,7 +18,14 @@ from sgtool.data.types import ClassInfo, Frame, Sequence
 from sgtool.geometry.camera import Camera
 from sgtool.metrics.semantic import ConfusionMatrix
 from sgtool.semantics.models import load_model
-from sgtool.semantics.train import TrainConfig, class_weights, predict, split, train_segmenter
+from sgtool.semantics.train import (
+    TrainConfig,
+    augment_batch,
+    class_weights,
+    predict,
+    split,
+    train_segmenter,
+)
 
 SGTOOL = Path(sys.executable).with_name("sgtool")
 
@@ -93,6 +100,31 @@ def test_cnn_learns_a_colour_depth_segmentation(one_thread):
     for i in (2, 6):
         cm.update(predict(model, seq[i])[0], seq[i].labels)
     assert cm.miou() == pytest.approx(report.final_val_miou)
+
+
+def test_augment_batch_flips_consistently_and_changes_only_colour():
+    gen = torch.Generator().manual_seed(3)
+    rgb = 0.05 + 0.65 * torch.rand(16, 3, 5, 7, generator=gen)  # x 1.4 stays < 1: no clip
+    depth = torch.rand(16, 1, 5, 7, generator=gen) + 0.5
+    labels = torch.randint(0, 4, (16, 5, 7), generator=gen)
+    a_rgb, a_depth, a_lab = augment_batch(rgb, depth, labels, torch.Generator().manual_seed(0))
+    b_rgb, _, _ = augment_batch(rgb, depth, labels, torch.Generator().manual_seed(0))
+    assert torch.equal(a_rgb, b_rgb)  # seeded
+    flipped = [bool(torch.equal(a_depth[i], depth[i].flip(-1))) for i in range(16)]
+    assert 2 <= sum(flipped) <= 14  # some frames flipped, some not
+    for i in range(16):
+        d, lab = (depth[i].flip(-1), labels[i].flip(-1)) if flipped[i] else (depth[i], labels[i])
+        assert torch.equal(a_depth[i], d) and torch.equal(a_lab[i], lab)  # depth only flipped
+        src = rgb[i].flip(-1) if flipped[i] else rgb[i]
+        # each output channel is one input channel times one gain in [0.6, 1.4]
+        sources = []
+        for c in range(3):
+            for k in range(3):
+                r = (a_rgb[i, c] / src[k]).flatten()
+                if float(r.max() - r.min()) < 1e-5 and 0.6 <= float(r[0]) <= 1.4:
+                    sources.append(k)
+        assert sorted(sources) == [0, 1, 2]  # a permutation of the channels
+    assert not torch.equal(a_rgb, rgb.clamp(0, 1))
 
 
 def test_dinov2_head_trains_on_cached_backbone_grids(one_thread):

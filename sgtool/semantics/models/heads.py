@@ -144,9 +144,9 @@ class DinoV2Head(SegModel):
         return {k: v for k, v in self.state_dict().items() if not k.startswith("backbone.")}
 
 
-def _conv_block(cin: int, cout: int) -> nn.Sequential:
+def _conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, padding=1, bias=False),
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
         nn.BatchNorm2d(cout),
         nn.ReLU(inplace=True),
         nn.Conv2d(cout, cout, 3, padding=1, bias=False),
@@ -155,12 +155,40 @@ def _conv_block(cin: int, cout: int) -> nn.Sequential:
     )
 
 
-class UNetSeg(SegModel):
-    """A three-level RGB-D U-Net (widths 32/64/128, about 0.48 M parameters for 13 classes).
+def depth_features(depth: Tensor, depth_scale_m: float) -> Tensor:
+    """[B, 1, H, W] metres (0 = invalid) -> [B, 4, H, W]: depth / scale, validity, and the
+    log-depth gradient along x and y (central differences, tanh-squashed, x W / 32 so that a
+    plane gives about the same value at any resolution; 0 next to invalid pixels).
 
-    Input: rgb [B, 3, H, W] in [0, 1] and depth [B, 1, H, W] metres (scaled by 1 / depth_scale
-    and 0 where invalid); H and W need not be multiples of 4 (decoder features are resized to
-    the skip connections).
+    The gradient of log depth is the surface's tilt independent of its distance, so floor,
+    walls and table tops differ in it whatever their colour.
+    """
+    valid = (depth > 0).to(depth.dtype)
+    logd = torch.log(depth.clamp_min(1e-3)) * valid
+    pad_x = F.pad(logd, (1, 1, 0, 0), mode="replicate")
+    pad_y = F.pad(logd, (0, 0, 1, 1), mode="replicate")
+    vx = F.pad(valid, (1, 1, 0, 0), mode="replicate")
+    vy = F.pad(valid, (0, 0, 1, 1), mode="replicate")
+    gx = (pad_x[..., 2:] - pad_x[..., :-2]) * (vx[..., 2:] * vx[..., :-2])
+    gy = (pad_y[..., 2:, :] - pad_y[..., :-2, :]) * (vy[..., 2:, :] * vy[..., :-2, :])
+    scale = depth.shape[-1] / 32.0
+    return torch.cat(
+        [depth / depth_scale_m, valid, torch.tanh(gx * scale), torch.tanh(gy * scale)], dim=1
+    )
+
+
+class UNetSeg(SegModel):
+    """An RGB-D U-Net for CPU training (about 1 M parameters for 13 classes).
+
+    Input: rgb [B, 3, H, W] in [0, 1] and depth [B, 1, H, W] metres, made into 7 channels by
+    :func:`depth_features`. A stride-2 stem works at half resolution; each further level
+    halves it again (``widths[i]`` channels at 1/2^(i+1)), so with five widths the deepest
+    features see the whole 160 x 120 frame (1/32 scale) and can tell a table top from the
+    floor by context. The decoder climbs back to half resolution, is upsampled to the frame
+    and meets a thin full-resolution branch (``full_width`` channels) that keeps edges of
+    thin parts (lamp pole, chair legs); a 3x3 conv makes the 16-d embedding and a 1x1 conv
+    (per pixel, so a semantic map's linear head can be exactly it) the class logits. H and
+    W need not be powers of two (decoder features are resized to the skip connections).
     """
 
     arch = "cnn"
@@ -169,42 +197,54 @@ class UNetSeg(SegModel):
         self,
         num_classes: int,
         embed_dim: int = EMBED_DIM,
-        widths: tuple[int, int, int] = (32, 64, 128),
+        widths: tuple[int, ...] = (32, 48, 64, 96, 128),
         depth_scale_m: float = 3.0,
+        full_width: int = 16,
     ) -> None:
         super().__init__()
+        if len(widths) < 2:
+            raise ValueError(f"UNetSeg needs at least two widths; got {widths}")
         self.num_classes = num_classes
         self.embed_dim = embed_dim
-        self.widths = tuple(widths)
+        self.widths = tuple(int(w) for w in widths)
         self.depth_scale_m = depth_scale_m
-        a, b, c = self.widths
-        self.enc1 = _conv_block(4, a)
-        self.enc2 = _conv_block(a, b)
-        self.enc3 = _conv_block(b, c)
-        self.dec2 = _conv_block(c + b, b)
-        self.dec1 = _conv_block(b + a, a)
-        self.to_embedding = nn.Conv2d(a, embed_dim, 3, padding=1)
-        # 1x1: per pixel, so a semantic map's linear head can be exactly this classifier
+        self.full_width = full_width
+        cin = 3 + 4
+        w = self.widths
+        self.stem = _conv_block(cin, w[0], stride=2)
+        self.down = nn.ModuleList(_conv_block(w[i - 1], w[i]) for i in range(1, len(w)))
+        self.up = nn.ModuleList(
+            _conv_block(w[i] + w[i - 1], w[i - 1]) for i in range(len(w) - 1, 0, -1)
+        )
+        self.full = nn.Sequential(
+            nn.Conv2d(cin, full_width, 3, padding=1, bias=False),
+            nn.BatchNorm2d(full_width),
+            nn.ReLU(inplace=True),
+        )
+        self.to_embedding = nn.Conv2d(w[0] + full_width, embed_dim, 3, padding=1)
         self.classifier = nn.Conv2d(embed_dim, num_classes, 1)
 
     def embed(self, rgb: Tensor, depth: Tensor | None = None) -> Tensor:
         if depth is None:
             depth = rgb.new_zeros((rgb.shape[0], 1, *rgb.shape[-2:]))
-        x = torch.cat([rgb, depth / self.depth_scale_m], dim=1)
-        e1 = self.enc1(x)
-        e2 = self.enc2(F.max_pool2d(e1, 2, ceil_mode=True))
-        e3 = self.enc3(F.max_pool2d(e2, 2, ceil_mode=True))
-        up2 = F.interpolate(e3, size=e2.shape[-2:], mode="bilinear", align_corners=False)
-        d2 = self.dec2(torch.cat([up2, e2], dim=1))
-        up1 = F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False)
-        d1 = self.dec1(torch.cat([up1, e1], dim=1))
-        return self.to_embedding(d1)
+        x = torch.cat([rgb, depth_features(depth, self.depth_scale_m)], dim=1)
+        skips = [self.stem(x)]
+        for block in self.down:
+            skips.append(block(F.max_pool2d(skips[-1], 2, ceil_mode=True)))
+        y = skips.pop()
+        for block in self.up:
+            skip = skips.pop()
+            y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            y = block(torch.cat([y, skip], dim=1))
+        y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self.to_embedding(torch.cat([y, self.full(x)], dim=1))
 
     def config(self) -> dict:
         return {
             "embed_dim": self.embed_dim,
             "widths": list(self.widths),
             "depth_scale_m": self.depth_scale_m,
+            "full_width": self.full_width,
         }
 
 
