@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 SOURCE = Path(__file__).resolve().parent / "native" / "rasterize.cpp"
 #: every source compiled into the library (one compiler call, same flags)
 SOURCES = (SOURCE, SOURCE.parent / "losses.cpp")
+#: headers the sources include (part of the build's hash, not passed to the compiler)
+HEADERS = (SOURCE.parent / "exp_neg.h",)
 #: compiler flags; no FMA contraction, so the AVX2 and scalar paths give bitwise equal results
 BASE_FLAGS = (
     "-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off"
@@ -79,7 +81,7 @@ def flags() -> tuple[str, ...]:
 def library_path() -> Path:
     """Where the compiled kernel for these sources and flags lives (may not exist yet)."""
     h = hashlib.sha256()
-    for src in SOURCES:
+    for src in (*SOURCES, *HEADERS):
         h.update(src.read_bytes())
     h.update(" ".join(flags()).encode())
     h.update(platform.machine().encode())

@@ -32,6 +32,8 @@
 #include <immintrin.h>
 #endif
 
+#include "exp_neg.h"
+
 namespace {
 
 constexpr int64_t L1_CHUNK = 8192;  // pixels per chunk of the L1 kernels
@@ -189,27 +191,10 @@ void ssim_taps(float* g) {
   for (int k = 0; k < WIN; ++k) g[k] = float(w[k] / sum);
 }
 
-// Cephes' expf for x <= 0 (x = n ln2 + r, exp(r) = 1 + r + r^2 P(r); about 1 ulp); arguments
-// below -80 give exp(-80) (~1.8e-35: never subnormal, a softmax weight that changes nothing).
+// exp(x) for x <= 0 (exp_neg.h); arguments below -80 give exp(-80) (~1.8e-35: never
+// subnormal, a softmax weight that changes nothing).
 constexpr float SEM_EXP_MIN = -80.0f;
-constexpr float SEM_LOG2E = 1.44269504088896341f, SEM_ROUND = 12582912.0f;  // 1.5 * 2^23
-constexpr float SEM_LN2_HI = 0.693359375f, SEM_LN2_LO = -2.12194440e-4f;
-constexpr float SEM_P[6] = {1.9875691500e-4f, 1.3981999507e-3f, 8.3334519073e-3f,
-                            4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f};
-inline float expf_neg(float x) {
-  x = x < SEM_EXP_MIN ? SEM_EXP_MIN : x;
-  const float n = (x * SEM_LOG2E + SEM_ROUND) - SEM_ROUND;  // round(x / ln 2)
-  float r = x - n * SEM_LN2_HI;
-  r = r - n * SEM_LN2_LO;
-  const float z = r * r;
-  float y = SEM_P[0];
-  for (int k = 1; k < 6; ++k) y = y * r + SEM_P[k];
-  y = y * z + r + 1.0f;
-  const int32_t bits = (int32_t(n) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  return y * scale;
-}
+inline float expf_neg(float x) { return cephes_exp_neg(x, SEM_EXP_MIN); }
 
 struct SemanticArgs {
   int64_t F, C;
@@ -284,21 +269,7 @@ void semantic_chunk(const SemanticArgs& a, int64_t p0, int64_t p1, double* sums,
 
 #if defined(__AVX2__)
 // exp of 8 lanes <= 0: expf_neg's operations lane by lane
-inline __m256 expf_neg8(__m256 x) {
-  const __m256 round = _mm256_set1_ps(SEM_ROUND);
-  x = _mm256_max_ps(x, _mm256_set1_ps(SEM_EXP_MIN));
-  const __m256 n = _mm256_sub_ps(
-      _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(SEM_LOG2E)), round), round);
-  __m256 r = _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(SEM_LN2_HI)));
-  r = _mm256_sub_ps(r, _mm256_mul_ps(n, _mm256_set1_ps(SEM_LN2_LO)));
-  const __m256 z = _mm256_mul_ps(r, r);
-  __m256 y = _mm256_set1_ps(SEM_P[0]);
-  for (int k = 1; k < 6; ++k) y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(SEM_P[k]));
-  y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(y, z), r), _mm256_set1_ps(1.0f));
-  const __m256i bits =
-      _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(n), _mm256_set1_epi32(127)), 23);
-  return _mm256_mul_ps(y, _mm256_castsi256_ps(bits));
-}
+inline __m256 expf_neg8(__m256 x) { return cephes_exp_neg8(x, SEM_EXP_MIN); }
 
 // sum of 8 lanes in a fixed order
 inline float hsum8f(__m256 x) {

@@ -54,6 +54,8 @@
 #endif
 #include <type_traits>
 
+#include "exp_neg.h"
+
 // AVX2 builds on x86-64 with GCC or Clang also carry an AVX-512 forward path (functions
 // compiled for AVX-512 by attribute), used only when the CPU reports AVX-512F at run time.
 #if defined(__AVX2__) && defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
@@ -169,29 +171,9 @@ void parallel_region(int nt, Region&& region) {
 // No value that is used changes: a factor below exp(-20) means power > 20 > POWER_MAX.
 constexpr float EXP_NEG_MIN = -20.0f;
 
-// Cephes' expf: x = n ln2 + r (ln2 split in two), exp(r) = 1 + r + r^2 P(r). The scalar,
-// AVX2 and AVX-512 versions below do these operations in this order, lane by lane.
-constexpr float EXP_LOG2E = 1.44269504088896341f, EXP_ROUND = 12582912.0f;  // 1.5 * 2^23
-constexpr float EXP_LN2_HI = 0.693359375f, EXP_LN2_LO = -2.12194440e-4f;
-constexpr float EXP_P[6] = {1.9875691500e-4f, 1.3981999507e-3f, 8.3334519073e-3f,
-                            4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f};
-
-// exp(x) for x <= 0: float is branch-free (about 1 ulp) so that the loops over a footprint's
-// columns and rows vectorise; double uses the C library.
-inline float exp_neg(float x) {
-  x = x < EXP_NEG_MIN ? EXP_NEG_MIN : x;
-  const float n = (x * EXP_LOG2E + EXP_ROUND) - EXP_ROUND;  // round(x / ln 2)
-  float r = x - n * EXP_LN2_HI;
-  r = r - n * EXP_LN2_LO;
-  const float z = r * r;
-  float y = EXP_P[0];
-  for (int k = 1; k < 6; ++k) y = y * r + EXP_P[k];
-  y = y * z + r + 1.0f;
-  const int32_t bits = (int32_t(n) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  return y * scale;
-}
+// exp(x) for x <= 0: float is Cephes' branch-free expf (exp_neg.h) so that the loops over a
+// footprint's columns and rows vectorise; double uses the C library.
+inline float exp_neg(float x) { return cephes_exp_neg(x, EXP_NEG_MIN); }
 
 inline double exp_neg(double x) { return std::exp(x); }
 
@@ -248,21 +230,7 @@ struct Footprint : TileSpan {
 
 #if defined(__AVX2__)
 // exp_neg on 8 lanes: the same operations as the scalar float version, lane by lane
-inline __m256 exp_neg8(__m256 x) {
-  const __m256 round = _mm256_set1_ps(EXP_ROUND);
-  x = _mm256_max_ps(x, _mm256_set1_ps(EXP_NEG_MIN));
-  const __m256 n = _mm256_sub_ps(
-      _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(EXP_LOG2E)), round), round);
-  __m256 r = _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(EXP_LN2_HI)));
-  r = _mm256_sub_ps(r, _mm256_mul_ps(n, _mm256_set1_ps(EXP_LN2_LO)));
-  const __m256 z = _mm256_mul_ps(r, r);
-  __m256 y = _mm256_set1_ps(EXP_P[0]);
-  for (int k = 1; k < 6; ++k) y = _mm256_add_ps(_mm256_mul_ps(y, r), _mm256_set1_ps(EXP_P[k]));
-  y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(y, z), r), _mm256_set1_ps(1.0f));
-  const __m256i bits =
-      _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(n), _mm256_set1_epi32(127)), 23);
-  return _mm256_mul_ps(y, _mm256_castsi256_ps(bits));
-}
+inline __m256 exp_neg8(__m256 x) { return cephes_exp_neg8(x, EXP_NEG_MIN); }
 
 template <>
 inline void Footprint<float>::offsets(int tx0, int ty0, float u, float v, float su, float sv) {
