@@ -117,11 +117,12 @@ def novel_views(
     lo = np.array([0.8, 0.8, 1.0])
     hi = np.array([room_size[0] - 0.8, room_size[1] - 0.8, 1.8])
     far = placement == "far"
+    check = seen_fraction is not None and not far
     for i in range(n):
         best, best_seen = None, -1.0
-        for _ in range(1 if far or seen_fraction is None else max_tries):
+        for _ in range(max_tries if check else 1):
             c2w = _candidate(path_c2w, rng, far, lo, hi)
-            seen = 1.0 if far or seen_fraction is None else seen_fraction(c2w)
+            seen = seen_fraction(c2w) if check else 1.0
             if seen > best_seen:
                 best, best_seen = c2w, seen
             if seen >= min_seen:
