@@ -207,6 +207,8 @@ class SemanticsConfig:
     num_features: int = 16  # embedding channels per Gaussian
     seg_model: str = ""  # net: model file from `sgtool train-seg` (or the authors' checkpoint)
     backbone_weights: str = ""  # net with a dinov2-head model: local DINOv2 weights
+    net_min_confidence: float = 0.0  # net: no semantic loss where the model's top p is below
+    net_border_px: int = 0  # net: no semantic loss within this many pixels of the frame edge
     classifier_init_scale: float = 10.0  # classifier weight = scale x prototypes at start
 
 

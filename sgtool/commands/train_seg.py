@@ -127,7 +127,7 @@ def train_seg_cmd(
         model, report = train_segmenter(
             seqs, cfg, backbone_weights, progress, on_epoch, val_seqs or None
         )
-    save_model(out, model, report.class_names, report=report.to_dict())
+    save_model(out, model, report.class_names, report.to_dict(), report.embedding_norm)
     report_path = out.with_name(out.name + ".report.json")
     atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1).encode())
     console.print(

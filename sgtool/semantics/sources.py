@@ -3,9 +3,16 @@
 A :class:`SemanticSource` turns a frame (its colour, depth and dataset labels) into
 (labels, feature_target) and builds the map's classifier head. ``gt`` uses the dataset labels
 and fixed class prototypes; ``none`` disables the semantic terms; ``net`` runs a 2D
-segmentation model (:mod:`sgtool.semantics.models`): its 16-d embedding is the feature target,
-its argmax the labels, its classifier the map's head (frozen), and dataset labels are only
-used for evaluation. The seam is :func:`make_source`.
+segmentation model (:mod:`sgtool.semantics.models`): its 16-d embedding, divided by the
+model's typical embedding norm, is the feature target, its argmax the labels, its classifier
+(with that norm folded into the weights, so the logits are the model's) the map's head
+(frozen), and dataset labels are only used for evaluation. The seam is :func:`make_source`.
+
+Why the division: the map's embeddings are optimised with the same Adam step size in every
+mode, and prototypes are unit vectors. A model's raw embedding is some 20x longer, so at that
+step size a Gaussian's embedding could move only a few per cent of its length over a whole
+run: it kept the value it was born with (the model's prediction at the image border, where
+new geometry enters), and later views that saw it clearly could not correct it.
 """
 
 from __future__ import annotations
@@ -51,6 +58,15 @@ class SemanticSource:
         """The map's classifier head Linear(F -> C), or None without semantics."""
         return None
 
+    @property
+    def needs_calibration(self) -> bool:
+        """Whether :meth:`calibrate` must see the run's first frame before
+        :meth:`make_classifier` and :meth:`targets`."""
+        return False
+
+    def calibrate(self, rgb: Tensor, depth: Tensor | None, frame_index: int = 0) -> None:
+        """Look at the run's first frame (no-op unless :attr:`needs_calibration`)."""
+
 
 class NoSemantics(SemanticSource):
     def __init__(self, num_features: int = 16, device: torch.device | str = "cpu"):
@@ -89,7 +105,10 @@ class NetSource(SemanticSource):
     """A 2D segmentation model's embedding and argmax labels (``--semantics net``).
 
     The model runs once per frame index (a small LRU cache serves the repeated calls of
-    keyframes and bundle adjustment); dataset labels are ignored here.
+    keyframes and bundle adjustment); dataset labels are ignored here. Feature targets are the
+    model's embedding / ``embedding_scale``: the model file's ``embedding_norm`` (median
+    per-pixel L2 norm, written by ``sgtool train-seg``) or, for files without it, the median
+    over the valid-depth pixels of the run's first frame (:meth:`calibrate`).
     """
 
     enabled = True
@@ -98,6 +117,7 @@ class NetSource(SemanticSource):
     def __init__(
         self, model_path: str, backbone_weights: str | None, num_features: int,
         device: torch.device | str = "cpu", cache_frames: int = 8,
+        min_confidence: float = 0.0, border_px: int = 0,
     ):  # fmt: skip
         from sgtool.semantics.models import load_model
 
@@ -116,25 +136,70 @@ class NetSource(SemanticSource):
         self.seconds = 0.0  # time spent in the model
         self._cache: dict[int, tuple[Tensor, Tensor]] = {}
         self._cache_frames = cache_frames
+        self.min_confidence = float(min_confidence)
+        self.border_px = int(border_px)
+        norm = self.meta.get("embedding_norm")
+        self.embedding_scale: float | None = float(norm) if norm else None
+
+    @property
+    def needs_calibration(self) -> bool:
+        return self.embedding_scale is None
+
+    def calibrate(self, rgb: Tensor, depth: Tensor | None, frame_index: int = 0) -> None:
+        if self.embedding_scale is not None:
+            return
+        _, emb = self.predict(rgb, depth)
+        norms = emb.norm(dim=-1)
+        if depth is not None and bool((depth > 0).any()):
+            norms = norms[depth.to(norms.device) > 0]
+        self.embedding_scale = max(float(norms.median()), 1e-6)
+
+    def _scale(self) -> float:
+        if self.embedding_scale is None:
+            raise RuntimeError("NetSource.calibrate must run before targets / make_classifier")
+        return self.embedding_scale
 
     @torch.no_grad()
     def predict(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor]:
         """rgb [H, W, 3], depth [H, W] -> (labels [H, W] int64, embedding [H, W, E])."""
+        labels, emb, _ = self._forward(rgb, depth)
+        return labels, emb
+
+    @torch.no_grad()
+    def _forward(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         import time
 
         t0 = time.perf_counter()
         x = rgb.to(self.device).float().permute(2, 0, 1)[None]
         d = None if depth is None else depth.to(self.device).float()[None, None]
         emb, logits = self.model(x, d)
+        conf, labels = logits[0].softmax(0).max(0)
         self.seconds += time.perf_counter() - t0
-        return logits[0].argmax(0), emb[0].permute(1, 2, 0).contiguous()
+        return labels, emb[0].permute(1, 2, 0).contiguous(), conf
+
+    def _voided(self, labels: Tensor, conf: Tensor) -> Tensor:
+        """Labels with -1 (no semantic loss there) where the model is below
+        ``min_confidence`` or within ``border_px`` of the frame's edge."""
+        if self.min_confidence <= 0 and self.border_px <= 0:
+            return labels
+        labels = labels.clone()
+        if self.min_confidence > 0:
+            labels[conf < self.min_confidence] = -1
+        b = self.border_px
+        if b > 0:
+            labels[:b] = -1
+            labels[-b:] = -1
+            labels[:, :b] = -1
+            labels[:, -b:] = -1
+        return labels
 
     def targets(self, labels, shape, rgb=None, depth=None, frame_index=None):
         if rgb is None:
             raise ValueError("the net semantic source needs the frame's colour")
         if frame_index is not None and frame_index in self._cache:
             return self._cache[frame_index]
-        out = self.predict(rgb, depth)
+        labels, emb, conf = self._forward(rgb, depth)
+        out = (self._voided(labels, conf), emb / self._scale())
         if frame_index is not None:
             if len(self._cache) >= self._cache_frames:
                 self._cache.pop(next(iter(self._cache)))
@@ -143,6 +208,8 @@ class NetSource(SemanticSource):
 
     def make_classifier(self, init_scale: float) -> torch.nn.Linear:
         head = self.model.linear_classifier().to(self.device)
+        with torch.no_grad():
+            head.weight.mul_(self._scale())  # logits of emb / scale are the model's logits
         return head.requires_grad_(False)
 
 
@@ -155,6 +222,8 @@ def make_source(
     sequence_path: str = "",
     seg_model: str = "",
     backbone_weights: str = "",
+    net_min_confidence: float = 0.0,
+    net_border_px: int = 0,
 ) -> SemanticSource:
     """Build the source named by ``--semantics`` (gt | none | net)."""
     if name == "none":
@@ -168,5 +237,8 @@ def make_source(
     if name == "net":
         if not seg_model:
             raise ConfigError("--semantics net needs a model file: add --seg-model FILE")
-        return NetSource(seg_model, backbone_weights, num_features, device)
+        return NetSource(
+            seg_model, backbone_weights, num_features, device,
+            min_confidence=net_min_confidence, border_px=net_border_px,
+        )  # fmt: skip
     raise ConfigError(f"unknown semantics source {name!r}; use gt, none or net")

@@ -68,6 +68,7 @@ class TrainReport:
     seconds: float = 0.0
     config: dict = field(default_factory=dict)
     val_sequences: list[str] = field(default_factory=list)  # empty: held-out frames
+    embedding_norm: float | None = None  # median per-pixel |embedding| (see embedding_norm)
 
     @property
     def final_val_miou(self) -> float | None:
@@ -232,8 +233,25 @@ def train_segmenter(
         if on_epoch is not None:
             on_epoch(stats)
         log.info("epoch %d: loss %.4f val mIoU %s", epoch + 1, np.mean(losses), val_miou)
+    report.embedding_norm = embedding_norm(model, val or train[:: max(1, len(train) // 32)])
     report.seconds = time.perf_counter() - started
     return model.eval(), report
+
+
+@torch.no_grad()
+def embedding_norm(model: SegModel, frames: list[Frame]) -> float:
+    """Median over the valid-depth pixels of ``frames`` of the L2 norm of the model's
+    embedding. ``--semantics net`` divides feature targets by it, so a map's embeddings are
+    about unit length, like the ``gt`` prototypes, whatever scale training gave the model."""
+    was_training = model.training
+    model.eval()
+    norms = []
+    for f in frames:
+        rgb, depth = frame_tensors(f)
+        emb = model(rgb, depth)[0][0].norm(dim=0)
+        norms.append(emb[depth[0, 0] > 0] if bool((depth > 0).any()) else emb.reshape(-1))
+    model.train(was_training)
+    return float(torch.cat(norms).median()) if norms else 1.0
 
 
 def _training_inputs(model: SegModel, frames: list[Frame]) -> dict[str, Tensor]:

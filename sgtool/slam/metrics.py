@@ -142,6 +142,7 @@ def run_metrics(pipeline) -> dict[str, Any]:
     }
     if hasattr(p.semantics, "predict"):  # --semantics net: time in the 2D model (this process)
         out["seg_model_seconds"] = float(p.semantics.seconds)
+        out["seg_embedding_scale"] = p.semantics.embedding_scale  # map embedding = model's / it
     out.update(trajectory_metrics(p.estimated_c2w(), p.gt_poses))
     out.update(render_metrics(p))
     return out

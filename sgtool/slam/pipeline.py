@@ -112,7 +112,8 @@ class SlamPipeline:
         self.semantics = make_source(
             config.semantics.source, sequence.class_names, config.semantics.num_features,
             config.seed, self.device, str(sequence.path), config.semantics.seg_model,
-            config.semantics.backbone_weights,
+            config.semantics.backbone_weights, config.semantics.net_min_confidence,
+            config.semantics.net_border_px,
         )  # fmt: skip
         # per-phase seconds (metrics.json timing_s); --profile synchronises CUDA per phase
         self.timer = PhaseTimer(sync=profile and self.device.type == "cuda")
@@ -120,6 +121,9 @@ class SlamPipeline:
         self.mapper = Mapper(config.mapping, self.camera, self.renderer, self.timer)
         self.densify = config.densify.strategy()
         self.prune = config.prune.strategy()
+        if self.semantics.needs_calibration:  # --semantics net: the embedding scale
+            first = self.load_frame(0)
+            self.semantics.calibrate(first.rgb, first.depth, first.index)
         self.state = SlamState(
             gmap=GaussianMap.empty(config.semantics.num_features, self.device),
             classifier=self.semantics.make_classifier(config.semantics.classifier_init_scale),

@@ -30,16 +30,45 @@ def test_net_source_gives_the_models_labels_and_embedding(cnn_file):
     g = torch.Generator().manual_seed(1)
     rgb, depth = torch.rand(20, 30, 3, generator=g), torch.rand(20, 30, generator=g) + 1
     dataset_labels = torch.zeros(20, 30, dtype=torch.long)
+    # the file has no embedding_norm: the scale is the median |embedding| of the first frame
+    first_rgb, first_depth = torch.rand(20, 30, 3, generator=g), torch.rand(20, 30, generator=g)
+    first_depth[:5] = 0  # invalid pixels are not counted
+    src.calibrate(first_rgb, first_depth, 0)
+    first_emb = src.model(first_rgb.permute(2, 0, 1)[None], first_depth[None, None])[0][0]
+    scale = float(first_emb.norm(dim=0)[5:].median())
+    assert src.embedding_scale == pytest.approx(scale, rel=1e-6) and scale > 0
     labels, emb = src.targets(dataset_labels, (20, 30), rgb, depth, frame_index=4)
     ref_emb, ref_logits = src.model(rgb.permute(2, 0, 1)[None], depth[None, None])
-    assert torch.equal(emb, ref_emb[0].permute(1, 2, 0))
+    torch.testing.assert_close(emb * scale, ref_emb[0].permute(1, 2, 0), atol=1e-5, rtol=1e-5)
     assert torch.equal(labels, ref_logits[0].argmax(0))  # the dataset labels play no part
     again = src.targets(None, (20, 30), rgb * 0, depth, frame_index=4)
     assert again[0] is labels  # cached per frame index
-    # the map's head is the model's 1x1 classifier, frozen
+    # the map's head is the model's 1x1 classifier with the scale folded in, frozen: the
+    # logits of the scaled targets are the model's own
     head = src.make_classifier(10.0)
     assert not any(p.requires_grad for p in head.parameters())
-    torch.testing.assert_close(head(emb), ref_logits[0].permute(1, 2, 0), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(head(emb), ref_logits[0].permute(1, 2, 0), atol=1e-4, rtol=1e-5)
+
+
+def test_net_source_uses_the_model_files_embedding_norm(tmp_path):
+    torch.manual_seed(0)
+    path = save_model(tmp_path / "m.pt", UNetSeg(len(NAMES13)).eval(), NAMES13, None, 4.0)
+    src = make_source("net", None, 16, 0, seg_model=str(path))
+    assert src.embedding_scale == 4.0
+    rgb, depth = torch.rand(20, 30, 3), torch.rand(20, 30) + 1
+    src.calibrate(rgb, depth, 0)  # the file's value stays
+    assert src.embedding_scale == 4.0
+    _, emb = src.targets(None, (20, 30), rgb, depth, frame_index=0)
+    ref = src.model(rgb.permute(2, 0, 1)[None], depth[None, None])[0][0].permute(1, 2, 0)
+    torch.testing.assert_close(emb, ref / 4.0)
+    head = src.make_classifier(10.0)
+    torch.testing.assert_close(head.weight, src.model.linear_classifier().weight * 4.0)
+
+
+def test_net_source_refuses_targets_before_calibration(cnn_file):
+    src = make_source("net", None, 16, 0, seg_model=str(cnn_file))
+    with pytest.raises(RuntimeError, match="calibrate"):
+        src.make_classifier(10.0)
 
 
 def test_tap_sum_linear_classifier_is_exact_on_constant_embeddings():
@@ -100,4 +129,29 @@ def test_slam_with_semantics_net_end_to_end(tmp_path, arch):
     assert ck["class_names"] == NAMES13
     assert ck["config"]["semantics"]["seg_model"] == str(path.resolve())
     head = model.linear_classifier()
-    torch.testing.assert_close(ck["classifier"]["weight"], head.weight)  # frozen all along
+    scale = metrics["seg_embedding_scale"]  # the model file has none: the first frame's
+    assert scale > 0
+    # frozen all along: the model's classifier with the embedding scale folded in
+    torch.testing.assert_close(ck["classifier"]["weight"], head.weight * scale)
+    torch.testing.assert_close(ck["classifier"]["bias"], head.bias)
+
+
+def test_net_source_voids_unsure_and_border_pixels_for_mapping_only(cnn_file):
+    g = torch.Generator().manual_seed(2)
+    rgb, depth = torch.rand(20, 30, 3, generator=g), torch.rand(20, 30, generator=g) + 1
+    plain = make_source("net", None, 16, 0, seg_model=str(cnn_file))
+    plain.calibrate(rgb, depth)
+    labels, emb = plain.targets(None, (20, 30), rgb, depth)
+    logits = plain.model(rgb.permute(2, 0, 1)[None], depth[None, None])[1][0]
+    conf = logits.softmax(0).max(0).values
+    threshold = float(conf.median())  # about half the pixels are below it
+    src = make_source("net", None, 16, 0, seg_model=str(cnn_file),
+                      net_min_confidence=threshold, net_border_px=2)  # fmt: skip
+    src.calibrate(rgb, depth)
+    voided, emb2 = src.targets(None, (20, 30), rgb, depth)
+    expect = labels.clone()
+    expect[conf < threshold] = -1
+    expect[:2], expect[-2:], expect[:, :2], expect[:, -2:] = -1, -1, -1, -1
+    assert torch.equal(voided, expect) and 0 < int((voided >= 0).sum()) < 20 * 30 // 2
+    assert torch.equal(emb2, emb)  # the embedding target (and a new Gaussian's) is unchanged
+    assert torch.equal(src.predict(rgb, depth)[0], labels)  # miou_2d_input scores the model

@@ -14,6 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from sgtool.cli import app
+from sgtool.data import open_sequence
 from sgtool.data.types import ClassInfo, Frame, Sequence
 from sgtool.geometry.camera import Camera
 from sgtool.metrics.semantic import ConfusionMatrix
@@ -22,6 +23,7 @@ from sgtool.semantics.train import (
     TrainConfig,
     augment_batch,
     class_weights,
+    frame_tensors,
     predict,
     split,
     train_segmenter,
@@ -160,11 +162,16 @@ def test_train_seg_and_seg_commands(tmp_path):
         app, ["seg", str(scene), "--model", str(model_path), "--out", str(out), "--downscale", "1"]
     )
     assert res.exit_code == 0, res.output
-    model, names, _ = load_model(model_path)
+    model, names, meta = load_model(model_path)
+    # the median per-pixel embedding norm over the validation frames goes into the file
+    val = [1, 4]  # --val-every 3 holds out index % 3 == 1
+    with torch.no_grad():
+        emb = [model(*frame_tensors(open_sequence(scene)[i]))[0][0] for i in val]
+    norms = torch.cat([e.norm(dim=0).flatten() for e in emb])
+    assert meta["embedding_norm"] == pytest.approx(float(norms.median()), rel=1e-5)
+    assert report["embedding_norm"] == pytest.approx(meta["embedding_norm"])
     seg_report = json.loads((out / "report.json").read_text())
     assert seg_report["frames"] == 6 and seg_report["classes"] == names
-    from sgtool.data import open_sequence
-
     seq = open_sequence(scene)
     cm = ConfusionMatrix(len(names))
     for i in range(len(seq)):

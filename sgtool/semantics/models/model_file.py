@@ -181,9 +181,12 @@ def _authors_model(
 
 
 def save_model(
-    path: Path, model: SegModel, class_names: list[str], report: dict | None = None
-) -> Path:
-    """Write ``model`` atomically (temp file + rename) in the sgtool-seg layout."""
+    path: Path, model: SegModel, class_names: list[str], report: dict | None = None,
+    embedding_norm: float | None = None,
+) -> Path:  # fmt: skip
+    """Write ``model`` atomically (temp file + rename) in the sgtool-seg layout;
+    ``embedding_norm`` (the median per-pixel embedding norm) scales ``--semantics net``'s
+    feature targets (absent: measured on a run's first frame)."""
     path = Path(path)
     if len(class_names) != model.num_classes:
         raise ValueError(f"{len(class_names)} class names for {model.num_classes} classes")
@@ -198,6 +201,8 @@ def save_model(
         "state_dict": {k: v.detach().cpu().clone() for k, v in state.items()},
         "report": dict(report or {}),
     }
+    if embedding_norm:
+        payload["embedding_norm"] = float(embedding_norm)
     buf = io.BytesIO()
     torch.save(payload, buf)
     make_dirs(path.parent)
