@@ -146,13 +146,14 @@ class NetSource(SemanticSource):
         return self.embedding_scale is None
 
     def calibrate(self, rgb: Tensor, depth: Tensor | None, frame_index: int = 0) -> None:
+        from sgtool.semantics.models.heads import valid_pixel_norms
+
         if self.embedding_scale is not None:
             return
-        _, emb = self.predict(rgb, depth)
-        norms = emb.norm(dim=-1)
-        if depth is not None and bool((depth > 0).any()):
-            norms = norms[depth.to(norms.device) > 0]
+        logits, emb = self._forward(rgb, depth)
+        norms = valid_pixel_norms(emb.permute(2, 0, 1), depth)
         self.embedding_scale = max(float(norms.median()), 1e-6)
+        self._remember(frame_index, self._targets_of(logits, emb))  # frame 0 runs once
 
     def _scale(self) -> float:
         if self.embedding_scale is None:
@@ -162,48 +163,50 @@ class NetSource(SemanticSource):
     @torch.no_grad()
     def predict(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor]:
         """rgb [H, W, 3], depth [H, W] -> (labels [H, W] int64, embedding [H, W, E])."""
-        labels, emb, _ = self._forward(rgb, depth)
-        return labels, emb
+        logits, emb = self._forward(rgb, depth)
+        return logits.argmax(0), emb
 
     @torch.no_grad()
-    def _forward(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    def _forward(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor]:
+        """rgb [H, W, 3], depth [H, W] -> (logits [C, H, W], embedding [H, W, E])."""
         import time
 
         t0 = time.perf_counter()
         x = rgb.to(self.device).float().permute(2, 0, 1)[None]
         d = None if depth is None else depth.to(self.device).float()[None, None]
         emb, logits = self.model(x, d)
-        conf, labels = logits[0].softmax(0).max(0)
         self.seconds += time.perf_counter() - t0
-        return labels, emb[0].permute(1, 2, 0).contiguous(), conf
+        return logits[0], emb[0].permute(1, 2, 0).contiguous()
 
-    def _voided(self, labels: Tensor, conf: Tensor) -> Tensor:
-        """Labels with -1 (no semantic loss there) where the model is below
-        ``min_confidence`` or within ``border_px`` of the frame's edge."""
-        if self.min_confidence <= 0 and self.border_px <= 0:
-            return labels
-        labels = labels.clone()
+    def _targets_of(self, logits: Tensor, emb: Tensor) -> tuple[Tensor, Tensor]:
+        """(mapping labels, feature target) of one forward pass: the argmax with -1 (no
+        semantic loss there) where the model is below ``min_confidence`` or within
+        ``border_px`` of the frame's edge, and the embedding / the scale."""
+        labels = logits.argmax(0)
         if self.min_confidence > 0:
-            labels[conf < self.min_confidence] = -1
+            labels[logits.softmax(0).amax(0) < self.min_confidence] = -1
         b = self.border_px
         if b > 0:
             labels[:b] = -1
             labels[-b:] = -1
             labels[:, :b] = -1
             labels[:, -b:] = -1
-        return labels
+        return labels, emb / self._scale()
+
+    def _remember(self, frame_index: int | None, out: tuple[Tensor, Tensor]) -> None:
+        if frame_index is None:
+            return
+        if len(self._cache) >= self._cache_frames:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[frame_index] = out
 
     def targets(self, labels, shape, rgb=None, depth=None, frame_index=None):
         if rgb is None:
             raise ValueError("the net semantic source needs the frame's colour")
         if frame_index is not None and frame_index in self._cache:
             return self._cache[frame_index]
-        labels, emb, conf = self._forward(rgb, depth)
-        out = (self._voided(labels, conf), emb / self._scale())
-        if frame_index is not None:
-            if len(self._cache) >= self._cache_frames:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[frame_index] = out
+        out = self._targets_of(*self._forward(rgb, depth))
+        self._remember(frame_index, out)
         return out
 
     def make_classifier(self, init_scale: float) -> torch.nn.Linear:

@@ -26,7 +26,7 @@ from torch import Tensor
 from sgtool.data.types import IGNORE_LABEL, Frame, Sequence
 from sgtool.errors import DataError
 from sgtool.metrics.semantic import ConfusionMatrix
-from sgtool.semantics.models.heads import DinoV2Head, SegModel, build_model
+from sgtool.semantics.models.heads import DinoV2Head, SegModel, build_model, valid_pixel_norms
 
 log = logging.getLogger(__name__)
 
@@ -248,8 +248,7 @@ def embedding_norm(model: SegModel, frames: list[Frame]) -> float:
     norms = []
     for f in frames:
         rgb, depth = frame_tensors(f)
-        emb = model(rgb, depth)[0][0].norm(dim=0)
-        norms.append(emb[depth[0, 0] > 0] if bool((depth > 0).any()) else emb.reshape(-1))
+        norms.append(valid_pixel_norms(model(rgb, depth)[0][0], depth[0, 0]))
     model.train(was_training)
     return float(torch.cat(norms).median()) if norms else 1.0
 

@@ -155,6 +155,16 @@ def _conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     )
 
 
+def valid_pixel_norms(embedding: Tensor, depth: Tensor | None) -> Tensor:
+    """[E, H, W] embedding, [H, W] metres -> [M] L2 norms of the pixels with depth > 0 (every
+    pixel when there is no depth or none is valid). The median of these is a model's
+    embedding scale (``embedding_norm``; ``--semantics net`` divides targets by it)."""
+    norms = embedding.norm(dim=0)
+    if depth is not None and bool((depth > 0).any()):
+        return norms[depth.to(norms.device) > 0]
+    return norms.reshape(-1)
+
+
 def depth_features(depth: Tensor, depth_scale_m: float) -> Tensor:
     """[B, 1, H, W] metres (0 = invalid) -> [B, 4, H, W]: depth / scale, validity, and the
     log-depth gradient along x and y (central differences, tanh-squashed, x W / 32 so that a
