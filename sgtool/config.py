@@ -76,6 +76,8 @@ class DataConfig:
     stride: int = 1  # use every stride-th source frame
     max_frames: int = 0  # 0 = all frames
     depth_max_m: float = 0.0  # depths beyond this are treated as invalid (0 = no limit)
+    register_depth: bool = True  # recordings with depth in its own camera's frame (.mkv):
+    # reproject it into the colour camera (true) or keep the depth camera's frame (false)
 
 
 @dataclass

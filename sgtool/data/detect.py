@@ -11,6 +11,7 @@ from sgtool.errors import DataError
 
 #: format -> (module, opener function name), in detection order (most specific first).
 _OPENERS = {
+    "mkv": ("sgtool.data.mkv", "open_mkv", "is_mkv"),
     "folder": ("sgtool.data.folder", "open_folder", "is_folder"),
     "tum": ("sgtool.data.tum", "open_tum", "is_tum"),
     "scannet": ("sgtool.data.scannet", "open_scannet", "is_scannet"),
@@ -35,6 +36,6 @@ def detect_format(path: Path) -> str:
         if getattr(importlib.import_module(module), test)(path):
             return name
     raise DataError(
-        f"{path} is not a dataset folder of any known format ({', '.join(_OPENERS)}); "
+        f"{path} is not a dataset folder or recording of any known format ({', '.join(_OPENERS)}); "
         "see docs/formats/ or pass --format"
     )

@@ -150,14 +150,10 @@ def _depth_points_in_color(
 
 
 def _zbuffer(shape: tuple[int, int], idx: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Nearest z per flat pixel index (0 where none); deterministic (sort, not scatter order)."""
-    out = np.zeros(shape[0] * shape[1], dtype=np.float64)
-    if idx.size:
-        order = np.lexsort((z, idx))
-        idx, z = idx[order], z[order]
-        first = np.ones(idx.size, dtype=bool)
-        first[1:] = idx[1:] != idx[:-1]
-        out[idx[first]] = z[first]
+    """Nearest z per flat pixel index (0 where none); a minimum, so independent of order."""
+    out = np.full(shape[0] * shape[1], np.inf, dtype=np.float64)
+    np.minimum.at(out, idx, z)
+    out[np.isinf(out)] = 0.0
     return out.reshape(shape)
 
 
@@ -213,44 +209,44 @@ def register_depth(
     c, d = grid[1:, :-1].ravel(), grid[1:, 1:].ravel()
     tris = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
     vf, uf, vvf, zf = valid.ravel(), u.ravel(), v.ravel(), zc.ravel()
-    ok = vf[tris].all(axis=1)
-    tris = tris[ok]
+    tris = tris[vf[tris[:, 0]] & vf[tris[:, 1]] & vf[tris[:, 2]]]
     tz = zf[tris]
-    ok = (tz.max(axis=1) - tz.min(axis=1)) <= max_edge_ratio * tz.min(axis=1)
-    tris = tris[ok]
+    zmin = np.minimum(np.minimum(tz[:, 0], tz[:, 1]), tz[:, 2])
+    zmax = np.maximum(np.maximum(tz[:, 0], tz[:, 1]), tz[:, 2])
+    tris = tris[(zmax - zmin) <= max_edge_ratio * zmin]
     tu, tv, tw = uf[tris], vvf[tris], inv_z.ravel()[tris]  # [T, 3] each
-    u0 = np.ceil(tu.min(axis=1)).astype(np.int64)
-    v0 = np.ceil(tv.min(axis=1)).astype(np.int64)
-    u1 = np.floor(tu.max(axis=1)).astype(np.int64)
-    v1 = np.floor(tv.max(axis=1)).astype(np.int64)
-    ok = (u1 - u0 < max_triangle_px) & (v1 - v0 < max_triangle_px)
-    ok &= (u1 >= 0) & (v1 >= 0) & (u0 < Wc) & (v0 < Hc)
-    tu, tv, tw, u0, v0, u1, v1 = (x[ok] for x in (tu, tv, tw, u0, v0, u1, v1))
-    # barycentric coordinates as affine functions of the pixel (p, q): w_k = A_k p + B_k q + C_k
+    u0 = np.ceil(np.minimum(np.minimum(tu[:, 0], tu[:, 1]), tu[:, 2])).astype(np.int64)
+    v0 = np.ceil(np.minimum(np.minimum(tv[:, 0], tv[:, 1]), tv[:, 2])).astype(np.int64)
+    u1 = np.floor(np.maximum(np.maximum(tu[:, 0], tu[:, 1]), tu[:, 2])).astype(np.int64)
+    v1 = np.floor(np.maximum(np.maximum(tv[:, 0], tv[:, 1]), tv[:, 2])).astype(np.int64)
     x0, x1, x2 = tu[:, 0], tu[:, 1], tu[:, 2]
     y0, y1, y2 = tv[:, 0], tv[:, 1], tv[:, 2]
     area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-    nz = np.abs(area) > 1e-12
-    area = np.where(nz, area, 1.0)
+    ok = (u1 - u0 < max_triangle_px) & (v1 - v0 < max_triangle_px) & (np.abs(area) > 1e-12)
+    ok &= (u1 >= 0) & (v1 >= 0) & (u0 < Wc) & (v0 < Hc)
+    keep = np.flatnonzero(ok)
+    x0, x1, x2, y0, y1, y2, area = (a[keep] for a in (x0, x1, x2, y0, y1, y2, area))
+    u0, v0, tw = u0[keep], v0[keep], tw[keep]
+    bw, bh = u1[keep] - u0, v1[keep] - v0  # bounding box size - 1 (pixel centres inside)
+    # the pixel centres of every bounding box, one offset (du, dv) at a time over the
+    # triangles whose box is that large (most are a few pixels, so few triangles per offset)
     frag_idx, frag_z = [], []
     eps = 1e-9
-    for dv in range(int((v1 - v0).max(initial=-1)) + 1):
-        for du in range(int((u1 - u0).max(initial=-1)) + 1):
-            sel = np.flatnonzero(nz & (u0 + du <= u1) & (v0 + dv <= v1))
-            if not sel.size:
-                continue
+    for dv in range(int(bh.max(initial=-1)) + 1):
+        rows = np.flatnonzero(bh >= dv)
+        for du in range(int(bw[rows].max(initial=-1)) + 1):
+            sel = rows[bw[rows] >= du]
             p = (u0[sel] + du).astype(np.float64)
             q = (v0[sel] + dv).astype(np.float64)
-            s0, s1, s2 = x0[sel], x1[sel], x2[sel]
-            t0, t1, t2 = y0[sel], y1[sel], y2[sel]
-            w1 = ((p - s0) * (t2 - t0) - (s2 - s0) * (q - t0)) / area[sel]
-            w2 = ((s1 - s0) * (q - t0) - (p - s0) * (t1 - t0)) / area[sel]
+            s0, t0 = x0[sel], y0[sel]
+            w1 = ((p - s0) * (y2[sel] - t0) - (x2[sel] - s0) * (q - t0)) / area[sel]
+            w2 = ((x1[sel] - s0) * (q - t0) - (p - s0) * (y1[sel] - t0)) / area[sel]
             w0 = 1.0 - w1 - w2
             inside = (w0 >= -eps) & (w1 >= -eps) & (w2 >= -eps)
             inside &= (p >= 0) & (p < Wc) & (q >= 0) & (q < Hc)
             if not inside.any():
                 continue
-            sw = tw[sel][inside]
+            sw = tw[sel[inside]]
             iz = w0[inside] * sw[:, 0] + w1[inside] * sw[:, 1] + w2[inside] * sw[:, 2]
             frag_idx.append(q[inside].astype(np.int64) * Wc + p[inside].astype(np.int64))
             frag_z.append(1.0 / iz)

@@ -29,7 +29,7 @@ def open_slam_sequence(path: str | Path, fmt: str | None, cfg: DataConfig) -> Se
     """Open ``path`` (format ``fmt``, None = detect) at the SLAM resolution and selection."""
     from sgtool.data import open_sequence
 
-    return open_sequence(path, fmt, **sequence_options(cfg))
+    return open_sequence(path, fmt, register_depth=cfg.register_depth, **sequence_options(cfg))
 
 
 def check_opened(sequence: Sequence, cfg: DataConfig) -> None:

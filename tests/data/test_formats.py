@@ -85,7 +85,10 @@ def test_format_override_and_unknown(make_folder):
     assert open_sequence(root, format="folder").format_name == "folder"
     with pytest.raises(ConfigError, match="unknown format"):
         open_sequence(root, format="nope")
-    assert set(FORMATS) == {"replica", "replica_semnerf", "tum", "scannet", "folder"}
+    from sgtool.data.detect import _OPENERS
+
+    assert {"replica", "replica_semnerf", "tum", "scannet", "folder", "mkv"} <= set(FORMATS)
+    assert set(FORMATS) == set(_OPENERS)  # every format has an opener and a detector
 
 
 def test_frame_range_and_stride(make_folder):
