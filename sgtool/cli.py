@@ -73,6 +73,7 @@ COMMAND_MODULES = (
     "demo",
     "synth",
     "info",
+    "convert",
     "slam",
     "export",
     "compare",

@@ -20,11 +20,14 @@ FORMATS: dict[str, str] = {
     "scannet": "ScanNet exported frames (color/, depth/, pose/, intrinsic/, label-filt/)",
     "folder": "generic folder (rgb/, depth/, optional labels/ and poses.txt, camera.json)",
     "mkv": "Azure Kinect / Orbbec Femto recording (.mkv: COLOR, DEPTH, calibration.json)",
+    "sens": "ScanNet raw stream (.sens: colour, depth, both intrinsics, per-frame poses)",
+    "nerfstudio": "nerfstudio folder (transforms.json with depth_file_path, OpenGL poses)",
+    "redwood": "Redwood / augmented ICL-NUIM folder (colour/, depth/, trajectory.log)",
 }
 
 
 #: formats whose recording is one file, not a folder
-FILE_FORMATS: set[str] = {"mkv"}
+FILE_FORMATS: set[str] = {"mkv", "sens", "nerfstudio"}
 
 
 def open_sequence(

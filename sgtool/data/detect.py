@@ -12,6 +12,9 @@ from sgtool.errors import DataError
 #: format -> (module, opener function name), in detection order (most specific first).
 _OPENERS = {
     "mkv": ("sgtool.data.mkv", "open_mkv", "is_mkv"),
+    "sens": ("sgtool.data.sens", "open_sens", "is_sens"),
+    "nerfstudio": ("sgtool.data.nerfstudio", "open_nerfstudio", "is_nerfstudio"),
+    "redwood": ("sgtool.data.redwood", "open_redwood", "is_redwood"),
     "folder": ("sgtool.data.folder", "open_folder", "is_folder"),
     "tum": ("sgtool.data.tum", "open_tum", "is_tum"),
     "scannet": ("sgtool.data.scannet", "open_scannet", "is_scannet"),

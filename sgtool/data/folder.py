@@ -11,6 +11,7 @@ Layout (docs/formats/folder.md)::
     SEQ/poses.txt       optional: one camera-to-world per frame, 16 (4x4) or 12 (3x4) numbers
     SEQ/classes.json    optional class names and colours (see docs/formats/folder.md)
     SEQ/mesh.ply        optional ground-truth mesh
+    SEQ/timestamps.txt  optional: one time in seconds per frame (else frame index / fps)
 """
 
 from __future__ import annotations
@@ -76,6 +77,20 @@ def parse_camera_json(
     return cam, scale
 
 
+def _read_timestamps(path: Path) -> list[float]:
+    out = []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            out.append(float(line.split()[0]))
+        except ValueError:
+            raise DataError(
+                f"{path} line {lineno} is not a time in seconds: {line[:40]!r}"
+            ) from None
+    return out
+
+
 class FolderSequence(FileSequence):
     format_name = FORMAT
 
@@ -117,6 +132,16 @@ def open_folder(path: Path, **options) -> FolderSequence:
         list(range(len(rgbs))), dict(enumerate(rgbs)), dict(enumerate(depths)), poses,
         dict(enumerate(labels)), fps,
     )  # fmt: skip
+    stamp_file = path / "timestamps.txt"
+    if stamp_file.is_file():
+        stamps = _read_timestamps(stamp_file)
+        if len(stamps) != len(entries):
+            raise DataError(
+                f"{stamp_file} has {len(stamps)} times for {len(entries)} frames; "
+                "give one per frame or remove it"
+            )
+        for e, t in zip(entries, stamps, strict=True):
+            e.timestamp = t
     seq = FolderSequence(path, camera, entries, scale, label_ignore=ignore, **options)
     if (path / "classes.json").is_file():
         seq.classes, extra = read_classes(path / "classes.json")

@@ -145,3 +145,104 @@ def textured(h: int, w: int, seed: int = 0) -> np.ndarray:
     return np.clip(cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC), 0, 255).astype(
         np.uint8
     )
+
+
+def write_sens(
+    path: Path,
+    frames: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+    color_K: np.ndarray,
+    depth_K: np.ndarray,
+    *,
+    color_extrinsic: np.ndarray | None = None,
+    depth_extrinsic: np.ndarray | None = None,
+    color_compression: int = 1,
+    depth_compression: int = 1,
+    depth_shift: float = 1000.0,
+    version: int = 4,
+    timestamps_us: list[int] | None = None,
+) -> Path:
+    """Write a ScanNet ``.sens`` with ``struct`` (the layout of ScanNet's SensorData.h).
+
+    Args:
+        frames: (rgb uint8 [Hc, Wc, 3], depth uint16 [Hd, Wd], c2w [4, 4] or None = invalid).
+        color_K, depth_K: [3, 3] intrinsics.
+        color_compression: 0 raw, 1 png, 2 jpeg; depth_compression: 0 raw, 1 zlib.
+    """
+    import zlib
+
+    def mat4(m: np.ndarray | None) -> bytes:
+        full = np.eye(4)
+        if m is not None:
+            m = np.asarray(m, dtype=np.float64)
+            full[: m.shape[0], : m.shape[1]] = m
+        return struct.pack("<16f", *full.ravel())
+
+    ch, cw = frames[0][0].shape[:2]
+    dh, dw = frames[0][1].shape
+    name = b"StructureSensor"
+    out = [struct.pack("<IQ", version, len(name)), name]
+    out += [mat4(color_K), mat4(color_extrinsic), mat4(depth_K), mat4(depth_extrinsic)]
+    out += [struct.pack("<2i4I", color_compression, depth_compression, cw, ch, dw, dh)]
+    out += [struct.pack("<fQ", depth_shift, len(frames))]
+    for k, (rgb, depth, c2w) in enumerate(frames):
+        bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        if color_compression == 0:
+            cdata = rgb.tobytes()
+        else:
+            cdata = cv2.imencode(".png" if color_compression == 1 else ".jpg", bgr)[1].tobytes()
+        raw = depth.astype("<u2").tobytes()
+        ddata = zlib.compress(raw) if depth_compression == 1 else raw
+        pose = np.full((4, 4), -np.inf) if c2w is None else c2w
+        t = timestamps_us[k] if timestamps_us else 0
+        out += [struct.pack("<16f", *np.asarray(pose).ravel()), struct.pack("<4Q", t, t,
+                len(cdata), len(ddata)), cdata, ddata]  # fmt: skip
+    Path(path).write_bytes(b"".join(out))
+    return Path(path)
+
+
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def write_nerfstudio(
+    root: Path, frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], cam: dict
+) -> Path:
+    """A nerfstudio folder: images/, depth/ (16-bit mm) and transforms.json whose
+    transform_matrix is the OpenGL-axes camera-to-world of each (OpenCV) c2w."""
+    (root / "images").mkdir(parents=True)
+    (root / "depth").mkdir()
+    entries = []
+    for k, (rgb, depth, c2w) in enumerate(frames):
+        cv2.imwrite(
+            str(root / "images" / f"frame_{k:05d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        )
+        cv2.imwrite(str(root / "depth" / f"frame_{k:05d}.png"), depth)
+        entries.append({
+            "file_path": f"images/frame_{k:05d}.png",
+            "depth_file_path": f"depth/frame_{k:05d}.png",
+            "transform_matrix": (np.asarray(c2w) @ GL_FROM_CV).tolist(),
+        })  # fmt: skip
+    (root / "transforms.json").write_text(json.dumps({**cam, "frames": entries}))
+    return root
+
+
+def write_redwood(
+    root: Path, frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], K: np.ndarray | None
+) -> Path:
+    """A Redwood folder: <name>-color/*.jpg... here PNG, <name>-depth-clean/*.png, a
+    trajectory.log and (when K is given) Open3D's camera_intrinsic.json."""
+    (root / "scene-color").mkdir(parents=True)
+    (root / "scene-depth-clean").mkdir()
+    lines = []
+    for k, (rgb, depth, c2w) in enumerate(frames):
+        cv2.imwrite(
+            str(root / "scene-color" / f"{k:05d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        )
+        cv2.imwrite(str(root / "scene-depth-clean" / f"{k:05d}.png"), depth)
+        lines.append(f"{k} {k} {k}")
+        lines += [" ".join(f"{x:.12g}" for x in row) for row in np.asarray(c2w)]
+    (root / "trajectory.log").write_text("\n".join(lines) + "\n")
+    if K is not None:
+        h, w = frames[0][1].shape
+        intr = {"width": w, "height": h, "intrinsic_matrix": np.asarray(K).T.ravel().tolist()}
+        (root / "camera_intrinsic.json").write_text(json.dumps(intr))
+    return root
