@@ -282,3 +282,39 @@ def bench_slam_cmd(
     for k, v in rows[0].items():
         if "_ratio_vs_" in k:
             console.print(f"sgtool / {k.split('_vs_')[1]}: {k.split('_ratio')[0]} x{v:.3f}")
+
+
+@bench_app.command("read")
+def bench_read(
+    seqs: Annotated[
+        list[Path], typer.Argument(metavar="SEQ...", help="Sequences or recordings to read.")
+    ],
+    frames: Annotated[int, typer.Option(help="Read at most this many frames of each.")] = 20,
+    downscale: Annotated[float, typer.Option(help="Resize factor the frames are read at.")] = 1.0,
+    register_depth: Annotated[
+        bool,
+        typer.Option("--register-depth/--no-register-depth", help="As data.register_depth."),
+    ] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
+) -> None:
+    """Frames per second of decoding each sequence (open + read, registration included), side by
+    side in one call; the first SEQ is the reference of the ratios."""
+    from sgtool.data.bench import bench_read as run
+
+    rows = run(seqs, frames=frames, downscale=downscale, register_depth=register_depth)
+    if as_json:
+        for r in rows:
+            print(json.dumps(r), flush=True)
+        return
+    from rich.table import Table
+
+    table = Table(title="bench read")
+    for col in ("sequence", "format", "frames", "resolution", "open s", "frames/s", "x first"):
+        table.add_column(col, justify="left" if col in ("sequence", "format") else "right")
+    for r in rows:
+        table.add_row(
+            r["sequence"], r["format"], str(r["frames"]), "x".join(map(str, r["resolution"])),
+            f"{r['open_seconds']:.3f}", f"{r['frames_per_second']:.2f}",
+            f"{r['speed_vs_first']:.3f}",
+        )  # fmt: skip
+    console.print(table)

@@ -87,10 +87,12 @@ def check_frames(seq, progress=None) -> int:
 
 
 def info(
-    seq_path: Annotated[Path, typer.Argument(metavar="SEQ", help="Dataset folder.")],
+    seq_path: Annotated[
+        Path, typer.Argument(metavar="SEQ", help="Dataset folder or recording file.")
+    ],
     format: Annotated[  # noqa: A002
         str | None,
-        typer.Option("--format", help="replica, replica_semnerf, tum, scannet or folder."),
+        typer.Option("--format", help="Dataset format (docs/data.md); default: detected."),
     ] = None,
     camera: Annotated[
         str | None,

@@ -226,30 +226,41 @@ def register_depth(
     ok &= (u1 >= 0) & (v1 >= 0) & (u0 < Wc) & (v0 < Hc)
     keep = np.flatnonzero(ok)
     x0, x1, x2, y0, y1, y2, area = (a[keep] for a in (x0, x1, x2, y0, y1, y2, area))
-    u0, v0, tw = u0[keep], v0[keep], tw[keep]
-    bw, bh = u1[keep] - u0, v1[keep] - v0  # bounding box size - 1 (pixel centres inside)
-    # the pixel centres of every bounding box, one offset (du, dv) at a time over the
-    # triangles whose box is that large (most are a few pixels, so few triangles per offset)
+    tw = tw[keep]
+    u0, v0 = np.maximum(u0[keep], 0), np.maximum(v0[keep], 0)
+    u1, v1 = np.minimum(u1[keep], Wc - 1), np.minimum(v1[keep], Hc - 1)
+    # barycentric weights and 1/z are affine in the pixel (p, q) over a triangle:
+    # w1 = A1 p + B1 q + C1, w2 = A2 p + B2 q + C2, 1/z = Az p + Bz q + Cz
+    A1, B1 = (y2 - y0) / area, -(x2 - x0) / area
+    A2, B2 = -(y1 - y0) / area, (x1 - x0) / area
+    C1, C2 = -(x0 * A1 + y0 * B1), -(x0 * A2 + y0 * B2)
+    d1, d2 = tw[:, 1] - tw[:, 0], tw[:, 2] - tw[:, 0]
+    Az, Bz, Cz = A1 * d1 + A2 * d2, B1 * d1 + B2 * d2, tw[:, 0] + C1 * d1 + C2 * d2
+    bw, bh = u1 - u0, v1 - v0  # bounding box size - 1 (pixel centres inside, clipped)
+    # the pixel centres of every bounding box: triangles grouped by box size g (most are a
+    # few pixels), each group's (g + 1)^2 offsets over contiguous arrays
     frag_idx, frag_z = [], []
     eps = 1e-9
-    for dv in range(int(bh.max(initial=-1)) + 1):
-        rows = np.flatnonzero(bh >= dv)
-        for du in range(int(bw[rows].max(initial=-1)) + 1):
-            sel = rows[bw[rows] >= du]
-            p = (u0[sel] + du).astype(np.float64)
-            q = (v0[sel] + dv).astype(np.float64)
-            s0, t0 = x0[sel], y0[sel]
-            w1 = ((p - s0) * (y2[sel] - t0) - (x2[sel] - s0) * (q - t0)) / area[sel]
-            w2 = ((x1[sel] - s0) * (q - t0) - (p - s0) * (y1[sel] - t0)) / area[sel]
-            w0 = 1.0 - w1 - w2
-            inside = (w0 >= -eps) & (w1 >= -eps) & (w2 >= -eps)
-            inside &= (p >= 0) & (p < Wc) & (q >= 0) & (q < Hc)
-            if not inside.any():
-                continue
-            sw = tw[sel[inside]]
-            iz = w0[inside] * sw[:, 0] + w1[inside] * sw[:, 1] + w2[inside] * sw[:, 2]
-            frag_idx.append(q[inside].astype(np.int64) * Wc + p[inside].astype(np.int64))
-            frag_z.append(1.0 / iz)
+    extent = np.maximum(bw, bh)
+    for g in np.unique(extent):
+        idx = np.flatnonzero(extent == g)
+        a1, b1, c1, a2, b2, c2 = (x[idx] for x in (A1, B1, C1, A2, B2, C2))
+        az, bz, cz = Az[idx], Bz[idx], Cz[idx]
+        U0, V0, bw_g, bh_g = u0[idx], v0[idx], bw[idx], bh[idx]
+        for dv in range(int(g) + 1):
+            Q = (V0 + dv).astype(np.float64)
+            row_ok = bh_g >= dv
+            w1q, w2q = b1 * Q + c1, b2 * Q + c2
+            for du in range(int(g) + 1):
+                P = (U0 + du).astype(np.float64)
+                w1 = a1 * P + w1q
+                w2 = a2 * P + w2q
+                m = row_ok & (bw_g >= du) & (w1 >= -eps) & (w2 >= -eps) & (w1 + w2 <= 1.0 + eps)
+                ii = np.flatnonzero(m)
+                if not ii.size:
+                    continue
+                frag_idx.append((V0[ii] + dv) * Wc + (U0[ii] + du))
+                frag_z.append(1.0 / (az[ii] * P[ii] + bz[ii] * Q[ii] + cz[ii]))
     empty = np.zeros(0)
     out = _zbuffer(
         (Hc, Wc),

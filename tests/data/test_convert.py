@@ -126,3 +126,18 @@ def test_slam_on_converted_folder_matches_the_source(tmp_path, sgtool_cli):
         ates.append(json.loads((run / "metrics.json").read_text())["ate_rmse_cm"])
     assert ates[0] < 2.0
     assert ates[1] == pytest.approx(ates[0], abs=0.05), ates
+
+
+def test_bench_read_rows(make_folder, tmp_path, sgtool_cli):
+    from tests.data.conftest import fake_frames
+
+    src, _ = make_folder(3)
+    frames = [(r, d, c) for r, d, _, c in fake_frames(3, 32, 24)]
+    K = np.array([[30.0, 0, 15.5], [0, 31.0, 11.5], [0, 0, 1]])
+    sens = write_sens(tmp_path / "a.sens", frames, K, K)
+    code, out, err = sgtool_cli("bench", "read", src, sens, "--frames", "2", "--json")
+    assert code == 0, err
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert [r["format"] for r in rows] == ["folder", "sens"]
+    assert [r["frames"] for r in rows] == [2, 2] and rows[0]["speed_vs_first"] == 1.0
+    assert all(r["frames_per_second"] > 0 and r["resolution"] == [32, 24] for r in rows)

@@ -154,3 +154,22 @@ def test_real_azure_kinect_sample_registers():
     # registered: the depth camera's own view (depth frame) covers the same surfaces
     raw = open_sequence(path, downscale=1.0, register_depth=False)[0].depth_m
     assert abs(np.median(raw[raw > 0]) - np.median(d)) < 0.1
+
+
+@pytest.mark.slow
+def test_real_azure_kinect_sample_maps(tmp_path, sgtool_cli):
+    """`sgtool info`, `convert` and `slam` on the real recording (its one capture)."""
+    path = shared_data("azure_kinect_sample") / "recording.mkv"
+    code, out, err = sgtool_cli("info", path)
+    assert code == 0, err
+    assert "format      mkv" in out and "resolution  1280x720" in out
+    code, _, err = sgtool_cli("convert", path, tmp_path / "conv")
+    assert code == 0, err
+    run = tmp_path / "run"
+    code, _, err = sgtool_cli("slam", path, "--out", run, "--set", "data.downscale=0.25")
+    assert code == 0, err
+    import json
+
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["frames"] == 1 and m["resolution"] == [320, 180]
+    assert m["psnr_db"] > 25
