@@ -149,6 +149,12 @@ def _depth_points_in_color(
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
+def _same_camera(depth_camera: Camera, color_camera: Camera, depth_to_color: np.ndarray) -> bool:
+    """Depth already on the colour grid: the same intrinsics and an exactly identity extrinsic
+    (registration would reproduce every pixel)."""
+    return depth_camera == color_camera and np.array_equal(depth_to_color, np.eye(4))
+
+
 def _zbuffer(shape: tuple[int, int], idx: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Nearest z per flat pixel index (0 where none); a minimum, so independent of order."""
     out = np.full(shape[0] * shape[1], np.inf, dtype=np.float64)
@@ -193,6 +199,8 @@ def register_depth(
         True
     """
     _check(depth_m, depth_camera, depth_to_color)
+    if _same_camera(depth_camera, color_camera, depth_to_color):
+        return np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0).astype(np.float32)
     Hc, Wc = color_camera.height, color_camera.width
     pts = _depth_points_in_color(depth_m, depth_camera, depth_to_color)
     zc = pts[..., 2]
@@ -303,6 +311,11 @@ def color_to_depth(
         raise DataError(
             f"colour image is {rgb.shape[1]}x{rgb.shape[0]} but the colour camera is "
             f"{color_camera.width}x{color_camera.height}"
+        )
+    if _same_camera(depth_camera, color_camera, depth_to_color):
+        ok = np.isfinite(depth_m) & (depth_m > 0)
+        return np.where(ok[..., None], rgb, 0).astype(rgb.dtype), np.where(ok, depth_m, 0).astype(
+            np.float32
         )
     pts = _depth_points_in_color(depth_m, depth_camera, depth_to_color)
     zc = pts[..., 2]

@@ -131,7 +131,10 @@ def open_run_sequence(run: Run, seq: str | Path | None = None, fmt: str | None =
     fmt = fmt or run.sequence.get("format") or None
     dc = data_config(run)
     # all raw frames at the SLAM resolution: the run's source_indices select among them
-    sequence = open_sequence(path, format=fmt, downscale=dc.downscale, crop=dc.crop)
+    sequence = open_sequence(
+        path, format=fmt, downscale=dc.downscale, crop=dc.crop,
+        register_depth=getattr(dc, "register_depth", True),
+    )  # fmt: skip
     cam = sequence.camera
     if not cameras_match(cam, run.camera):
         raise DataError(

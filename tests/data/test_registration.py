@@ -74,8 +74,13 @@ def test_distortion_matches_opencv_and_inverts():
 
 def test_identity_registration_returns_the_input():
     depth, _ = _raycast(DEPTH_CAM, np.eye(4))
-    out = register_depth(depth.astype(np.float32), DEPTH_CAM, DEPTH_CAM, np.eye(4))
-    np.testing.assert_allclose(out, depth, rtol=1e-6)
+    depth = depth.astype(np.float32)
+    # exactly the same camera: the input itself (the shortcut)
+    np.testing.assert_array_equal(register_depth(depth, DEPTH_CAM, DEPTH_CAM, np.eye(4)), depth)
+    # a nanometre off: the rasteriser, which reproduces every pixel
+    T = np.eye(4)
+    T[0, 3] = 1e-9
+    np.testing.assert_allclose(register_depth(depth, DEPTH_CAM, DEPTH_CAM, T), depth, rtol=1e-6)
 
 
 def test_registration_matches_the_colour_cameras_view():
