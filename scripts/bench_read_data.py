@@ -2,9 +2,10 @@
 
     python scripts/bench_read_data.py OUT [--frames 20]
 
-OUT/folder (`sgtool synth` 320x240, converted), OUT/scene.sens, OUT/nerfstudio, OUT/redwood
-from those frames; OUT/k4a.mkv (MJPEG 1280x720 colour, 640x576 depth: the Azure Kinect's usual
-mode, so its frames differ) and OUT/k4a_folder (that recording converted, 1280x720).
+OUT/folder (`sgtool synth` 320x240, converted), OUT/scene.sens, OUT/nerfstudio and
+OUT/redwood from those frames; OUT/scene_2x.sens (colour at 640x480, so the depth is
+registered to it); OUT/k4a.mkv (MJPEG 1280x720 colour, 640x576 depth: the Azure Kinect's
+usual mode, so its frames differ) and OUT/k4a_folder (that recording converted, 1280x720).
 Uses the tests' writers (tests/data/recordings.py), run from the repository root.
 """
 
@@ -14,6 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -52,6 +54,12 @@ def main() -> None:
     ]
     K = seq.camera.K
     write_sens(out / "scene.sens", frames, K, K, color_compression=2)
+    # ScanNet-like: colour at twice the depth's size, so the depth is registered
+    big = [
+        (cv2.resize(r, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC), d, p) for r, d, p in frames
+    ]
+    K2 = seq.camera.resized(2 * seq.camera.width, 2 * seq.camera.height).K
+    write_sens(out / "scene_2x.sens", big, K2, K, color_compression=2)
     c = seq.camera
     cam = {"fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy, "w": c.width, "h": c.height}
     write_nerfstudio(out / "nerfstudio", frames, cam)
