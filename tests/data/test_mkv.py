@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-
 import cv2
 import numpy as np
 import pytest
@@ -131,12 +129,6 @@ def test_bad_mkv_files(tmp_path, sgtool_cli, one_line_error):
     junk.write_bytes(data[:200])
     code, _, err = sgtool_cli("info", junk, "--format", "mkv")
     one_line_error(code, err, str(junk))
-
-
-def test_without_pyav_the_error_names_the_extra(mkv, monkeypatch, sgtool_cli, one_line_error):
-    monkeypatch.setitem(sys.modules, "av", None)
-    code, _, err = sgtool_cli("info", mkv[0])
-    one_line_error(code, err, str(mkv[0]), "pip install 'sgtool[mkv]'")
 
 
 def test_real_azure_kinect_sample_registers():

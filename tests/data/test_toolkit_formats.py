@@ -19,6 +19,20 @@ def _frames(n=3, w=32, h=24):
     return [(rgb, depth, c2w) for rgb, depth, _, c2w in fake_frames(n, w, h)]
 
 
+# ---------------------------------------------------------------- .mkv without PyAV
+
+
+def test_mkv_without_pyav_names_the_extra(tmp_path, monkeypatch, sgtool_cli, one_line_error):
+    import sys
+
+    # an EBML header of DocType "matroska" is enough to be detected as .mkv
+    path = tmp_path / "rec.mkv"
+    path.write_bytes(b"\x1a\x45\xdf\xa3\x9f\x42\x82\x88matroska" + bytes(64))
+    monkeypatch.setitem(sys.modules, "av", None)
+    code, _, err = sgtool_cli("info", path)
+    one_line_error(code, err, str(path), "pip install 'sgtool[mkv]'")
+
+
 # ---------------------------------------------------------------- ScanNet .sens
 
 
