@@ -155,3 +155,10 @@ def test_redwood_bad_trajectory(tmp_path, sgtool_cli, one_line_error):
     log.write_text("0 0 7\n" + "\n".join(["1 0 0 0", "0 1 0 0", "0 0 1 0", "0 0 0 1"]) + "\n")
     code, _, err = sgtool_cli("info", root)
     one_line_error(code, err, str(log), "frame 7")
+
+
+def test_redwood_count_mismatch(tmp_path, sgtool_cli, one_line_error):
+    root = write_redwood(tmp_path / "rw", _frames(3), K)
+    (root / "scene-depth-clean" / "00002.png").unlink()
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, str(root), "3 colour images but 2 depth images")
