@@ -250,8 +250,10 @@ def register_depth(
     frag_idx, frag_z = [], []
     eps = 1e-9
     extent = np.maximum(bw, bh)
-    for g in np.unique(extent):
-        idx = np.flatnonzero(extent == g)
+    order = np.argsort(extent, kind="stable")
+    ends = np.cumsum(np.bincount(extent, minlength=1))
+    for g in np.flatnonzero(np.bincount(extent, minlength=1)):
+        idx = order[(ends[g - 1] if g else 0) : ends[g]]
         a1, b1, c1, a2, b2, c2 = (x[idx] for x in (A1, B1, C1, A2, B2, C2))
         az, bz, cz = Az[idx], Bz[idx], Cz[idx]
         U0, V0, bw_g, bh_g = u0[idx], v0[idx], bw[idx], bh[idx]
