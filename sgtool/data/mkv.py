@@ -80,11 +80,11 @@ def _vint(data: bytes, pos: int) -> tuple[int, int, bool]:
     return value, length, value == (1 << (7 * length)) - 1
 
 
-def check_complete(path: Path) -> None:
+def check_complete(path: Path) -> bool:
     """DataError when the Matroska segment is declared longer than the file (cut short).
 
-    A recording whose writer was killed declares an unknown size; its last frame is then
-    checked packet by packet instead.
+    Returns False when the segment's size is unknown (the recorder was stopped before it
+    finalised the file): the frames up to the cut are read, their packets checked one by one.
     """
     size = path.stat().st_size
     with open(path, "rb") as f:
@@ -103,6 +103,7 @@ def check_complete(path: Path) -> None:
             f"{path} is truncated: its header declares {end} bytes, the file has {size}; "
             "copy the recording again"
         )
+    return not unknown
 
 
 def _raw_camera(cal: dict, location: str, path: Path) -> dict:
@@ -346,7 +347,7 @@ def open_mkv(path: Path, *, register_depth: bool = True, **options) -> MkvSequen
         import av
     except ImportError:
         raise missing_extra(path, "Azure Kinect / Orbbec .mkv", "mkv", "av") from None
-    check_complete(path)
+    finished = check_complete(path)
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError) as exc:
@@ -446,6 +447,12 @@ def open_mkv(path: Path, *, register_depth: bool = True, **options) -> MkvSequen
             0,
             f"{drop_c} colour and {drop_d} depth frames have no partner within half a frame "
             "interval and were dropped",
+        )
+    if not finished:
+        seq.warnings.insert(
+            0,
+            "the recording was not finalised (its Matroska segment has no size: the recorder "
+            "was stopped or the file cut); frames up to the last complete one are read",
         )
     seq.warnings.insert(0, "no ground-truth poses (an Azure Kinect recording has none)")
     return seq

@@ -115,6 +115,21 @@ def test_bad_mkv_files(tmp_path, sgtool_cli, one_line_error):
     one_line_error(code, err, str(trunc))
     assert "truncated" in err
 
+    # a recorder killed mid-file: the segment size is "unknown"; the complete frames are read
+    # and info says the file was not finalised
+    from sgtool.data.mkv import _vint
+
+    raw = bytearray(data)
+    hsize, hlen, _ = _vint(raw, 4)
+    seg_at = 4 + hlen + hsize + 4
+    assert _vint(raw, seg_at)[1] == 8
+    raw[seg_at : seg_at + 8] = b"\x01" + b"\xff" * 7
+    killed = tmp_path / "killed.mkv"
+    killed.write_bytes(bytes(raw[: int(len(raw) * 0.95)]))
+    code, out, err = sgtool_cli("info", killed, "--check")
+    assert code == 0, err
+    assert "frames      1" in out and "not finalised" in out
+
     codec = write_k4a_mkv(tmp_path / "mpeg4.mkv", colors, depths, DEPTH, COLOR, _extrinsic(),
                           codec="mpeg4")  # fmt: skip
     code, _, err = sgtool_cli("info", codec)
