@@ -16,7 +16,9 @@ Conventions (every function here):
 
 * cameras are :class:`~sgtool.geometry.camera.Camera` intrinsics of the *raw* images, with
   OpenCV / Brown-Conrady distortion ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])`` (4, 5 or 8
-  coefficients; 8 is OpenCV's rational model that the Azure Kinect uses) or None;
+  coefficients; 8 is OpenCV's rational model that the Azure Kinect uses) or None. The model
+  maps ideal normalised coordinates to distorted ones (:func:`distort`); a model defined the
+  other way round (librealsense's "inverse Brown-Conrady") is not this one;
 * pixel (u, v) has its centre at (u, v) (OpenCV);
 * depth is z-depth in metres along the camera's optical axis, 0 = invalid;
 * ``depth_to_color`` is the [4, 4] rigid transform taking a point in depth-camera coordinates
