@@ -180,3 +180,28 @@ def test_real_azure_kinect_sample_maps(tmp_path, sgtool_cli):
     m = json.loads((run / "metrics.json").read_text())
     assert m["frames"] == 1 and m["resolution"] == [320, 180]
     assert m["psnr_db"] > 25
+
+
+def test_random_access_reads_the_same_packets(mkv):
+    path = mkv[0]
+    seq = open_sequence(path)
+    keys = [e.key for e in seq.entries]
+    in_order = [seq._packets(k) for k in keys]
+    for k in (1, 0, 1, 1, 0):
+        assert seq._packets(keys[k]) == in_order[k]
+    assert in_order[0] != in_order[1]
+
+
+def test_random_access_seeks_in_a_longer_recording(tmp_path):
+    # 4 s at 4 fps: reading out of order seeks (more than 2 s apart) or rescans
+    rng = np.random.default_rng(1)
+    n = 16
+    colors = [np.full((720, 1280, 3), 8 * k, np.uint8) for k in range(n)]
+    depths = [rng.integers(500, 4000, size=(288, 320)).astype(np.uint16) for _ in range(n)]
+    path = write_k4a_mkv(tmp_path / "long.mkv", colors, depths, DEPTH, COLOR, _extrinsic(), fps=4)
+    seq = open_sequence(path)
+    assert len(seq) == n
+    keys = [e.key for e in seq.entries]
+    for k in (15, 2, 13, 14, 0, 9):
+        _, dbytes = seq._packets(keys[k])
+        np.testing.assert_array_equal(np.frombuffer(dbytes, ">u2").reshape(288, 320), depths[k])
