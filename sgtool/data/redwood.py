@@ -4,7 +4,8 @@ Layout (the Redwood and augmented ICL-NUIM downloads, and Open3D's reconstructio
 
     SEQ/<colour folder>/*.jpg|png   colour: ``color/``, ``image/``, ``rgb/`` or ``*-color/``
     SEQ/<depth folder>/*.png        16-bit millimetres: ``depth/``, ``*-depth-clean/``,
-                                    ``*-depth/``
+                                    ``*-depth-simulated/`` (augmented ICL-NUIM's noisy
+                                    depth), ``*-depth/``
     SEQ/*.log (or *-traj.txt)       trajectory: per frame a line ``id id frame`` and 4 rows of a
                                     camera-to-world matrix (OpenCV axes)
     SEQ/camera_intrinsic.json       optional: Open3D's {"width", "height", "intrinsic_matrix":
@@ -31,15 +32,18 @@ FORMAT = "redwood"
 PRIMESENSE = Camera(640, 480, 525.0, 525.0, 319.5, 239.5)
 _COLOR_DIRS = ("color", "image", "rgb")
 _DEPTH_DIRS = ("depth",)
+_DEPTH_SUFFIXES = ("-depth-clean", "-depth-simulated", "-depth")
 
 
 def _find_dir(path: Path, names: tuple[str, ...], suffixes: tuple[str, ...]) -> Path | None:
     for n in names:
         if (path / n).is_dir():
             return path / n
-    for p in sorted(path.iterdir()):
-        if p.is_dir() and any(p.name.endswith(s) for s in suffixes):
-            return p
+    dirs = sorted(p for p in path.iterdir() if p.is_dir())
+    for suffix in suffixes:  # in order of preference (clean depth before simulated noise)
+        for p in dirs:
+            if p.name.endswith(suffix):
+                return p
     return None
 
 
@@ -54,7 +58,7 @@ def is_redwood(path: Path) -> bool:
         return False
     return (
         _find_dir(path, _COLOR_DIRS, ("-color",)) is not None
-        and _find_dir(path, _DEPTH_DIRS, ("-depth-clean", "-depth")) is not None
+        and _find_dir(path, _DEPTH_DIRS, _DEPTH_SUFFIXES) is not None
     )
 
 
@@ -88,7 +92,7 @@ def open_redwood(path: Path, **options) -> RedwoodSequence:
     path = Path(path)
     traj = _trajectory_file(path)
     cdir = _find_dir(path, _COLOR_DIRS, ("-color",))
-    ddir = _find_dir(path, _DEPTH_DIRS, ("-depth-clean", "-depth"))
+    ddir = _find_dir(path, _DEPTH_DIRS, _DEPTH_SUFFIXES)
     if traj is None or cdir is None or ddir is None:
         raise DataError(
             f"{path} lacks a trajectory (*.log), a colour folder or a depth folder "
