@@ -234,6 +234,7 @@ def register_depth(
     area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
     ok = (u1 - u0 < max_triangle_px) & (v1 - v0 < max_triangle_px) & (np.abs(area) > 1e-12)
     ok &= (u1 >= 0) & (v1 >= 0) & (u0 < Wc) & (v0 < Hc)
+    ok &= (u1 >= u0) & (v1 >= v0)  # else no pixel centre in the box (a coarser colour grid)
     keep = np.flatnonzero(ok)
     x0, x1, x2, y0, y1, y2, area = (a[keep] for a in (x0, x1, x2, y0, y1, y2, area))
     tw = tw[keep]

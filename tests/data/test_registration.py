@@ -141,6 +141,25 @@ def test_registration_matches_the_colour_cameras_view():
     assert holes.sum() < 0.2 * outline.sum()
 
 
+@pytest.mark.parametrize("scale", [0.5, 0.3])
+def test_registration_into_a_coarser_colour_camera(scale):
+    # most triangles hold no colour pixel centre; every colour pixel still gets the surface
+    T = _extrinsic()
+    color = COLOR_CAM.scaled(scale)
+    depth_d, _ = _raycast(DEPTH_CAM, np.eye(4))
+    truth, rect = _raycast(color, T)
+    out = register_depth(depth_d.astype(np.float32), DEPTH_CAM, color, T)
+    same = cv2.erode(rect.astype(np.uint8), np.ones((3, 3))) == cv2.dilate(
+        rect.astype(np.uint8), np.ones((3, 3))
+    )
+    seen = same & (out > 0)
+    assert seen.sum() > 0.6 * out.size
+    # (away from holes, where a pixel may be filled by the nearest depth pixel's splat)
+    inner = seen & ~cv2.dilate((out == 0).astype(np.uint8), np.ones((3, 3))).astype(bool)
+    assert inner.sum() > 0.5 * out.size
+    assert np.abs(out[inner] - truth[inner]).max() < 1e-4
+
+
 def test_rectangle_outline_is_placed_to_a_pixel():
     T = _extrinsic()
     depth_d, _ = _raycast(DEPTH_CAM, np.eye(4))
