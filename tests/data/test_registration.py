@@ -221,3 +221,12 @@ def test_bad_shapes_name_the_problem():
             Camera(20, 10, 5, 5, 10, 5, (0.1, 0.2, 0.3)),
             np.eye(4),
         )
+
+
+@pytest.mark.parametrize("value", [0.0, np.nan, -1.0])
+def test_no_valid_depth_registers_to_nothing(value):
+    T = _extrinsic()
+    depth = np.full((120, 160), value, np.float32)
+    assert not register_depth(depth, DEPTH_CAM, COLOR_CAM, T).any()
+    rgb, d = color_to_depth(np.ones((150, 200, 3), np.float32), depth, DEPTH_CAM, COLOR_CAM, T)
+    assert not rgb.any() and not d.any()
