@@ -19,7 +19,29 @@ FORMATS: dict[str, str] = {
     "tum": "TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt)",
     "scannet": "ScanNet exported frames (color/, depth/, pose/, intrinsic/, label-filt/)",
     "folder": "generic folder (rgb/, depth/, optional labels/ and poses.txt, camera.json)",
+    "rosbag": "ROS 1 .bag or ROS 2 bag (sqlite3 / MCAP): Image / CompressedImage + CameraInfo "
+    "topics (extra .[ros])",
+    "realsense": "Intel RealSense .bag (librealsense's recorder layout; extra .[ros])",
+    "record3d": "Record3D .r3d (iPhone / iPad LiDAR; extra .[phone])",
+    "stray": "Stray Scanner folder (rgb.mp4, depth/, odometry.csv, camera_matrix.csv)",
 }
+
+#: formats whose recording is one file (the others are folders; a ROS 2 bag may be either)
+FILE_FORMATS = ("rosbag", "realsense", "record3d")
+
+#: reader options of the recording formats (``data.*`` keys); other formats ignore them
+READER_OPTIONS = ("rgb_topic", "depth_topic", "max_time_diff_ms")
+_READER_FORMATS = {
+    "rosbag": READER_OPTIONS,
+    "realsense": ("max_time_diff_ms",),
+    "tum": ("max_time_diff_ms",),
+}
+
+
+def reader_options(data_config) -> dict:
+    """The reader options (:data:`READER_OPTIONS`) of a ``data`` config section (any object
+    with those attributes; missing ones are left out)."""
+    return {k: getattr(data_config, k) for k in READER_OPTIONS if hasattr(data_config, k)}
 
 
 def open_sequence(
@@ -32,17 +54,24 @@ def open_sequence(
     downscale: float = 1.0,
     crop: int = 0,
     camera: str | None = None,
+    rgb_topic: str | None = None,
+    depth_topic: str | None = None,
+    max_time_diff_ms: float | None = None,
 ) -> Sequence:
     """Open an RGB-D sequence of any known format.
 
     Args:
-        path: the dataset folder.
+        path: the dataset folder, or a recording file (.bag, .mcap, .r3d).
         format: one of ``FORMATS``; None auto-detects (:func:`sgtool.data.detect.detect_format`).
         start, stop, stride: frame range, ``frames[start:stop:stride]`` of the raw sequence.
         downscale: image resize factor (0.5 halves each side; intrinsics scaled to match).
         crop: pixels removed from every border (after resizing).
         camera: TUM intrinsics preset ("freiburg1", "freiburg2", "freiburg3", "ros"); None picks
             it from the folder name. Only the TUM format uses it.
+        rgb_topic, depth_topic: the colour / depth topics of a ROS bag (None or "": the only
+            one); other formats ignore them.
+        max_time_diff_ms: the largest colour-depth time gap of a frame (ROS and RealSense
+            bags, TUM; default 20 ms); other formats ignore it.
 
     Returns:
         a :class:`Sequence` whose frames have rgb [H, W, 3] float32, depth_m [H, W] float32
@@ -58,17 +87,23 @@ def open_sequence(
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path} does not exist; give the path of a dataset folder")
-    if not path.is_dir():
-        raise DataError(f"{path} is not a folder; give the path of a dataset folder")
     if format is None:
         format = detect_format(path)
     elif format not in FORMATS:
         raise ConfigError(f"unknown format {format!r}; use one of {', '.join(FORMATS)}")
+    if path.is_file() and format not in FILE_FORMATS:
+        raise DataError(f"{path} is not a folder; the {format} format is a dataset folder")
     options = dict(start=start, stop=stop, stride=stride, downscale=downscale, crop=crop)
     if format == "tum":
         options["camera"] = camera
     elif camera is not None:
         raise ConfigError(f"--camera applies to the TUM format only, not {format!r}")
+    given = dict(rgb_topic=rgb_topic, depth_topic=depth_topic, max_time_diff_ms=max_time_diff_ms)
+    for key in _READER_FORMATS.get(format, ()):
+        if given[key] not in (None, ""):
+            options[key] = given[key]
+    if format == "tum" and "max_time_diff_ms" in options:
+        options["max_gap"] = float(options.pop("max_time_diff_ms")) / 1000.0
     return opener(format)(path, **options)
 
 
@@ -80,4 +115,5 @@ __all__ = [
     "Frame",
     "Sequence",
     "open_sequence",
+    "reader_options",
 ]

@@ -199,8 +199,10 @@ class FileSequence(Sequence):
             f"camera) are {raw.width}x{raw.height}; resize or replace it"
         )
 
-    def load(self, i: int) -> Frame:
-        e = self.entries[i]
+    def read_raw(self, e: FrameFiles) -> tuple[np.ndarray, np.ndarray]:
+        """The raw colour [H, W, 3] float32 in [0, 1] and depth [H, W] float32 metres of one
+        entry, at the raw camera's resolution (a recording format overrides this to decode
+        its frames from the container instead of image files)."""
         raw = self.raw_camera
         depth = read_depth(e.depth, self.depth_scale)
         if depth.shape != (raw.height, raw.width):
@@ -212,6 +214,11 @@ class FileSequence(Sequence):
         if rgb.shape[:2] != depth.shape:
             self._check_size(e.rgb, "colour", rgb.shape[:2])
             rgb = area_resize(rgb, raw.width, raw.height)
+        return rgb, depth
+
+    def load(self, i: int) -> Frame:
+        e = self.entries[i]
+        rgb, depth = self.read_raw(e)
         labels = None if e.labels is None else self._read_labels(e.labels, depth.shape)
         eval_labels = (
             None if e.eval_labels is None else self._read_labels(e.eval_labels, depth.shape)

@@ -11,6 +11,10 @@ from sgtool.errors import DataError
 
 #: format -> (module, opener function name), in detection order (most specific first).
 _OPENERS = {
+    "realsense": ("sgtool.data.realsense", "open_realsense", "is_realsense"),
+    "rosbag": ("sgtool.data.rosbag", "open_rosbag", "is_rosbag"),
+    "record3d": ("sgtool.data.record3d", "open_record3d", "is_record3d"),
+    "stray": ("sgtool.data.stray", "open_stray", "is_stray"),
     "folder": ("sgtool.data.folder", "open_folder", "is_folder"),
     "tum": ("sgtool.data.tum", "open_tum", "is_tum"),
     "scannet": ("sgtool.data.scannet", "open_scannet", "is_scannet"),
@@ -29,11 +33,16 @@ def opener(format: str) -> Callable[..., Sequence]:  # noqa: A002
 
 
 def detect_format(path: Path) -> str:
-    """Name of the format of the folder ``path``; DataError when none matches."""
+    """Name of the format of the folder or recording file ``path``; DataError when none matches."""
     path = Path(path)
     for name, (module, _, test) in _OPENERS.items():
         if getattr(importlib.import_module(module), test)(path):
             return name
+    if path.is_file():
+        raise DataError(
+            f"{path} is not a recording of any known format (ROS / RealSense .bag, ROS 2 "
+            ".mcap, Record3D .r3d); see docs/data.md or pass --format"
+        )
     raise DataError(
         f"{path} is not a dataset folder of any known format ({', '.join(_OPENERS)}); "
         "see docs/formats/ or pass --format"

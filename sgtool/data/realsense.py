@@ -1,0 +1,180 @@
+"""Intel RealSense ``.bag`` recordings (librealsense's recorder layout), read with ``rosbags``
+(extra ``.[ros]``; no librealsense needed).
+
+Layout (a ROS 1 bag)::
+
+    /device_0/sensor_N/Depth_0/image/data         sensor_msgs/Image, mono16 / 16UC1
+    /device_0/sensor_N/Depth_0/info/camera_info   the depth camera's intrinsics
+    /device_0/sensor_N/option/Depth_Units/value   std_msgs/Float32, metres per depth value
+    /device_0/sensor_M/Color_0/image/data         sensor_msgs/Image, rgb8 / bgr8 / ...
+    /device_0/sensor_M/Color_0/info/camera_info   the colour camera's intrinsics
+    /device_0/sensor_K/<Stream>_0/tf/0            geometry_msgs/Transform: that stream's frame
+                                                  -> the reference stream's frame (extrinsics)
+
+Frames are colour images with a depth image within ``data.max_time_diff_ms`` (header stamps).
+Depth already aligned to colour (same intrinsics, identity extrinsics) is used as it is;
+otherwise it is reprojected into the colour camera (:mod:`sgtool.data.registration`).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from sgtool.data.bag_source import ROS1_MAGIC, BagSource, magic
+from sgtool.data.recording import MAX_TIME_DIFF_MS, RecordedFrame
+from sgtool.data.ros_image import camera_from_info, decode_colour, decode_depth
+from sgtool.data.rosbag import RosbagSequence, frame_entries
+from sgtool.data.tum import quat_to_matrix
+from sgtool.errors import DataError
+from sgtool.geometry.camera import Camera
+
+FORMAT = "realsense"
+_STREAM_RE = re.compile(r"^(/device_0/sensor_\d+)/(Depth|Color)_0/image/data$")
+DEFAULT_UNITS_M = 0.001
+
+
+def _streams(topics) -> dict[str, str]:
+    """ "Depth" / "Color" -> image topic."""
+    out: dict[str, str] = {}
+    for t in topics:
+        m = _STREAM_RE.match(t)
+        if m:
+            out.setdefault(m.group(2), t)
+    return out
+
+
+def is_realsense(path: Path) -> bool:
+    path = Path(path)
+    if not (path.is_file() and magic(path).startswith(ROS1_MAGIC)):
+        return False
+    try:
+        bag = BagSource(path)
+    except DataError:
+        return False
+    try:
+        return "Depth" in _streams(bag.topics)
+    finally:
+        bag.close()
+
+
+def stream_root(image_topic: str) -> str:
+    """``/device_0/sensor_0/Depth_0/image/data`` -> ``/device_0/sensor_0/Depth_0``."""
+    return image_topic.rsplit("/image/data", 1)[0]
+
+
+def _extrinsic(bag: BagSource, root: str) -> np.ndarray:
+    """The stream -> reference transform [4, 4] of ``root`` (identity when not recorded)."""
+    topic = f"{root}/tf/0"
+    if topic not in bag.topics:
+        return np.eye(4)
+    tf = bag.first(topic)
+    t = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+    q = np.array([tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])
+    return quat_to_matrix(t, q)
+
+
+def _camera(bag: BagSource, root: str) -> Camera:
+    topic = f"{root}/info/camera_info"
+    msg = bag.first(topic) if topic in bag.topics else None
+    if msg is None:
+        raise DataError(
+            f"{bag.path}: stream {root} has no CameraInfo ({topic}); the recording is "
+            "incomplete: re-record it with the RealSense Viewer or rs-record"
+        )
+    return camera_from_info(msg, f"{bag.path}:{topic}")
+
+
+def depth_units(bag: BagSource, depth_root: str) -> float:
+    """Metres per stored depth value (``option/Depth_Units``; 1 mm when not recorded)."""
+    sensor = depth_root.rsplit("/", 1)[0]
+    topic = f"{sensor}/option/Depth_Units/value"
+    msg = bag.first(topic) if topic in bag.topics else None
+    # a float32 on the wire: 7 significant digits (0.001, not 0.0010000000475)
+    units = float(f"{float(msg.data):.7g}") if msg is not None else DEFAULT_UNITS_M
+    if not units > 0:
+        raise DataError(f"{bag.path}: {topic} is {units}; depth units must be > 0 metres")
+    return units
+
+
+def is_aligned(dcam: Camera, ccam: Camera, depth_to_color: np.ndarray) -> bool:
+    same_size = (dcam.width, dcam.height) == (ccam.width, ccam.height)
+    return (
+        same_size
+        and np.allclose(dcam.K, ccam.K, rtol=1e-4, atol=1e-6)
+        and (dcam.distortion or None) == (ccam.distortion or None)
+        and np.allclose(depth_to_color, np.eye(4), atol=1e-6)
+    )
+
+
+class RealSenseSequence(RosbagSequence):
+    format_name = FORMAT
+
+    def __init__(self, *args, depth_camera=None, depth_to_color=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.depth_camera = depth_camera
+        self.depth_to_color = depth_to_color  # None: depth already aligned to colour
+
+    @property
+    def registered(self) -> bool:
+        return self.depth_to_color is not None
+
+    def decode(self, e: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
+        rgb = decode_colour(self.bag.topics[e.rgb_ref.topic], self.bag.read(e.rgb_ref), e.rgb)
+        msg = self.bag.read(e.depth_ref)
+        depth = decode_depth(self.bag.topics[e.depth_ref.topic], msg, e.depth, self.units_m)
+        if self.depth_to_color is not None:
+            from sgtool.data.registration import register_depth
+
+            depth = register_depth(depth, self.depth_camera, self.raw_camera, self.depth_to_color)
+        return rgb, depth
+
+
+def open_realsense(
+    path: Path, *, max_time_diff_ms: float | None = None, **options
+) -> RealSenseSequence:
+    """Open a RealSense ``.bag``; ``options`` as :func:`sgtool.data.open_sequence`."""
+    path = Path(path)
+    max_time_diff_ms = MAX_TIME_DIFF_MS if max_time_diff_ms is None else float(max_time_diff_ms)
+    bag = BagSource(path)
+    streams = _streams(bag.topics)
+    for name in ("Depth", "Color"):
+        if name not in streams:
+            raise DataError(
+                f"{path} has no {name} stream (/device_0/sensor_N/{name}_0/image/data); "
+                "record depth and colour together"
+            )
+    d_root, c_root = stream_root(streams["Depth"]), stream_root(streams["Color"])
+    dcam, ccam = _camera(bag, d_root), _camera(bag, c_root)
+    units = depth_units(bag, d_root)
+    # each tf/0 maps its stream into the reference stream: depth -> ref -> colour
+    depth_to_color = np.linalg.inv(_extrinsic(bag, c_root)) @ _extrinsic(bag, d_root)
+    warnings: list[str] = []
+    if is_aligned(dcam, ccam, depth_to_color):
+        depth_to_color = None
+    else:
+        try:
+            import sgtool.data.registration  # noqa: F401
+        except ImportError:
+            raise DataError(
+                f"{path}: its depth is not aligned to colour and this sgtool has no depth "
+                "registration; record with depth aligned to colour"
+            ) from None
+        warnings.append("depth reprojected into the colour camera (unaligned streams)")
+    entries, dropped, _ = frame_entries(bag, streams["Color"], streams["Depth"], max_time_diff_ms)
+    if dropped:
+        warnings.append(
+            f"{dropped} colour frames have no depth frame within {max_time_diff_ms:g} ms and "
+            "are skipped"
+        )
+    warnings.append("a RealSense recording holds no ground-truth poses")
+    seq = RealSenseSequence(
+        path, ccam, entries, 1.0 / units, bag=bag, units_m=units,
+        depth_camera=dcam, depth_to_color=depth_to_color, **options,
+    )  # fmt: skip
+    seq.rgb_topic, seq.depth_topic = streams["Color"], streams["Depth"]
+    seq.dropped_frames = dropped
+    seq.warnings = warnings + seq.warnings
+    return seq
