@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH_SPEC)"
-	$(BIN)/pip install -q -e ".[test,ray,viz]"
+	$(BIN)/pip install -q -e ".[test,ray,viz,ros,phone]"
 	$(BIN)/python -m sgtool.render.native --build || echo "warning: native renderer not built; the torch reference backend will be used"
 	touch $@
 

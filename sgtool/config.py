@@ -76,6 +76,9 @@ class DataConfig:
     stride: int = 1  # use every stride-th source frame
     max_frames: int = 0  # 0 = all frames
     depth_max_m: float = 0.0  # depths beyond this are treated as invalid (0 = no limit)
+    rgb_topic: str = ""  # ROS bags: the colour image topic ("" = the only one)
+    depth_topic: str = ""  # ROS bags: the depth image topic ("" = the only one)
+    max_time_diff_ms: float = 20.0  # recordings / TUM: largest colour-depth gap of a frame
 
 
 @dataclass
@@ -460,6 +463,7 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.data.crop >= 0, "data.crop must be >= 0"),
         (cfg.data.stride >= 1, "data.stride must be >= 1"),
         (cfg.data.max_frames >= 0, "data.max_frames must be >= 0 (0 = all)"),
+        (cfg.data.max_time_diff_ms > 0, "data.max_time_diff_ms must be > 0"),
         (cfg.render.backend in backends, f"render.backend must be one of {', '.join(backends)}"),
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
         (cfg.tracking.no_velocity_passes >= 1, "tracking.no_velocity_passes must be >= 1"),

@@ -97,10 +97,10 @@ def run_config(spec: JobSpec):
 def expected_frames(seq_path: Path, cfg) -> int:
     """How many frames `sgtool slam` processes of ``seq_path`` under ``cfg`` (as the pipeline
     selects them: ``range(start, len, stride)``, at most ``max_frames``)."""
-    from sgtool.data import open_sequence
+    from sgtool.data import open_sequence, reader_options
 
     d = cfg.data
-    n = len(range(d.start, len(open_sequence(seq_path)), d.stride))
+    n = len(range(d.start, len(open_sequence(seq_path, **reader_options(d))), d.stride))
     return min(n, d.max_frames) if d.max_frames else n
 
 

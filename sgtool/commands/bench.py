@@ -258,7 +258,9 @@ def bench_slam_cmd(
         recipe = default_recipe(seq, format_)
     cfg = build_config(recipe, list(set_ or []), max_frames=max_frames)
     resolve_device(cfg.device)
-    sequence = open_sequence(seq, format_)
+    from sgtool.data import reader_options
+
+    sequence = open_sequence(seq, format_, **reader_options(cfg.data))
     if not sequence.has_poses:
         raise ConfigError(f"{seq} has no ground-truth poses; bench slam needs them for the ATE")
     rows = bench_slam(cfg, sequence, list(peer or []))

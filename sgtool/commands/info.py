@@ -55,12 +55,37 @@ def describe(seq, samples: int = 5) -> dict:
             "sampled_frames": idx,
         },
         "gt_poses": bool(seq.has_poses),
+        "gt_poses_source": getattr(seq, "pose_source", None) if seq.has_poses else None,
         "frames_with_pose": n_poses,
+        "dropped_frames": getattr(seq, "dropped_frames", None),
+        "topics": (
+            {"rgb": seq.rgb_topic, "depth": seq.depth_topic}
+            if getattr(seq, "rgb_topic", None)
+            else None
+        ),
         "labels": bool(seq.has_labels),
         "mesh": str(seq.mesh_path) if seq.mesh_path else None,
         "classes": seq.class_names,
         "warnings": list(seq.warnings),
     }
+
+
+def reader_overrides(overrides: list[str]) -> dict:
+    """The reader options (``data.rgb_topic`` ...) of ``--set key=value`` overrides."""
+    from sgtool.config import SlamConfig, apply_override
+    from sgtool.data import READER_OPTIONS, reader_options
+    from sgtool.errors import ConfigError
+
+    cfg = SlamConfig()
+    for ov in overrides:
+        key = ov.split("=", 1)[0].strip()
+        if key.removeprefix("data.") not in READER_OPTIONS or not key.startswith("data."):
+            raise ConfigError(
+                f"--set {key}: info takes only the reader keys "
+                f"{', '.join('data.' + k for k in READER_OPTIONS)}"
+            )
+        apply_override(cfg, ov)
+    return reader_options(cfg.data)
 
 
 def check_frames(seq, progress=None) -> int:
@@ -87,10 +112,16 @@ def check_frames(seq, progress=None) -> int:
 
 
 def info(
-    seq_path: Annotated[Path, typer.Argument(metavar="SEQ", help="Dataset folder.")],
+    seq_path: Annotated[
+        Path, typer.Argument(metavar="SEQ", help="Dataset folder or recording (.bag, .r3d, ...).")
+    ],
     format: Annotated[  # noqa: A002
         str | None,
-        typer.Option("--format", help="replica, replica_semnerf, tum, scannet or folder."),
+        typer.Option(
+            "--format",
+            help="replica, replica_semnerf, tum, scannet, folder, rosbag, realsense, record3d "
+            "or stray.",
+        ),
     ] = None,
     camera: Annotated[
         str | None,
@@ -103,11 +134,19 @@ def info(
             "--check", help="Read every frame (not only 5 samples) and report unreadable ones."
         ),
     ] = False,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="A data.* reader key, e.g. --set data.rgb_topic=/camera/rgb/image_color "
+            "(repeatable; data.rgb_topic, data.depth_topic, data.max_time_diff_ms).",
+        ),
+    ] = None,
 ) -> None:
     """Describe a sequence: format, frames, resolution, intrinsics, depth range, ground truth."""
     from sgtool.data import open_sequence
 
-    seq = open_sequence(seq_path, format, camera=camera)
+    seq = open_sequence(seq_path, format, camera=camera, **reader_overrides(set_ or []))
     d = describe(seq)
     if check:
         from rich.progress import Progress
@@ -143,10 +182,20 @@ def info(
     else:
         lines.append("depth       no valid depth in the sampled frames")
     poses = yes(d["gt_poses"])
+    if d["gt_poses"] and d["gt_poses_source"]:
+        poses = d["gt_poses_source"]
+        if poses == "device":
+            poses += " (the recording device's own tracking, not SLAM's)"
     if d["gt_poses"] and d["frames_with_pose"] is not None and d["frames_with_pose"] < d["frames"]:
         poses += f" ({d['frames_with_pose']} of {d['frames']} frames)"
     lines += [
         f"gt poses    {poses}",
+        *([f"topics      {d['topics']['rgb']}  {d['topics']['depth']}"] if d["topics"] else []),
+        *(
+            [f"dropped     {d['dropped_frames']} colour frames without a depth partner"]
+            if d["dropped_frames"]
+            else []
+        ),
         f"labels      {yes(d['labels'])}",
         f"mesh        {d['mesh'] or 'no'}",
     ]

@@ -138,7 +138,8 @@ def open_record3d(path: Path, **options) -> Record3dSequence:
     if not ids:
         raise _not_record3d(path, "no rgbd/N.depth frames")
     # K is the colour camera's; the frames are at the depth resolution
-    camera = Camera(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2]).resized(dw, dh)
+    fx, fy, cx, cy = (float(K[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+    camera = Camera(w, h, fx, fy, cx, cy).resized(dw, dh)
     poses = meta.get("poses") or []
     stamps = meta.get("frameTimestamps") or []
     warnings = []

@@ -87,11 +87,15 @@ def decode_depth(msgtype: str, msg, where: str, units_m: float = 0.001) -> np.nd
             "or 32FC1 (metres)"
         )
     px = _pixels(msg, where)[..., 0]
-    if px.dtype == np.float32:
-        depth = px.astype(np.float32)
-    else:
-        depth = px.astype(np.float32) * np.float32(units_m)
+    depth = px.astype(np.float32) if px.dtype == np.float32 else to_metres(px, units_m)
     return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
+def to_metres(values: np.ndarray, units_m: float) -> np.ndarray:
+    """Stored 16-bit depth -> float32 metres, as :func:`sgtool.data.io.read_depth` computes it
+    (a division by the values per metre, so a bag and a folder of the same depth agree
+    bit for bit)."""
+    return values.astype(np.float32) / np.float32(1.0 / units_m)
 
 
 def _decode_compressed_depth(msg, where: str, units_m: float) -> np.ndarray:
@@ -106,7 +110,7 @@ def _decode_compressed_depth(msg, where: str, units_m: float) -> np.ndarray:
                 f"{where}: compressed depth format {fmt!r} is not supported; record the "
                 "compressedDepth transport (PNG) or raw 16UC1 / 32FC1 images"
             )
-        return img.astype(np.float32) * np.float32(units_m)
+        return to_metres(img, units_m)
     if "rvl" in low:
         raise DataError(
             f"{where}: compressedDepth encoding {fmt!r} (RVL) is not supported; record it with "
@@ -127,7 +131,7 @@ def _decode_compressed_depth(msg, where: str, units_m: float) -> np.ndarray:
     if img is None or img.dtype != np.uint16 or img.ndim != 2:
         raise DataError(f"{where}: cannot decode the compressedDepth PNG ({fmt!r})")
     if depth_type == "16UC1":
-        return img.astype(np.float32) * np.float32(units_m)
+        return to_metres(img, units_m)
     if quant_a == 0.0:
         raise DataError(f"{where}: 32FC1 compressedDepth without its quantisation header")
     q = img.astype(np.float32)
@@ -154,4 +158,5 @@ def camera_from_info(msg, where: str) -> Camera:
             f"{where}: distortion model {model!r} is not supported; plumb_bob (Brown Conrady) "
             "and rational_polynomial are"
         )
-    return Camera(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5], dist)
+    fx, fy, cx, cy = (float(k[i]) for i in (0, 4, 2, 5))
+    return Camera(int(msg.width), int(msg.height), fx, fy, cx, cy, dist)

@@ -137,7 +137,8 @@ def open_stray(path: Path, **options) -> StraySequence:
     w, h, fps = _video_size(path / "rgb.mp4")
     d0 = read_depth(depths[0], DEPTH_SCALE)
     dh, dw = d0.shape
-    camera = Camera(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2]).resized(dw, dh)
+    fx, fy, cx, cy = (float(K[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+    camera = Camera(w, h, fx, fy, cx, cy).resized(dw, dh)
     odo_file = path / "odometry.csv"
     odo = read_odometry(odo_file) if odo_file.is_file() else {}
     warnings = [] if odo else ["no odometry.csv; the sequence has no ground-truth poses"]

@@ -167,10 +167,16 @@ def write_rosbag(
     camera_info: bool = True,
     poses_topic: str | None = "/camera/pose",
     depth_offset_s: float = 0.0,
+    depth_format: str | None = None,
+    skip_depth: tuple[int, ...] = (),
+    extra_rgb_topics: tuple[str, ...] = (),
 ) -> Path:
     """A bag (``storage`` "ros1", "sqlite3" or "mcap") with colour, depth, camera info and
     (when ``frames.c2w``) PoseStamped topics. ``depth_encoding``: 16UC1 (mm) or 32FC1 (m);
-    ``compressed``: colour as PNG CompressedImage, depth as compressedDepth."""
+    ``compressed``: colour as PNG CompressedImage, depth as compressedDepth (``depth_format``
+    overrides its format string); ``depth_offset_s`` shifts the depth stamps; frames in
+    ``skip_depth`` have no depth message; ``extra_rgb_topics`` get a copy of the colour (as a
+    CompressedImage when the name ends in ``/compressed``)."""
     ros = _Ros(storage == "ros1")
     path = Path(path)
     if storage == "ros1":
@@ -193,6 +199,11 @@ def write_rosbag(
         if camera_info:
             info = rgb_topic.rsplit("/", 1)[0] + "/camera_info"
             conn["info"] = w.add_connection(info, "sensor_msgs/msg/CameraInfo", typestore=ros.ts)
+        for topic in extra_rgb_topics:
+            typ = "sensor_msgs/msg/" + (
+                "CompressedImage" if topic.endswith("/compressed") else "Image"
+            )
+            conn[topic] = w.add_connection(topic, typ, typestore=ros.ts)
         if frames.c2w and poses_topic:
             conn["pose"] = w.add_connection(
                 poses_topic, "geometry_msgs/msg/PoseStamped", typestore=ros.ts
@@ -208,15 +219,22 @@ def write_rosbag(
                     payload = compressed_depth_32f(depth.astype(np.float32) / 1000.0)
                 else:
                     payload = compressed_depth(depth)
-                depth_msg = ros.compressed(
-                    t + depth_offset_s, payload, f"{depth_encoding}; compressedDepth png"
-                )
+                fmt = depth_format or f"{depth_encoding}; compressedDepth png"
+                depth_msg = ros.compressed(t + depth_offset_s, payload, fmt)
             else:
                 rgb_msg = ros.image(t, rgb, "rgb8")
                 d = depth if depth_encoding != "32FC1" else depth.astype(np.float32) / 1000.0
                 depth_msg = ros.image(t + depth_offset_s, d, depth_encoding)
             w.write(conn["rgb"], t_ns, ros.serialize(rgb_msg))
-            w.write(conn["depth"], t_ns + 1000, ros.serialize(depth_msg))
+            if i not in skip_depth:
+                w.write(conn["depth"], t_ns + 1000, ros.serialize(depth_msg))
+            for topic in extra_rgb_topics:
+                if topic.endswith("/compressed"):
+                    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                    msg = ros.compressed(t, jpg.tobytes(), "rgb8; jpeg compressed bgr8")
+                else:
+                    msg = ros.image(t, rgb, "rgb8")
+                w.write(conn[topic], t_ns + 500, ros.serialize(msg))
             if "info" in conn:
                 w.write(conn["info"], t_ns + 2000, ros.serialize(ros.camera_info(t, frames.camera)))
             if "pose" in conn:

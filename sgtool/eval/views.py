@@ -116,7 +116,7 @@ def open_run_sequence(run: Run, seq: str | Path | None = None, fmt: str | None =
         raw frame, no start/stride) and ``source_indices[i]``, its frame of the run's processed
         frame i.
     """
-    from sgtool.data import open_sequence
+    from sgtool.data import open_sequence, reader_options
 
     recorded = run.sequence.get("path")
     path = Path(seq) if seq is not None else (Path(recorded) if recorded else None)
@@ -131,7 +131,9 @@ def open_run_sequence(run: Run, seq: str | Path | None = None, fmt: str | None =
     fmt = fmt or run.sequence.get("format") or None
     dc = data_config(run)
     # all raw frames at the SLAM resolution: the run's source_indices select among them
-    sequence = open_sequence(path, format=fmt, downscale=dc.downscale, crop=dc.crop)
+    sequence = open_sequence(
+        path, format=fmt, downscale=dc.downscale, crop=dc.crop, **reader_options(dc)
+    )
     cam = sequence.camera
     if not cameras_match(cam, run.camera):
         raise DataError(

@@ -27,9 +27,9 @@ def sequence_options(cfg: DataConfig) -> dict[str, Any]:
 
 def open_slam_sequence(path: str | Path, fmt: str | None, cfg: DataConfig) -> Sequence:
     """Open ``path`` (format ``fmt``, None = detect) at the SLAM resolution and selection."""
-    from sgtool.data import open_sequence
+    from sgtool.data import open_sequence, reader_options
 
-    return open_sequence(path, fmt, **sequence_options(cfg))
+    return open_sequence(path, fmt, **sequence_options(cfg), **reader_options(cfg))
 
 
 def check_opened(sequence: Sequence, cfg: DataConfig) -> None:

@@ -85,7 +85,12 @@ def test_format_override_and_unknown(make_folder):
     assert open_sequence(root, format="folder").format_name == "folder"
     with pytest.raises(ConfigError, match="unknown format"):
         open_sequence(root, format="nope")
-    assert set(FORMATS) == {"replica", "replica_semnerf", "tum", "scannet", "folder"}
+    from sgtool.data.detect import _OPENERS
+
+    # every format has an opener, and the recordings are among them
+    assert set(FORMATS) == set(_OPENERS)
+    assert set(FORMATS) >= {"replica", "replica_semnerf", "tum", "scannet", "folder"}
+    assert set(FORMATS) >= {"rosbag", "realsense", "record3d", "stray"}
 
 
 def test_frame_range_and_stride(make_folder):
