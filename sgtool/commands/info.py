@@ -138,6 +138,7 @@ def info(
         list[str] | None,
         typer.Option(
             "--set",
+            metavar="KEY=VALUE",
             help="A data.* reader key, e.g. --set data.rgb_topic=/camera/rgb/image_color "
             "(repeatable; data.rgb_topic, data.depth_topic, data.max_time_diff_ms).",
         ),

@@ -178,7 +178,10 @@ def print_profile(metrics: dict[str, Any]) -> None:
 
 
 def slam(
-    seq: Annotated[Path, typer.Argument(help="RGB-D sequence folder (any supported format).")],
+    seq: Annotated[
+        Path,
+        typer.Argument(help="RGB-D sequence folder or recording (.bag, .mcap, .r3d; any format)."),
+    ],
     out: Annotated[
         Path | None,
         typer.Option(
