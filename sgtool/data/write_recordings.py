@@ -59,7 +59,7 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
 
 
 # ROS ---------------------------------------------------------------------------------------
-class _Ros:
+class RosMessages:
     """Message builders for one typestore (ROS 1 Noetic or ROS 2 Humble)."""
 
     def __init__(self, ros1: bool):
@@ -177,7 +177,7 @@ def write_rosbag(
     overrides its format string); ``depth_offset_s`` shifts the depth stamps; frames in
     ``skip_depth`` have no depth message; ``extra_rgb_topics`` get a copy of the colour (as a
     CompressedImage when the name ends in ``/compressed``)."""
-    ros = _Ros(storage == "ros1")
+    ros = RosMessages(storage == "ros1")
     path = Path(path)
     if storage == "ros1":
         from rosbags.rosbag1 import Writer
@@ -257,7 +257,7 @@ def write_realsense_bag(
     (``color_to_depth``: colour-camera -> depth-camera transform; identity = aligned)."""
     from rosbags.rosbag1 import Writer
 
-    ros = _Ros(True)
+    ros = RosMessages(True)
     dcam = depth_camera or frames.camera
     depth_frames = depth_frames if depth_frames is not None else frames.depth_mm
     c2d = np.eye(4) if color_to_depth is None else np.asarray(color_to_depth)

@@ -17,7 +17,10 @@ pytest.importorskip("rosbags")
 
 from sgtool.data import open_sequence  # noqa: E402
 from sgtool.data import write_recordings as wr  # noqa: E402
+from sgtool.data.rosbag import TUM_TOPICS  # noqa: E402
 from sgtool.data.tum import PRESETS  # noqa: E402
+
+TUM_RGB, TUM_DEPTH = TUM_TOPICS
 
 
 @pytest.fixture(scope="module")
@@ -252,10 +255,14 @@ def test_zip_that_is_not_record3d(tmp_path, sgtool_cli, one_line_error):
 
 def test_missing_extra_names_it(raw, tmp_path, sgtool_cli, one_line_error, monkeypatch):
     pytest.importorskip("lzfse")
-    path = wr.write_record3d(tmp_path / "scan.r3d", raw)
+    r3d = wr.write_record3d(tmp_path / "scan.r3d", raw)
+    bag = wr.write_rosbag(tmp_path / "rec.bag", raw)
     monkeypatch.setitem(sys.modules, "lzfse", None)  # import lzfse -> ImportError
-    code, _, err = sgtool_cli("info", path)
-    one_line_error(code, err, str(path), "pip install 'sgtool[phone]'")
+    monkeypatch.setitem(sys.modules, "rosbags", None)
+    code, _, err = sgtool_cli("info", r3d)
+    one_line_error(code, err, str(r3d), "pip install 'sgtool[phone]'")
+    code, _, err = sgtool_cli("info", bag, "--format", "rosbag")
+    one_line_error(code, err, str(bag), "pip install 'sgtool[ros]'")
 
 
 def test_unknown_file_is_an_error(tmp_path, sgtool_cli, one_line_error):
@@ -300,3 +307,38 @@ def test_slam_on_a_bag_matches_the_folder(raw, tmp_path, sgtool_cli):
     # the same uint8 colour and uint16 depth reach SLAM from both: the same trajectory
     assert ates[0] < 5.0
     assert ates[1] == pytest.approx(ates[0], rel=1e-6, abs=1e-6)
+
+
+@pytest.mark.data
+def test_tum_bag_reads_as_the_tum_folder(tmp_path, tum_fr1_xyz):
+    """A bag in TUM's own layout (rgb8 colour, 32FC1 depth on their topics, the real
+    unsynchronised stamps) of the first 8 frames of the real fr1/xyz reads back exactly as the
+    TUM folder reader reads the folder: same association, intrinsics, undistortion, pixels."""
+    from rosbags.rosbag1 import Writer
+
+    src = tum_fr1_xyz
+    folder = open_sequence(src, stop=8)
+    rows = {}
+    for name in ("rgb", "depth"):
+        lines = [ln.split() for ln in (src / f"{name}.txt").read_text().splitlines()]
+        rows[name] = [(float(t), src / f) for t, f in (ln for ln in lines if ln[0][0] != "#")][:10]
+    ros = wr.RosMessages(True)
+    path = tmp_path / "rgbd_dataset_freiburg1_xyz.bag"
+    with Writer(path) as w:
+        c_rgb = w.add_connection(TUM_RGB, "sensor_msgs/msg/Image", typestore=ros.ts)
+        c_depth = w.add_connection(TUM_DEPTH, "sensor_msgs/msg/Image", typestore=ros.ts)
+        for t, f in rows["rgb"]:
+            rgb = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
+            w.write(c_rgb, int(t * 1e9), ros.serialize(ros.image(t, rgb, "rgb8")))
+        for t, f in rows["depth"]:
+            d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.float32) / np.float32(5000)
+            d[d == 0] = np.nan  # the OpenNI driver's invalid depth
+            w.write(c_depth, int(t * 1e9), ros.serialize(ros.image(t, d, "32FC1")))
+    bag = open_sequence(path, stop=8)
+    assert bag.preset == folder.preset == "freiburg1"
+    assert bag.camera == folder.camera
+    assert [e.timestamp for e in bag.entries] == [e.timestamp for e in folder.entries]
+    for i in range(len(folder)):
+        a, b = folder[i], bag[i]
+        np.testing.assert_array_equal(b.rgb, a.rgb)
+        np.testing.assert_array_equal(b.depth_m, a.depth_m)
