@@ -90,7 +90,8 @@ def _camera(bag: BagSource, root: str) -> Camera:
 def depth_units(bag: BagSource, depth_root: str) -> float:
     """Metres per stored depth value (``option/Depth_Units``; 1 mm when not recorded)."""
     sensor = depth_root.rsplit("/", 1)[0]
-    topic = f"{sensor}/option/Depth_Units/value"
+    names = [f"{sensor}/option/{n}/value" for n in ("Depth_Units", "Depth Units")]
+    topic = next((t for t in names if t in bag.topics), names[0])
     msg = bag.first(topic) if topic in bag.topics else None
     # a float32 on the wire: 7 significant digits (0.001, not 0.0010000000475)
     units = float(f"{float(msg.data):.7g}") if msg is not None else DEFAULT_UNITS_M

@@ -81,9 +81,15 @@ def _describe(bag: BagSource, kinds: dict[str, str | None]) -> str:
 
 
 def choose_topic(
-    bag: BagSource, kinds: dict[str, str | None], kind: str, wanted: str, key: str
+    bag: BagSource,
+    kinds: dict[str, str | None],
+    kind: str,
+    wanted: str,
+    key: str,
+    usable=None,
 ) -> str:
-    """The colour (``kind="rgb"``) or depth topic: ``wanted`` if given, else the only one."""
+    """The colour (``kind="rgb"``) or depth topic: ``wanted`` if given, else the only one
+    (when several, the only one for which ``usable(topic)`` holds, if given)."""
     hint = "pick them with --set data.rgb_topic=TOPIC data.depth_topic=TOPIC"
     what = "colour" if kind == "rgb" else "depth"
     if wanted:
@@ -101,6 +107,8 @@ def choose_topic(
     found = [t for t, k in kinds.items() if k == kind]
     # a raw topic and its own compressed twin are one stream: take the raw one
     found = [t for t in found if t == base_topic(t) or base_topic(t) not in found]
+    if len(found) > 1 and usable is not None and sum(map(usable, found)) == 1:
+        return next(t for t in found if usable(t))
     if len(found) == 1:
         return found[0]
     if not found:
@@ -225,26 +233,31 @@ def open_rosbag(
     bag = BagSource(path)
     kinds = image_topics(bag)
     rgb_t = choose_topic(bag, kinds, "rgb", rgb_topic or "", "rgb_topic")
-    depth_t = choose_topic(bag, kinds, "depth", depth_topic or "", "depth_topic")
     warnings: list[str] = []
     preset = preset_from_path(path) if all(t in bag.topics for t in TUM_TOPICS) else None
-    if preset is not None:
-        camera = PRESETS[preset]
-    else:
-        camera = read_camera_info(bag, rgb_t)
-        d_info = info_topic(depth_t)
-        if bag.topics.get(d_info) == "sensor_msgs/msg/CameraInfo" and bag.counts.get(d_info):
-            dcam = camera_from_info(bag.first(d_info), f"{path}:{d_info}")
-            same = (dcam.width, dcam.height) == (camera.width, camera.height) and np.allclose(
-                dcam.K, camera.K, rtol=1e-3
-            )
-            if not same:
-                raise DataError(
-                    f"{path}: depth topic {depth_t} is not registered to colour topic {rgb_t} "
-                    f"(their CameraInfo differ); record the registered depth (e.g. "
-                    "aligned_depth_to_color / depth_registered) and pick it with "
-                    "--set data.depth_topic=TOPIC"
-                )
+    camera = PRESETS[preset] if preset is not None else read_camera_info(bag, rgb_t)
+
+    def registered(topic: str) -> bool:
+        """The depth topic's own CameraInfo (if any) is the colour camera's."""
+        d_info = info_topic(topic)
+        if bag.topics.get(d_info) != INFO_TYPE or not bag.counts.get(d_info):
+            return True
+        dcam = camera_from_info(bag.first(d_info), f"{path}:{d_info}")
+        return (dcam.width, dcam.height) == (camera.width, camera.height) and bool(
+            np.allclose(dcam.K, camera.K, rtol=1e-3)
+        )
+
+    # a driver's raw depth beside its colour-aligned depth: the aligned one is the only usable
+    # (TUM's bags: OpenNI default CameraInfo on both, so the check says nothing there)
+    usable = registered if preset is None else None
+    depth_t = choose_topic(bag, kinds, "depth", depth_topic or "", "depth_topic", usable=usable)
+    if preset is None and not registered(depth_t):
+        raise DataError(
+            f"{path}: depth topic {depth_t} is not registered to colour topic {rgb_t} "
+            f"(their CameraInfo differ); record the registered depth (e.g. "
+            "aligned_depth_to_color / depth_registered) and pick it with "
+            "--set data.depth_topic=TOPIC"
+        )
     entries, dropped, t_frames = frame_entries(bag, rgb_t, depth_t, max_time_diff_ms)
     if dropped:
         warnings.append(

@@ -170,13 +170,15 @@ def write_rosbag(
     depth_format: str | None = None,
     skip_depth: tuple[int, ...] = (),
     extra_rgb_topics: tuple[str, ...] = (),
+    unregistered_depth_topic: str | None = None,
 ) -> Path:
     """A bag (``storage`` "ros1", "sqlite3" or "mcap") with colour, depth, camera info and
     (when ``frames.c2w``) PoseStamped topics. ``depth_encoding``: 16UC1 (mm) or 32FC1 (m);
     ``compressed``: colour as PNG CompressedImage, depth as compressedDepth (``depth_format``
     overrides its format string); ``depth_offset_s`` shifts the depth stamps; frames in
     ``skip_depth`` have no depth message; ``extra_rgb_topics`` get a copy of the colour (as a
-    CompressedImage when the name ends in ``/compressed``)."""
+    CompressedImage when the name ends in ``/compressed``); ``unregistered_depth_topic`` gets
+    a copy of the depth with a sibling camera_info of another camera (a driver's raw depth)."""
     ros = RosMessages(storage == "ros1")
     path = Path(path)
     if storage == "ros1":
@@ -204,6 +206,12 @@ def write_rosbag(
                 "CompressedImage" if topic.endswith("/compressed") else "Image"
             )
             conn[topic] = w.add_connection(topic, typ, typestore=ros.ts)
+        if unregistered_depth_topic:
+            conn["raw_depth"] = w.add_connection(unregistered_depth_topic, img_t, typestore=ros.ts)
+            info = unregistered_depth_topic.rsplit("/", 1)[0] + "/camera_info"
+            conn["raw_info"] = w.add_connection(
+                info, "sensor_msgs/msg/CameraInfo", typestore=ros.ts
+            )
         if frames.c2w and poses_topic:
             conn["pose"] = w.add_connection(
                 poses_topic, "geometry_msgs/msg/PoseStamped", typestore=ros.ts
@@ -228,6 +236,11 @@ def write_rosbag(
             w.write(conn["rgb"], t_ns, ros.serialize(rgb_msg))
             if i not in skip_depth:
                 w.write(conn["depth"], t_ns + 1000, ros.serialize(depth_msg))
+            if "raw_depth" in conn:
+                c = frames.camera
+                other = Camera(c.width, c.height, c.fx + 5, c.fy + 5, c.cx, c.cy)
+                w.write(conn["raw_depth"], t_ns + 1500, ros.serialize(depth_msg))
+                w.write(conn["raw_info"], t_ns + 1600, ros.serialize(ros.camera_info(t, other)))
             for topic in extra_rgb_topics:
                 if topic.endswith("/compressed"):
                     ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

@@ -114,6 +114,19 @@ def test_raw_topic_wins_over_its_compressed_twin(raw, tmp_path):
     _check_frames(seq, raw)
 
 
+def test_registered_depth_wins_over_the_raw_depth(raw, tmp_path, sgtool_cli, one_line_error):
+    path = wr.write_rosbag(
+        tmp_path / "rs.bag", raw, unregistered_depth_topic="/camera/depth/image_rect_raw"
+    )
+    seq = open_sequence(path)
+    assert seq.depth_topic == "/camera/aligned_depth_to_color/image_raw"
+    _check_frames(seq, raw)
+    code, _, err = sgtool_cli(
+        "info", path, "--set", "data.depth_topic=/camera/depth/image_rect_raw"
+    )
+    one_line_error(code, err, "/camera/depth/image_rect_raw", "not registered")
+
+
 def test_association_drops_and_counts_unpaired_frames(raw, tmp_path, sgtool_cli):
     path = wr.write_rosbag(tmp_path / "drop.bag", raw, skip_depth=(2,), depth_offset_s=0.004)
     # frame 2's nearest depth is frame 1's or 3's, 33 ms away: dropped at 20 ms
