@@ -30,11 +30,13 @@ def magic(path: Path, n: int = 16) -> bytes:
 
 
 def is_bag(path: Path) -> bool:
-    """A ROS 1 ``.bag``, a ROS 2 ``.mcap`` file, or a ROS 2 bag folder (metadata.yaml)."""
+    """A ROS 1 ``.bag``, a ROS 2 ``.mcap`` or ``.db3`` file, or a ROS 2 bag folder
+    (metadata.yaml)."""
     path = Path(path)
     if path.is_file():
         head = magic(path)
-        return head.startswith(ROS1_MAGIC) or head.startswith(MCAP_MAGIC)
+        sqlite = head.startswith(SQLITE_MAGIC) and path.suffix == ".db3"
+        return head.startswith(ROS1_MAGIC) or head.startswith(MCAP_MAGIC) or sqlite
     return (path / "metadata.yaml").is_file() and any(
         p.suffix in (".db3", ".mcap") for p in path.iterdir()
     )

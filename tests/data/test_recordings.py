@@ -66,10 +66,11 @@ def test_rosbag_raw_images_read_back_exactly(raw, tmp_path, storage):
     _check_frames(seq, raw, depth_tol_m=1e-6)
 
 
-def test_mcap_single_file(raw, tmp_path):
-    folder = wr.write_rosbag(tmp_path / "rec", raw, storage="mcap")
-    mcap = next(folder.glob("*.mcap"))
-    seq = open_sequence(mcap)
+@pytest.mark.parametrize(("storage", "suffix"), [("mcap", ".mcap"), ("sqlite3", ".db3")])
+def test_ros2_storage_file_alone(raw, tmp_path, storage, suffix):
+    folder = wr.write_rosbag(tmp_path / "rec", raw, storage=storage)
+    single = next(folder.glob(f"*{suffix}"))
+    seq = open_sequence(single)
     assert seq.format_name == "rosbag"
     _check_frames(seq, raw)
 
