@@ -67,7 +67,8 @@ def open_sequence(
         downscale: image resize factor (0.5 halves each side; intrinsics scaled to match).
         crop: pixels removed from every border (after resizing).
         camera: TUM intrinsics preset ("freiburg1", "freiburg2", "freiburg3", "ros"); None picks
-            it from the folder name. Only the TUM format uses it.
+            it from the folder name. The TUM format uses it, and a ROS bag takes its
+            intrinsics from the preset instead of its CameraInfo when it is given.
         rgb_topic, depth_topic: the colour / depth topics of a ROS bag (None or "": the only
             one); other formats ignore them.
         max_time_diff_ms: the largest colour-depth time gap of a frame (ROS and RealSense
@@ -94,10 +95,12 @@ def open_sequence(
     if path.is_file() and format not in FILE_FORMATS:
         raise DataError(f"{path} is not a folder; the {format} format is a dataset folder")
     options = dict(start=start, stop=stop, stride=stride, downscale=downscale, crop=crop)
-    if format == "tum":
+    if format == "tum" or (format == "rosbag" and camera is not None):
         options["camera"] = camera
     elif camera is not None:
-        raise ConfigError(f"--camera applies to the TUM format only, not {format!r}")
+        raise ConfigError(
+            f"--camera applies to the TUM format (and TUM's ROS bags) only, not {format!r}"
+        )
     given = dict(rgb_topic=rgb_topic, depth_topic=depth_topic, max_time_diff_ms=max_time_diff_ms)
     for key in _READER_FORMATS.get(format, ()):
         if given[key] not in (None, ""):

@@ -32,7 +32,7 @@ from sgtool.data.recording import (
 )
 from sgtool.data.ros_image import camera_from_info, decode_colour, decode_depth, image_kind
 from sgtool.data.tum import PRESETS, preset_from_path, quat_to_matrix
-from sgtool.errors import DataError
+from sgtool.errors import ConfigError, DataError
 from sgtool.geometry.camera import Camera
 
 log = logging.getLogger(__name__)
@@ -225,9 +225,13 @@ def open_rosbag(
     rgb_topic: str | None = None,
     depth_topic: str | None = None,
     max_time_diff_ms: float | None = None,
+    camera: str | None = None,
     **options,
 ) -> RosbagSequence:
-    """Open a ROS 1 / ROS 2 bag; ``options`` as :func:`sgtool.data.open_sequence`."""
+    """Open a ROS 1 / ROS 2 bag; ``options`` as :func:`sgtool.data.open_sequence`.
+
+    ``camera``: a TUM preset (freiburg1/2/3, ros) whose intrinsics replace the bag's CameraInfo;
+    None: TUM's own bags get theirs from the file name, other bags use their CameraInfo."""
     path = Path(path)
     max_time_diff_ms = MAX_TIME_DIFF_MS if max_time_diff_ms is None else float(max_time_diff_ms)
     bag = BagSource(path)
@@ -235,6 +239,10 @@ def open_rosbag(
     rgb_t = choose_topic(bag, kinds, "rgb", rgb_topic or "", "rgb_topic")
     warnings: list[str] = []
     preset = preset_from_path(path) if all(t in bag.topics for t in TUM_TOPICS) else None
+    if camera is not None:
+        if camera not in PRESETS:
+            raise ConfigError(f"unknown TUM camera {camera!r}; use one of {', '.join(PRESETS)}")
+        preset = camera
     camera = PRESETS[preset] if preset is not None else read_camera_info(bag, rgb_t)
 
     def registered(topic: str) -> bool:

@@ -159,6 +159,10 @@ def test_tum_bag_gets_freiburg_intrinsics(tmp_path):
     assert seq._undistort_maps is not None
     assert (seq.camera.fx, seq.camera.cy) == (cam.fx, cam.cy)
     assert seq[1].depth_m.shape == (480, 640)
+    # renamed, the bag needs --camera
+    renamed = path.rename(tmp_path / "mine.bag")
+    assert open_sequence(renamed).preset is None
+    assert open_sequence(renamed, camera="freiburg1").raw_camera == cam
 
 
 # bad input -----------------------------------------------------------------------------------
