@@ -19,6 +19,8 @@ from sgtool.errors import DataError, SgtoolError
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
+#: messages of a topic fetched together by :meth:`BagSource.read` (frames read in order)
+READ_AHEAD = 8
 
 
 def magic(path: Path, n: int = 16) -> bytes:
@@ -74,6 +76,8 @@ class BagSource:
         self.counts: dict[str, int] = {}
         for c in self._reader.connections:
             self.counts[c.topic] = self.counts.get(c.topic, 0) + int(c.msgcount)
+        self._times: dict[str, list[int]] = {}  # topic -> sorted receive times (from scan)
+        self._batch: dict[str, dict[tuple[int, int], tuple[str, bytes]]] = {}  # read-ahead
 
     def _fail(self, exc: BaseException) -> DataError:
         reason = str(exc).strip() or type(exc).__name__
@@ -101,6 +105,7 @@ class BagSource:
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_reader"] = None
+        state["_batch"] = {}
         return state
 
     def close(self) -> None:
@@ -123,6 +128,7 @@ class BagSource:
         """Every message of ``topic`` in receive order, with its header stamp (the receive
         time when no message of the topic has a stamp)."""
         out: list[Stamped] = []
+        times: list[int] = []
         last, rank = None, 0
         try:
             for conn, t_ns, raw in self._reader.messages(connections=self._conns(topic)):
@@ -133,13 +139,35 @@ class BagSource:
                 stamp = getattr(header, "stamp", None)
                 t = 0.0 if stamp is None else stamp.sec + stamp.nanosec * 1e-9
                 out.append(Stamped(t, MessageRef(topic, t_ns, rank), msg if keep else None))
+                times.append(t_ns)
         except SgtoolError:
             raise
         except Exception as exc:  # noqa: BLE001
             raise self._fail(exc) from None
+        self._times[topic] = sorted(times)
         if out and all(s.stamp_s == 0.0 for s in out):  # no header stamps: the receive times
             for s in out:
                 s.stamp_s = s.ref.logtime_ns * 1e-9
+        return out
+
+    def _fetch(self, ref: MessageRef) -> dict[tuple[int, int], tuple[str, bytes]]:
+        """Raw messages of ``ref.topic`` from ``ref``'s time to ``READ_AHEAD`` messages on."""
+        import bisect
+
+        times = self._times.get(ref.topic)
+        stop = ref.logtime_ns + 1
+        if times:
+            i = bisect.bisect_left(times, ref.logtime_ns)
+            stop = times[min(i + READ_AHEAD, len(times)) - 1] + 1
+        conns = self._conns(ref.topic)
+        out: dict[tuple[int, int], tuple[str, bytes]] = {}
+        last, rank = None, 0
+        for conn, t_ns, raw in self._reader.messages(
+            connections=conns, start=ref.logtime_ns, stop=stop
+        ):
+            rank = rank + 1 if t_ns == last else 0
+            last = t_ns
+            out[(t_ns, rank)] = (conn.msgtype, bytes(raw))
         return out
 
     def first(self, topic: str) -> Any | None:
@@ -154,15 +182,20 @@ class BagSource:
         return None
 
     def read(self, ref: MessageRef) -> Any:
-        """The message at ``ref`` (deserialised)."""
+        """The message at ``ref`` (deserialised).
+
+        Reads ahead: a miss fetches the next ``READ_AHEAD`` messages of the topic in one pass
+        (an MCAP or ROS 1 chunk is decompressed once for them, not once per frame), so reading
+        frames in order costs one storage query per batch."""
+        key = (ref.logtime_ns, ref.rank)
         try:
-            conns = self._conns(ref.topic)
-            it = self._reader.messages(
-                connections=conns, start=ref.logtime_ns, stop=ref.logtime_ns + 1
-            )
-            for k, (conn, _, raw) in enumerate(it):
-                if k == ref.rank:
-                    return self._reader.deserialize(raw, conn.msgtype)
+            batch = self._batch.get(ref.topic, {})
+            if key not in batch:
+                batch = self._fetch(ref)
+                self._batch[ref.topic] = batch
+            if key in batch:
+                msgtype, raw = batch[key]
+                return self._reader.deserialize(raw, msgtype)
         except SgtoolError:
             raise
         except Exception as exc:  # noqa: BLE001
