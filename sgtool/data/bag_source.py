@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sgtool.data.recording import import_extra
+from sgtool.data.streams import import_extra
 from sgtool.errors import DataError, SgtoolError
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"

@@ -11,6 +11,10 @@ from sgtool.errors import DataError
 
 #: format -> (module, opener function name), in detection order (most specific first).
 _OPENERS = {
+    "mkv": ("sgtool.data.mkv", "open_mkv", "is_mkv"),
+    "sens": ("sgtool.data.sens", "open_sens", "is_sens"),
+    "nerfstudio": ("sgtool.data.nerfstudio", "open_nerfstudio", "is_nerfstudio"),
+    "redwood": ("sgtool.data.redwood", "open_redwood", "is_redwood"),
     "realsense": ("sgtool.data.realsense", "open_realsense", "is_realsense"),
     "rosbag": ("sgtool.data.rosbag", "open_rosbag", "is_rosbag"),
     "record3d": ("sgtool.data.record3d", "open_record3d", "is_record3d"),
@@ -41,9 +45,10 @@ def detect_format(path: Path) -> str:
     if path.is_file():
         raise DataError(
             f"{path} is not a recording of any known format (ROS / RealSense .bag, ROS 2 "
-            ".mcap, Record3D .r3d); see docs/data.md or pass --format"
+            ".mcap / .db3, Record3D .r3d, Azure Kinect .mkv, ScanNet .sens); see docs/data.md "
+            "or pass --format"
         )
     raise DataError(
-        f"{path} is not a dataset folder of any known format ({', '.join(_OPENERS)}); "
+        f"{path} is not a dataset folder or recording of any known format ({', '.join(_OPENERS)}); "
         "see docs/formats/ or pass --format"
     )

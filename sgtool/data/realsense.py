@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from sgtool.data.bag_source import ROS1_MAGIC, BagSource, magic
-from sgtool.data.recording import MAX_TIME_DIFF_MS, RecordedFrame
-from sgtool.data.ros_image import camera_from_info, decode_colour, decode_depth
+from sgtool.data.recording import Rig
+from sgtool.data.ros_image import camera_from_info
 from sgtool.data.rosbag import RosbagSequence, frame_entries
+from sgtool.data.streams import MAX_TIME_DIFF_MS
 from sgtool.data.tum import quat_to_matrix
 from sgtool.errors import DataError
 from sgtool.geometry.camera import Camera
@@ -111,30 +112,23 @@ def is_aligned(dcam: Camera, ccam: Camera, depth_to_color: np.ndarray) -> bool:
 
 
 class RealSenseSequence(RosbagSequence):
-    format_name = FORMAT
+    """A RealSense bag: a :class:`RosbagSequence` whose ``rig`` (None when the depth is
+    aligned to colour) registers the depth (``register_depth``) or resamples the colour."""
 
-    def __init__(self, *args, depth_camera=None, depth_to_color=None, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.depth_camera = depth_camera
-        self.depth_to_color = depth_to_color  # None: depth already aligned to colour
+    format_name = FORMAT
 
     @property
     def registered(self) -> bool:
-        return self.depth_to_color is not None
-
-    def decode(self, e: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
-        rgb = decode_colour(self.bag.topics[e.rgb_ref.topic], self.bag.read(e.rgb_ref), e.rgb)
-        msg = self.bag.read(e.depth_ref)
-        depth = decode_depth(self.bag.topics[e.depth_ref.topic], msg, e.depth, self.units_m)
-        if self.depth_to_color is not None:
-            from sgtool.data.registration import register_depth
-
-            depth = register_depth(depth, self.depth_camera, self.raw_camera, self.depth_to_color)
-        return rgb, depth
+        """The depth is reprojected into the colour camera."""
+        return self.rig is not None and self.register_depth
 
 
 def open_realsense(
-    path: Path, *, max_time_diff_ms: float | None = None, **options
+    path: Path,
+    *,
+    max_time_diff_ms: float | None = None,
+    register_depth: bool = True,
+    **options,
 ) -> RealSenseSequence:
     """Open a RealSense ``.bag``; ``options`` as :func:`sgtool.data.open_sequence`."""
     path = Path(path)
@@ -153,17 +147,14 @@ def open_realsense(
     # each tf/0 maps its stream into the reference stream: depth -> ref -> colour
     depth_to_color = np.linalg.inv(_extrinsic(bag, c_root)) @ _extrinsic(bag, d_root)
     warnings: list[str] = []
-    if is_aligned(dcam, ccam, depth_to_color):
-        depth_to_color = None
-    else:
-        try:
-            import sgtool.data.registration  # noqa: F401
-        except ImportError:
-            raise DataError(
-                f"{path}: its depth is not aligned to colour and this sgtool has no depth "
-                "registration; record with depth aligned to colour"
-            ) from None
-        warnings.append("depth reprojected into the colour camera (unaligned streams)")
+    rig = None
+    if not is_aligned(dcam, ccam, depth_to_color):
+        rig = Rig(depth_camera=dcam, color_camera=ccam, depth_to_color=depth_to_color)
+        warnings.append(
+            "depth reprojected into the colour camera (unaligned streams)"
+            if register_depth
+            else "frames in the depth camera, colour resampled (data.register_depth=false)"
+        )
     entries, dropped, _ = frame_entries(bag, streams["Color"], streams["Depth"], max_time_diff_ms)
     if dropped:
         warnings.append(
@@ -172,8 +163,8 @@ def open_realsense(
         )
     warnings.append("a RealSense recording holds no ground-truth poses")
     seq = RealSenseSequence(
-        path, ccam, entries, 1.0 / units, bag=bag, units_m=units,
-        depth_camera=dcam, depth_to_color=depth_to_color, **options,
+        path, ccam, entries, float(f"{1.0 / units:.7g}"), bag=bag, units_m=units, rig=rig,
+        register_depth=register_depth, **options,
     )  # fmt: skip
     seq.rgb_topic, seq.depth_topic = streams["Color"], streams["Depth"]
     seq.dropped_frames = dropped

@@ -24,7 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sgtool.data.recording import RecordedFrame, RecordedSequence, import_extra, opengl_to_opencv
+from sgtool.data.recording import RecordedFrame, RecordingSequence
+from sgtool.data.streams import StreamRefs, clean_depth, import_extra, opengl_to_opencv
 from sgtool.data.tum import quat_to_matrix
 from sgtool.errors import DataError
 from sgtool.geometry.camera import Camera
@@ -61,13 +62,16 @@ def _frame_ids(names: list[str]) -> list[int]:
     return sorted(ids)
 
 
-class Record3dSequence(RecordedSequence):
+class Record3dSequence(RecordingSequence):
+    """Frames of a ``.r3d``; the colour (larger than the LiDAR depth) is area-resized to the
+    depth by :class:`RecordingSequence`. ``pose_source`` "device": ARKit's poses."""
+
     format_name = FORMAT
-    resize_to_depth = True  # the colour is larger than the LiDAR depth
-    pose_source = "device"
+    pose_source: str | None = "device"
+    dropped_frames = 0
 
     def __init__(self, path, camera, entries, *, depth_size, **options):
-        super().__init__(path, camera, entries, 1.0, **options)
+        super().__init__(path, camera, entries, depth_scale=1.0, **options)
         self.depth_size = depth_size  # (w, h)
         self._zip: zipfile.ZipFile | None = None
 
@@ -90,25 +94,25 @@ class Record3dSequence(RecordedSequence):
                 f"{self.path}: cannot read {name} ({exc}); the file is corrupt"
             ) from None
 
-    def decode(self, e: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
+    def read_raw(self, entry: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
+        e: StreamRefs = entry.key
         lzfse = import_extra("lzfse", "phone", "lzfse", self.path)
-        jpg = np.frombuffer(self._read(e.rgb_ref), np.uint8)
+        jpg = np.frombuffer(self._read(e.rgb), np.uint8)
         bgr = cv2.imdecode(jpg, cv2.IMREAD_COLOR)
         if bgr is None:
-            raise DataError(f"{self.path}: {e.rgb_ref} is not a readable JPEG")
+            raise DataError(f"{self.path}: {e.rgb} is not a readable JPEG")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
         w, h = self.depth_size
         try:
-            raw = lzfse.decompress(self._read(e.depth_ref))
+            raw = lzfse.decompress(self._read(e.depth))
         except Exception as exc:  # noqa: BLE001 - the lzfse binding raises its own error types
-            raise DataError(f"{self.path}: {e.depth_ref} is not LZFSE data ({exc})") from None
+            raise DataError(f"{self.path}: {e.depth} is not LZFSE data ({exc})") from None
         if len(raw) != w * h * 4:
             raise DataError(
-                f"{self.path}: {e.depth_ref} holds {len(raw)} bytes; {w}x{h} float32 depth "
+                f"{self.path}: {e.depth} holds {len(raw)} bytes; {w}x{h} float32 depth "
                 f"needs {w * h * 4}"
             )
-        depth = np.frombuffer(raw, np.float32).reshape(h, w).copy()
-        return rgb, depth
+        return rgb, clean_depth(np.frombuffer(raw, np.float32).reshape(h, w))
 
 
 def open_record3d(path: Path, **options) -> Record3dSequence:
@@ -155,13 +159,15 @@ def open_record3d(path: Path, **options) -> Record3dSequence:
             raise DataError(f"{path}: frame {k} has depth but no rgbd/{k}.jpg")
         entries.append(
             RecordedFrame(
-                rgb=f"{path}:rgbd/{k}.jpg",
-                depth=f"{path}:rgbd/{k}.depth",
                 timestamp=float(stamps[k]) if k < len(stamps) else k / fps,
                 source_index=k,
+                key=StreamRefs(
+                    f"rgbd/{k}.jpg",
+                    f"rgbd/{k}.depth",
+                    f"{path}:rgbd/{k}.jpg",
+                    f"{path}:rgbd/{k}.depth",
+                ),  # fmt: skip
                 c2w=c2w,
-                rgb_ref=f"rgbd/{k}.jpg",
-                depth_ref=f"rgbd/{k}.depth",
             )
         )
     if not poses:

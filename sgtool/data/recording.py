@@ -1,128 +1,196 @@
-"""What the recording formats share: frames decoded from a container, not read from files.
+"""Sequences decoded from a recording (one file, or another toolkit's folder) in memory.
 
-A recording (a ROS bag, a RealSense bag, a Record3D ``.r3d``, a Stray Scanner folder) lists its
-frames as :class:`RecordedFrame` entries whose ``rgb`` / ``depth`` are readable names of the
-messages (``rec.bag:/camera/rgb/image_color#12``, used in error messages) and whose
-``rgb_ref`` / ``depth_ref`` are whatever the format needs to decode them. Selection, resizing,
-undistortion and cropping stay with :class:`~sgtool.data.base.FileSequence`.
+A recording format lists its frames as :class:`RecordedFrame` and implements
+:meth:`RecordingSequence.read_raw`, returning the raw colour and the raw depth of one frame;
+this class pairs them the same way for every format and then runs the shared
+undistort / resize / crop steps of :class:`~sgtool.data.base.FileSequence`:
+
+* colour and depth already aligned (``rig`` None): the depth's camera is the colour's;
+* a depth camera with its own intrinsics and a depth-to-colour extrinsic (:class:`Rig`):
+  ``register_depth=True`` (``data.register_depth``, the default) reprojects the depth into the
+  colour camera (:func:`sgtool.data.registration.register_depth`); ``register_depth=False``
+  keeps the depth camera's frame and resamples the colour
+  (:func:`sgtool.data.registration.color_to_depth`). Ground-truth poses given for the colour
+  camera are moved to the depth camera in that case.
 """
 
 from __future__ import annotations
 
-import importlib
+from abc import abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sgtool.data.base import FileSequence, FrameFiles
+from sgtool.data.base import FileSequence
+from sgtool.data.registration import color_to_depth, register_depth
 from sgtool.data.resize import area_resize
+from sgtool.data.types import Frame
 from sgtool.errors import DataError
-
-#: colour and depth further apart than this are not a frame (``data.max_time_diff_ms``)
-MAX_TIME_DIFF_MS = 20.0
+from sgtool.geometry.camera import Camera
 
 
 @dataclass
-class RecordedFrame(FrameFiles):
-    """One frame of a recording: ``rgb`` / ``depth`` name the messages, the refs locate them."""
+class RecordedFrame:
+    """One raw frame of a recording: where to find it and its ground truth.
 
-    rgb_ref: Any = None
-    depth_ref: Any = None
-
-
-class RecordedSequence(FileSequence):
-    """A :class:`FileSequence` whose raw frames come from :meth:`decode`.
-
-    Attributes (besides FileSequence's):
-        dropped_frames: colour frames left out for want of a depth frame within
-            ``max_time_diff_ms`` (``sgtool info`` reports them).
-        pose_source: where the ground-truth poses come from (``"device"``: the recording
-            device's own tracking, e.g. ARKit; ``"topic /x"``), None without poses.
+    Attributes:
+        timestamp: seconds, from the recording.
+        source_index: the frame's index among the recording's paired frames.
+        key: format-specific locator (packet timestamps, byte offsets, file names).
+        c2w: [4, 4] float64 camera-to-world of the colour camera (device pose or dataset
+            ground truth), or None.
     """
 
-    dropped_frames: int = 0
-    pose_source: str | None = None
-
-    def decode(self, e: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
-        """Raw colour [h, w, 3] float32 in [0, 1] and depth [H, W] float32 metres of ``e``."""
-        raise NotImplementedError
-
-    def read_raw(self, e: FrameFiles) -> tuple[np.ndarray, np.ndarray]:
-        raw = self.raw_camera
-        rgb, depth = self.decode(e)
-        if depth.shape != (raw.height, raw.width):
-            raise DataError(
-                f"depth {e.depth} is {depth.shape[1]}x{depth.shape[0]} but the recording's "
-                f"camera is {raw.width}x{raw.height}; the recording is inconsistent"
-            )
-        if rgb.shape[:2] != depth.shape:
-            if not self.resize_to_depth:
-                raise DataError(
-                    f"colour {e.rgb} is {rgb.shape[1]}x{rgb.shape[0]} but the depth is "
-                    f"{depth.shape[1]}x{depth.shape[0]}; colour and depth must be registered"
-                )
-            rgb = area_resize(rgb, raw.width, raw.height)
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-        return rgb, depth
+    timestamp: float
+    source_index: int
+    key: Any = None
+    c2w: np.ndarray | None = None
+    labels: None = None  # recordings carry no labels (FileSequence.has_labels reads this)
+    eval_labels: None = None
 
 
-def import_extra(module: str, extra: str, package: str, path: object) -> Any:
-    """Import an optional reader library; DataError naming the extra to install when absent."""
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        raise DataError(
-            f"{path}: reading it needs the optional package {package}; install it with "
-            f"pip install 'sgtool[{extra}]'"
-        ) from None
+@dataclass(frozen=True)
+class Rig:
+    """A depth camera beside a colour camera.
+
+    Attributes:
+        depth_camera: raw depth-image intrinsics (with distortion).
+        color_camera: raw colour-image intrinsics (with distortion).
+        depth_to_color: [4, 4] rigid transform, depth-camera -> colour-camera coordinates
+            (metres): ``X_color = T[:3, :3] @ X_depth + T[:3, 3]``.
+    """
+
+    depth_camera: Camera
+    color_camera: Camera
+    depth_to_color: np.ndarray
 
 
-def nearest(sorted_ts: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the nearest entry of ``sorted_ts`` [M] for each ``t`` [N], and the gap [N]."""
-    if len(sorted_ts) == 0:
-        return np.zeros(len(t), dtype=np.int64), np.full(len(t), np.inf)
-    j = np.clip(np.searchsorted(sorted_ts, t), 1, max(len(sorted_ts) - 1, 1))
-    if len(sorted_ts) == 1:
-        j = np.zeros(len(t), dtype=np.int64)
-    else:
-        left, right = sorted_ts[j - 1], sorted_ts[j]
-        j = np.where(np.abs(t - left) <= np.abs(right - t), j - 1, j)
-    return j, np.abs(sorted_ts[j] - t)
+def missing_extra(path: Path, what: str, extra: str, package: str) -> DataError:
+    """The one-line error for a reader whose optional dependency is not installed."""
+    return DataError(
+        f"reading {path} ({what}) needs {package}, an optional extra: "
+        f"pip install 'sgtool[{extra}]' (or: pip install {package})"
+    )
 
 
-def associate(
-    t_rgb: np.ndarray, t_depth: np.ndarray, max_time_diff_ms: float, where: str
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Pair each colour timestamp with the nearest depth timestamp (TUM's rule: a depth frame
-    may serve two colour frames, the streams being unsynchronised).
+class RecordingSequence(FileSequence):
+    """A sequence whose frames a format decodes itself (:meth:`read_raw`).
 
     Args:
-        t_rgb: [N] seconds, sorted; t_depth: [M] seconds, sorted.
-        max_time_diff_ms: the largest colour-depth gap of a frame.
-        where: what to name in the error (the file and topics).
+        path: the recording (file or folder).
+        camera: intrinsics of colour and depth when they are already aligned (``rig`` None);
+            ignored otherwise.
+        entries: every raw frame, in order.
+        rig: the depth and colour cameras and their extrinsic, or None when aligned.
+        register_depth: with a rig, reproject depth into the colour camera (True) or keep the
+            depth camera's frame and resample colour (False).
+        depth_scale: stored depth value per metre (informational; :meth:`read_raw` returns
+            metres).
+        options: start, stop, stride, downscale, crop as :func:`sgtool.data.open_sequence`.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        camera: Camera | None,
+        entries: list[RecordedFrame],
+        *,
+        rig: Rig | None = None,
+        register_depth: bool = True,
+        depth_scale: float = 1000.0,
+        name: str | None = None,
+        **options,
+    ):
+        if rig is None and camera is None:
+            raise ValueError("a recording needs either a camera or a rig")
+        self.rig = rig
+        self.register_depth = bool(register_depth)
+        raw = camera
+        if rig is not None:
+            raw = rig.color_camera if register_depth else rig.depth_camera
+        path = Path(path)
+        name = name or (path.stem if path.is_file() else None)
+        super().__init__(path, raw, entries, depth_scale, name=name, **options)  # type: ignore[arg-type]
+        if rig is not None and not register_depth:
+            # poses are the colour camera's; the frames are now the depth camera's
+            T = np.asarray(rig.depth_to_color, dtype=np.float64)
+            for e in self.entries:
+                if e.c2w is not None:
+                    e.c2w = e.c2w @ T
+
+    @abstractmethod
+    def read_raw(self, entry: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Decode one frame.
+
+        Returns:
+            (rgb, depth_m): [Hc, Wc, 3] float32 colour in [0, 1] of the raw colour image and
+            [Hd, Wd] float32 metres (0 = invalid) of the raw depth image (the colour camera's
+            grid when there is no rig). DataError naming the file and frame when it cannot.
+        """
+
+    def load(self, i: int) -> Frame:
+        e = self.entries[i]
+        rgb, depth = self.read_raw(e)
+        raw = self.raw_camera
+        if self.rig is not None:
+            rig = self.rig
+            self._check_shape(e, "colour", rgb.shape[:2], rig.color_camera)
+            self._check_shape(e, "depth", depth.shape, rig.depth_camera)
+            if self.register_depth:
+                depth = register_depth(
+                    depth, rig.depth_camera, rig.color_camera, rig.depth_to_color
+                )
+            else:
+                rgb, depth = color_to_depth(
+                    rgb, depth, rig.depth_camera, rig.color_camera, rig.depth_to_color
+                )
+        else:
+            self._check_shape(e, "depth", depth.shape, raw)
+            if rgb.shape[:2] != depth.shape:
+                rgb = area_resize(rgb, raw.width, raw.height)
+        rgb = np.clip(self._fit(rgb.astype(np.float32, copy=False), "rgb"), 0.0, 1.0)
+        depth = self._fit(depth.astype(np.float32, copy=False), "depth").astype(np.float32)
+        return Frame(
+            index=i,
+            timestamp=float(e.timestamp),
+            rgb=rgb.astype(np.float32, copy=False),
+            depth_m=depth,
+            c2w=None if e.c2w is None else np.array(e.c2w, dtype=np.float64),
+            source_index=e.source_index,
+        )
+
+    def _check_shape(self, e: RecordedFrame, what: str, shape: tuple, cam: Camera) -> None:
+        if tuple(shape) != (cam.height, cam.width):
+            raise DataError(
+                f"{self.path}: {what} of frame {e.source_index} is {shape[1]}x{shape[0]} but the "
+                f"recording's calibration says {cam.width}x{cam.height}; the file is inconsistent"
+            )
+
+
+def pair_by_time(
+    color_times: list[float], depth_times: list[float], max_diff_s: float
+) -> tuple[list[tuple[int, int]], int, int]:
+    """Pair colour and depth timestamps (each used once, in order, nearest within
+    ``max_diff_s``).
 
     Returns:
-        (colour indices kept [K], their depth indices [K], colour frames dropped).
-
-    Raises:
-        DataError: no colour frame has a depth partner.
+        (pairs of (colour index, depth index), colour frames dropped, depth frames dropped).
     """
-    if not max_time_diff_ms > 0:
-        raise DataError(f"data.max_time_diff_ms must be > 0; got {max_time_diff_ms}")
-    j, gap = nearest(t_depth, t_rgb)
-    keep = gap <= max_time_diff_ms / 1000.0
-    if not keep.any():
-        closest = float(gap.min()) * 1000 if len(gap) else float("inf")
-        raise DataError(
-            f"{where}: no colour frame has a depth frame within {max_time_diff_ms:g} ms (the "
-            f"closest pair is {closest:.1f} ms apart); raise --set data.max_time_diff_ms=... "
-            "or check the topics"
-        )
-    return np.flatnonzero(keep), j[keep], int((~keep).sum())
-
-
-def opengl_to_opencv(c2w: np.ndarray) -> np.ndarray:
-    """A camera-to-world pose of a camera with OpenGL axes (x right, y up, z back: ARKit) as
-    the same camera with OpenCV axes (x right, y down, z forward). [4, 4] -> [4, 4]."""
-    return c2w @ np.diag([1.0, -1.0, -1.0, 1.0])
+    c = np.asarray(color_times, dtype=np.float64)
+    d = np.asarray(depth_times, dtype=np.float64)
+    pairs: list[tuple[int, int]] = []
+    used = np.zeros(d.size, dtype=bool)
+    if d.size:
+        for i, t in enumerate(c):
+            j = int(np.searchsorted(d, t))
+            best = None
+            for k in (j - 1, j):
+                near = 0 <= k < d.size and not used[k] and abs(d[k] - t) <= max_diff_s
+                if near and (best is None or abs(d[k] - t) < abs(d[best] - t)):
+                    best = k
+            if best is not None and (not pairs or best > pairs[-1][1]):
+                used[best] = True
+                pairs.append((i, best))
+    return pairs, c.size - len(pairs), d.size - len(pairs)

@@ -23,14 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from sgtool.data.bag_source import BagSource, MessageRef, Stamped, is_bag
-from sgtool.data.recording import (
-    MAX_TIME_DIFF_MS,
-    RecordedFrame,
-    RecordedSequence,
-    associate,
-    nearest,
-)
+from sgtool.data.recording import RecordedFrame, RecordingSequence
 from sgtool.data.ros_image import camera_from_info, decode_colour, decode_depth, image_kind
+from sgtool.data.streams import MAX_TIME_DIFF_MS, StreamRefs, associate, clean_depth, nearest
 from sgtool.data.tum import PRESETS, preset_from_path, quat_to_matrix
 from sgtool.errors import ConfigError, DataError
 from sgtool.geometry.camera import Camera
@@ -164,24 +159,33 @@ def read_poses(
     return poses, f"topic {topics[0]}", warn if missing else []
 
 
-class RosbagSequence(RecordedSequence):
-    """Frames decoded from a bag's colour and depth topics."""
+class RosbagSequence(RecordingSequence):
+    """Frames decoded from a bag's colour and depth topics.
+
+    Attributes (besides RecordingSequence's): ``bag`` (the open :class:`BagSource`),
+    ``units_m`` (metres per 16-bit depth value), ``rgb_topic`` / ``depth_topic``,
+    ``dropped_frames`` (colour frames without a depth partner), ``pose_source``.
+    """
 
     format_name = FORMAT
+    dropped_frames = 0
+    pose_source: str | None = None
 
     def __init__(self, path, camera, entries, depth_scale, *, bag, units_m=0.001, **options):
-        super().__init__(path, camera, entries, depth_scale, **options)
+        super().__init__(path, camera, entries, depth_scale=depth_scale, **options)
         self.bag = bag
         self.units_m = float(units_m)
 
-    def decode(self, e: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
-        rgb_ref: MessageRef = e.rgb_ref
-        depth_ref: MessageRef = e.depth_ref
+    def read_raw(self, entry: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
+        refs: StreamRefs = entry.key
+        rgb_ref: MessageRef = refs.rgb
+        depth_ref: MessageRef = refs.depth
         rgb_type = self.bag.topics[rgb_ref.topic]
         depth_type = self.bag.topics[depth_ref.topic]
-        rgb = decode_colour(rgb_type, self.bag.read(rgb_ref), e.rgb)
-        depth = decode_depth(depth_type, self.bag.read(depth_ref), e.depth, self.units_m)
-        return rgb, depth
+        rgb = decode_colour(rgb_type, self.bag.read(rgb_ref), refs.rgb_name)
+        msg = self.bag.read(depth_ref)
+        depth = decode_depth(depth_type, msg, refs.depth_name, self.units_m)
+        return rgb, clean_depth(depth)
 
 
 def frame_entries(
@@ -200,12 +204,14 @@ def frame_entries(
     keep, jd, dropped = associate(t_rgb, t_depth, max_time_diff_ms, where)
     entries = [
         RecordedFrame(
-            rgb=f"{bag.path}:{rgb_topic}#{k}",
-            depth=f"{bag.path}:{depth_topic}#{j}",
             timestamp=float(t_rgb[k]),
             source_index=int(k),
-            rgb_ref=rgb_items[k].ref,
-            depth_ref=depth_items[j].ref,
+            key=StreamRefs(
+                rgb=rgb_items[k].ref,
+                depth=depth_items[j].ref,
+                rgb_name=f"{bag.path}:{rgb_topic}#{k}",
+                depth_name=f"{bag.path}:{depth_topic}#{j}",
+            ),
         )
         for k, j in zip(keep.tolist(), jd.tolist(), strict=True)
     ]

@@ -22,7 +22,8 @@ import numpy as np
 
 from sgtool.data.folder import _images
 from sgtool.data.io import read_depth
-from sgtool.data.recording import RecordedFrame, RecordedSequence, opengl_to_opencv
+from sgtool.data.recording import RecordedFrame, RecordingSequence
+from sgtool.data.streams import StreamRefs, clean_depth, opengl_to_opencv
 from sgtool.data.tum import quat_to_matrix
 from sgtool.errors import DataError
 from sgtool.geometry.camera import Camera
@@ -71,13 +72,16 @@ def read_odometry(path: Path) -> dict[int, tuple[float, np.ndarray]]:
     return out
 
 
-class StraySequence(RecordedSequence):
-    format_name = FORMAT
-    resize_to_depth = True
-    pose_source = "device"
+class StraySequence(RecordingSequence):
+    """Frames of a Stray Scanner folder (colour area-resized to the depth by
+    :class:`RecordingSequence`); ``pose_source`` "device": ARKit's poses."""
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
+    format_name = FORMAT
+    pose_source: str | None = "device"
+    dropped_frames = 0
+
+    def __init__(self, path, camera, entries, **options):
+        super().__init__(path, camera, entries, depth_scale=DEPTH_SCALE, **options)
         self._video: cv2.VideoCapture | None = None
         self._next = 0  # index of the frame the open video reads next
 
@@ -106,10 +110,11 @@ class StraySequence(RecordedSequence):
         self._next += 1
         return bgr
 
-    def decode(self, e: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
-        bgr = self._video_frame(e.rgb_ref)
+    def read_raw(self, entry: RecordedFrame) -> tuple[np.ndarray, np.ndarray]:
+        e: StreamRefs = entry.key
+        bgr = self._video_frame(e.rgb)
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
-        return rgb, read_depth(e.depth_ref, DEPTH_SCALE)
+        return rgb, clean_depth(read_depth(e.depth, DEPTH_SCALE))
 
 
 def _video_size(path: Path) -> tuple[int, int, float]:
@@ -147,11 +152,11 @@ def open_stray(path: Path, **options) -> StraySequence:
         t, c2w = odo.get(k, (k / fps, None))
         entries.append(
             RecordedFrame(
-                rgb=f"{path / 'rgb.mp4'}#{k}", depth=str(d), timestamp=float(t),
-                source_index=k, c2w=c2w, rgb_ref=k, depth_ref=d,
+                timestamp=float(t), source_index=k, c2w=c2w,
+                key=StreamRefs(k, d, f"{path / 'rgb.mp4'}#{k}", str(d)),
             )
         )  # fmt: skip
-    seq = StraySequence(path, camera, entries, DEPTH_SCALE, **options)
+    seq = StraySequence(path, camera, entries, **options)
     if not odo:
         seq.pose_source = None
     seq.warnings = warnings + seq.warnings

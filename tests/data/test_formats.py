@@ -87,9 +87,9 @@ def test_format_override_and_unknown(make_folder):
         open_sequence(root, format="nope")
     from sgtool.data.detect import _OPENERS
 
-    # every format has an opener, and the recordings are among them
+    # every format has an opener and a detector, and the recordings are among them
     assert set(FORMATS) == set(_OPENERS)
-    assert set(FORMATS) >= {"replica", "replica_semnerf", "tum", "scannet", "folder"}
+    assert set(FORMATS) >= {"replica", "replica_semnerf", "tum", "scannet", "folder", "mkv"}
     assert set(FORMATS) >= {"rosbag", "realsense", "record3d", "stray"}
 
 

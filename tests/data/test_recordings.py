@@ -228,9 +228,20 @@ def test_realsense_unaligned_depth_is_registered(raw, tmp_path):
     path = wr.write_realsense_bag(tmp_path / "rs.bag", raw, depth_camera=dcam, color_to_depth=c2d)
     seq = open_sequence(path)
     assert seq.registered
-    np.testing.assert_allclose(seq.depth_to_color, np.linalg.inv(c2d), atol=1e-12)
-    want = reg.register_depth(raw.depth_mm[1] / 1000.0, dcam, raw.camera, np.linalg.inv(c2d))
+    # each stream's tf/0 maps it into the depth (reference) stream: depth -> colour = inv(c2d)
+    d2c = np.linalg.inv(c2d)
+    np.testing.assert_allclose(seq.rig.depth_to_color, d2c, atol=1e-12)
+    assert seq.rig.depth_camera == dcam and seq.rig.color_camera == raw.camera
+    depth_1 = raw.depth_mm[1] / 1000.0
+    want = reg.register_depth(depth_1, dcam, raw.camera, d2c)
     np.testing.assert_allclose(seq[1].depth_m, want, atol=1e-6)
+    # data.register_depth=false: the depth camera's frames, colour resampled into them
+    seq = open_sequence(path, register_depth=False)
+    assert not seq.registered and seq.camera == dcam
+    rgb_1 = raw.rgb[1].astype(np.float32) / 255.0
+    want_rgb, want_depth = reg.color_to_depth(rgb_1, depth_1, dcam, raw.camera, d2c)
+    np.testing.assert_allclose(seq[1].depth_m, want_depth, atol=1e-6)
+    np.testing.assert_allclose(seq[1].rgb, want_rgb, atol=1e-6)
 
 
 # phones --------------------------------------------------------------------------------------
