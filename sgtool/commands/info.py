@@ -140,7 +140,8 @@ def info(
             "--set",
             metavar="KEY=VALUE",
             help="A data.* reader key, e.g. --set data.rgb_topic=/camera/rgb/image_color "
-            "(repeatable; data.rgb_topic, data.depth_topic, data.max_time_diff_ms).",
+            "(repeatable; data.rgb_topic, data.depth_topic, data.max_time_diff_ms, "
+            "data.register_depth).",
         ),
     ] = None,
 ) -> None:
