@@ -53,7 +53,8 @@ def check_new_run_folder(out: Path) -> None:
 
 def default_recipe(seq: Path, fmt: str | None) -> str | None:
     """The recipe matching the dataset: synthetic for `sgtool synth` output, else the format's
-    own recipe when one exists (tum, replica, scannet), else None (the built-in defaults)."""
+    own recipe when one exists (tum, replica, scannet; tum for TUM RGB-D's own ROS bags), else
+    None (the built-in defaults)."""
     from sgtool.config import recipe_names
 
     if (Path(seq) / "synth.json").is_file():
@@ -65,6 +66,8 @@ def default_recipe(seq: Path, fmt: str | None) -> str | None:
             fmt = detect_format(Path(seq))
         except Exception:  # noqa: BLE001 - open_sequence reports a bad folder properly later
             return None
+    if fmt == "rosbag" and Path(seq).name.startswith("rgbd_dataset_freiburg"):
+        return "tum"  # TUM RGB-D's own bags
     fmt = fmt.split("_")[0]
     return fmt if fmt in recipe_names() else None
 

@@ -159,10 +159,14 @@ def test_tum_bag_gets_freiburg_intrinsics(tmp_path):
     assert seq._undistort_maps is not None
     assert (seq.camera.fx, seq.camera.cy) == (cam.fx, cam.cy)
     assert seq[1].depth_m.shape == (480, 640)
+    from sgtool.slam.run import default_recipe
+
+    assert default_recipe(path, None) == "tum"
     # renamed, the bag needs --camera
     renamed = path.rename(tmp_path / "mine.bag")
     assert open_sequence(renamed).preset is None
     assert open_sequence(renamed, camera="freiburg1").raw_camera == cam
+    assert default_recipe(renamed, None) is None
 
 
 # bad input -----------------------------------------------------------------------------------
