@@ -78,6 +78,9 @@ class DataConfig:
     depth_max_m: float = 0.0  # depths beyond this are treated as invalid (0 = no limit)
     register_depth: bool = True  # recordings with depth in its own camera's frame (.mkv):
     # reproject it into the colour camera (true) or keep the depth camera's frame (false)
+    rgb_topic: str = ""  # ROS bags: the colour image topic ("" = the only one)
+    depth_topic: str = ""  # ROS bags: the depth image topic ("" = the only one)
+    max_time_diff_ms: float = 20.0  # recordings / TUM: largest colour-depth gap of a frame
 
 
 @dataclass
@@ -462,6 +465,7 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.data.crop >= 0, "data.crop must be >= 0"),
         (cfg.data.stride >= 1, "data.stride must be >= 1"),
         (cfg.data.max_frames >= 0, "data.max_frames must be >= 0 (0 = all)"),
+        (cfg.data.max_time_diff_ms > 0, "data.max_time_diff_ms must be > 0"),
         (cfg.render.backend in backends, f"render.backend must be one of {', '.join(backends)}"),
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
         (cfg.tracking.no_velocity_passes >= 1, "tracking.no_velocity_passes must be >= 1"),

@@ -87,8 +87,10 @@ def test_format_override_and_unknown(make_folder):
         open_sequence(root, format="nope")
     from sgtool.data.detect import _OPENERS
 
-    assert {"replica", "replica_semnerf", "tum", "scannet", "folder", "mkv"} <= set(FORMATS)
-    assert set(FORMATS) == set(_OPENERS)  # every format has an opener and a detector
+    # every format has an opener and a detector, and the recordings are among them
+    assert set(FORMATS) == set(_OPENERS)
+    assert set(FORMATS) >= {"replica", "replica_semnerf", "tum", "scannet", "folder", "mkv"}
+    assert set(FORMATS) >= {"rosbag", "realsense", "record3d", "stray"}
 
 
 def test_frame_range_and_stride(make_folder):
