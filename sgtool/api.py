@@ -14,6 +14,7 @@ Example (a tiny synthetic room, SLAM, the Gaussian PLY)::
 Functions:
     open_sequence  a dataset folder as a :class:`~sgtool.data.types.Sequence` (numpy frames).
     load_config    a recipe + ``key=value`` overrides, validated.
+    default_recipe the recipe `sgtool slam` picks for a sequence folder.
     synth          write a synthetic RGB-D room (`sgtool synth`).
     run_slam       SLAM over a sequence folder into a run folder (`sgtool slam`).
     open_run       a run folder's map, poses, camera and classifier (read-only).
@@ -53,6 +54,7 @@ __all__ = [
     "View",
     "align",
     "compare",
+    "default_recipe",
     "evaluate",
     "export_run",
     "extract_mesh",
@@ -65,15 +67,24 @@ __all__ = [
 ]
 
 
-def load_config(recipe: str | Path | None = None, overrides: Iterable[str] = ()) -> SlamConfig:
-    """A recipe (name in recipes/ or a .toml path; None = built-in defaults) with ``--set``
-    style overrides (``"tracking.iterations=20"``), validated (ConfigError naming the key)."""
-    from sgtool.config import load_config as _load
-    from sgtool.config import validate
+def load_config(
+    recipe: str | Path | None = None, overrides: Iterable[str] = (), device: str = "auto"
+) -> SlamConfig:
+    """A recipe (name in recipes/ or a .toml path; None = the dataclass defaults, the paper's
+    settings; :func:`default_recipe` gives the one `sgtool slam` would pick) with ``--set``
+    style overrides (``"tracking.iterations=20"``) and ``device``, validated (ConfigError
+    naming the key). The same function `sgtool slam` and `sgtool batch` build configs with."""
+    from sgtool.slam.run import build_config
 
-    cfg = _load(None if recipe is None else str(recipe), list(overrides))
-    validate(cfg)
-    return cfg
+    return build_config(recipe, list(overrides), device=device)
+
+
+def default_recipe(seq_path: str | Path, fmt: str | None = None) -> str | None:
+    """The recipe `sgtool slam SEQ` uses without ``--recipe``
+    (:func:`sgtool.recipe_choice.choose_recipe`); None when the folder cannot be opened."""
+    from sgtool.slam.run import default_recipe as _default
+
+    return _default(Path(seq_path), fmt)
 
 
 def synth(

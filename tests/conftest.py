@@ -58,6 +58,11 @@ def replica_office0() -> Path:
     return shared_data("replica_office0")
 
 
+@pytest.fixture
+def sun3d_fragment1() -> Path:
+    return shared_data("sun3d_fragment1")
+
+
 def random_lpips_state(seed: int = 0) -> dict:
     """AlexNet-LPIPS state dict with random weights, in the lpips package's key layout."""
     import torch

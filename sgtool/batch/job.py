@@ -66,16 +66,12 @@ def read_metrics(run_dir: Path) -> dict[str, Any]:
 def build_job_config(spec: JobSpec, base: dict | None = None):
     """The SlamConfig of a job: recipe (default: the sequence's own) or a resumed run's
     config ``base``, then ``--set``, then the root ``--device``."""
-    from sgtool.commands.slam import build_config
-    from sgtool.slam.run import default_recipe
+    from sgtool.slam.run import build_config, default_recipe
 
     recipe = spec.recipe
     if recipe is None and base is None:
         recipe = default_recipe(Path(spec.seq), None)
-    cfg = build_config(recipe, list(spec.overrides), base=base)
-    if spec.device != "auto" and not any(o.strip().startswith("device=") for o in spec.overrides):
-        cfg.device = spec.device
-    return cfg
+    return build_config(recipe, list(spec.overrides), base=base, device=spec.device)
 
 
 def run_config(spec: JobSpec):
@@ -232,7 +228,7 @@ def run_job(spec: JobSpec, report: Reporter | None = None) -> JobResult:
             f"{torch.get_num_threads()} torch threads"
         )
         try:
-            from sgtool.commands.common import resolve_device
+            from sgtool.device import resolve_device
 
             start("slam")
             slam_label = _slam_step(spec, run_dir, seq)

@@ -11,7 +11,13 @@ from typing import Annotated
 
 import typer
 
-from sgtool.commands.common import console, recipe_option, resolve_device, set_option
+from sgtool.commands.common import (
+    console,
+    err_console,
+    recipe_option,
+    resolve_device,
+    set_option,
+)
 from sgtool.errors import ConfigError
 
 bench_app = typer.Typer(
@@ -243,24 +249,24 @@ def bench_slam_cmd(
 
     The format and the ratios are in docs/results.md.
     """
-    from sgtool.commands.slam import build_config
+    from sgtool.commands.slam import build_config, choose_run_recipe
     from sgtool.data import open_sequence
     from sgtool.run_folder import json_safe
     from sgtool.slam.bench import PEERS, bench_slam
-    from sgtool.slam.run import default_recipe
 
     for p in peer or []:
         if p not in PEERS:
             raise ConfigError(f"--peer {p!r} is not known; use one of: {', '.join(PEERS)}")
     if max_frames is not None and max_frames < 3:
         raise ConfigError(f"--max-frames must be at least 3 (ATE needs 3 poses), got {max_frames}")
-    if recipe is None:
-        recipe = default_recipe(seq, format_)
+    recipe, recipe_said = choose_run_recipe(seq, format_, recipe, resume=False)
     cfg = build_config(recipe, list(set_ or []), max_frames=max_frames)
     resolve_device(cfg.device)
     sequence = open_sequence(seq, format_)
     if not sequence.has_poses:
         raise ConfigError(f"{seq} has no ground-truth poses; bench slam needs them for the ATE")
+    if recipe_said:
+        err_console.print(recipe_said, markup=False, highlight=False)
     rows = bench_slam(cfg, sequence, list(peer or []))
     if as_json:
         for r in rows:

@@ -8,8 +8,6 @@ from typing import TYPE_CHECKING
 import typer
 from rich.console import Console
 
-from sgtool.errors import ConfigError
-
 if TYPE_CHECKING:  # torch loads inside the commands that need it (`sgtool --help` stays fast)
     import torch
 
@@ -46,19 +44,10 @@ STATE = CliState()
 
 
 def resolve_device(name: str | None = None) -> torch.device:
-    """'auto' -> cuda if available else cpu; 'cuda' without CUDA is a user error."""
-    import torch
+    """:func:`sgtool.device.resolve_device` of ``name``, default the root ``--device``."""
+    from sgtool.device import resolve_device as _resolve
 
-    name = name or STATE.device
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(
-            "--device cuda was asked for but torch sees no CUDA device; use --device cpu"
-        )
-    if name not in ("cpu",) and not name.startswith("cuda"):
-        raise ConfigError(f"unknown device {name!r}; use auto, cpu or cuda")
-    return torch.device(name)
+    return _resolve(name or STATE.device)
 
 
 def plural(n: int, word: str) -> str:

@@ -53,7 +53,8 @@ def demo(
         import shutil
 
         shutil.rmtree(run)
-    run_dir, metrics = run_slam(scene, run, cfg)  # api.run_slam with a progress bar
+    # api.run_slam with a progress bar
+    run_dir, metrics = run_slam(scene, run, cfg, announce="recipe: synthetic (the demo's)")
     print_summary(metrics, run_dir, title="sgtool demo: SLAM")
 
     loaded = api.open_run(run_dir)

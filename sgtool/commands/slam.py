@@ -47,27 +47,13 @@ def build_config(
     seed: int | None = None,
     base: dict | None = None,
 ):
-    """Recipe (or a resumed run's config ``base``) + ``--set`` + the dedicated options."""
-    from sgtool.config import SlamConfig, apply_override, load_config, validate
+    """:func:`sgtool.slam.run.build_config` with the root ``--device``."""
+    from sgtool.slam.run import build_config as _build
 
-    if base is not None:
-        cfg = SlamConfig.from_dict(base, source="checkpoint config")
-        for ov in overrides:
-            apply_override(cfg, ov)
-    else:
-        cfg = load_config(recipe, overrides)
-    if semantics is not None:
-        cfg.semantics.source = semantics
-    if max_frames is not None:
-        cfg.data.max_frames = max_frames
-    if stride is not None:
-        cfg.data.stride = stride
-    if seed is not None:
-        cfg.seed = seed
-    if STATE.device != "auto" and not any(o.strip().startswith("device=") for o in overrides):
-        cfg.device = STATE.device
-    validate(cfg)
-    return cfg
+    return _build(
+        recipe, overrides, semantics=semantics, max_frames=max_frames, stride=stride, seed=seed,
+        base=base, device=STATE.device,
+    )  # fmt: skip
 
 
 def run_slam(
@@ -83,8 +69,12 @@ def run_slam(
     force: bool = False,
     frame_hook: Callable[[Any, Any], None] | None = None,
     profile: bool = False,
+    announce: str = "",
 ) -> tuple[Path, dict[str, Any] | None]:
     """:func:`sgtool.api.run_slam` with a progress bar and the notes printed to stderr.
+
+    ``announce`` (the ``recipe: ...`` line) is printed once the sequence is open and the run
+    starts, so an error before that stays the only line.
 
     ``frame_hook(pipeline, frame_stats)`` is called after every frame (the live viewer);
     ``profile`` synchronises CUDA at every phase boundary so ``timing_s`` is exact there.
@@ -109,6 +99,8 @@ def run_slam(
     running = []  # Progress.stop prints a newline on a plain stderr, started or not
 
     def on_start(p) -> None:
+        if announce and not quiet:
+            err_console.print(announce, markup=False, highlight=False)
         bar.update(task, total=len(p), completed=p.next_frame)
         bar.start()
         running.append(True)
@@ -297,10 +289,7 @@ def slam(
         ck = load_checkpoint_dict(out)
         if recipe is not None:
             err_console.print("note: --resume uses the run's own config; --recipe is ignored")
-    if recipe is None and not resume:
-        from sgtool.slam.run import default_recipe
-
-        recipe = default_recipe(seq, format_)
+    recipe, recipe_said = choose_run_recipe(seq, format_, recipe, resume)
     cfg = build_config(
         recipe,
         overrides,
@@ -315,7 +304,7 @@ def slam(
         run_dir, metrics = run_slam(
             seq, out, cfg, fmt=format_, resume=resume, checkpoint=ck,
             semantics_explicit=semantics is not None, force=force, frame_hook=live,
-            profile=profile,
+            profile=profile, announce=recipe_said,
         )  # fmt: skip
     except BaseException:
         if live is not None:
@@ -339,6 +328,26 @@ def slam(
         print_profile(metrics)
     if live is not None:
         linger(live, run_dir)
+
+
+def choose_run_recipe(
+    seq: Path, fmt: str | None, recipe: str | None, resume: bool
+) -> tuple[str | None, str]:
+    """(recipe to build the config from, the ``recipe: ...`` line saying which and why).
+
+    ``recipe`` when given; with ``resume`` None (the run's own config); else the one
+    :func:`sgtool.recipe_choice.choose_recipe` picks for ``seq`` (None, and an empty line, when
+    the folder does not open: opening it for the run reports why)."""
+    if resume:
+        return None, "recipe: the run's own config.toml (--resume)"
+    if recipe is not None:
+        return recipe, f"recipe: {recipe} (--recipe)"
+    from sgtool.recipe_choice import recipe_for_sequence
+
+    choice = recipe_for_sequence(seq, fmt)
+    if choice is None:
+        return None, ""
+    return choice.name, f"recipe: {choice.name} ({choice.reason})"
 
 
 def start_live_view(host: str, port: int, every: int):

@@ -1,9 +1,10 @@
 """Densification strategy: add Gaussians where the map does not explain the observation.
 
 gsplat-style: a small dataclass with hyper-parameters as fields and one hook,
-:meth:`DensifyStrategy.step_pre_mapping`, the mapper calls before optimising a frame. Its
-defaults are those of the ``[densify]`` config section (:class:`sgtool.config.DensifyConfig`,
-which builds it with :meth:`~sgtool.config.DensifyConfig.strategy`).
+:meth:`DensifyStrategy.step_pre_mapping`, the mapper calls before optimising a frame. The
+``[densify]`` config section (``sgtool.config.DensifyConfig``) builds it with its
+``strategy()``; the import runs that way only (config -> map), so the defaults below are
+written out and ``tests/test_config.py`` checks they equal the config section's.
 """
 
 from __future__ import annotations
@@ -13,22 +14,18 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from sgtool.config import DensifyConfig
 from sgtool.geometry.camera import Camera
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.map.init import gaussians_from_frame
 
-_DEFAULTS = DensifyConfig()
-
 
 @dataclass
 class DensifyStrategy:
-    sil_threshold: float = _DEFAULTS.sil_threshold  # add where the rendered silhouette is below
-    depth_error_factor: float = _DEFAULTS.depth_error_factor  # ... or rendered depth is behind
-    # by > factor x median error
-    subsample: int = _DEFAULTS.subsample  # every k-th candidate pixel along rows and columns
-    init_opacity: float = _DEFAULTS.init_opacity  # opacity of new Gaussians
-    radius_factor: float = _DEFAULTS.radius_factor  # radius = factor x depth / focal length
+    sil_threshold: float = 0.5  # add where the rendered silhouette is below
+    depth_error_factor: float = 50.0  # ... or rendered depth is behind by > factor x median error
+    subsample: int = 1  # every k-th candidate pixel along rows and columns
+    init_opacity: float = 0.99  # opacity of new Gaussians
+    radius_factor: float = 0.8  # radius = factor x depth / focal length
 
     def candidates(
         self,

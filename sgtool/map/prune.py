@@ -1,7 +1,8 @@
 """Pruning strategy: remove transparent and over-large Gaussians after mapping.
 
-Defaults are those of the ``[prune]`` config section (:class:`sgtool.config.PruneConfig`, which
-builds it with :meth:`~sgtool.config.PruneConfig.strategy`).
+The ``[prune]`` config section (``sgtool.config.PruneConfig``) builds it with its
+``strategy()``; the import runs that way only (config -> map), so the defaults below are written
+out and ``tests/test_config.py`` checks they equal the config section's.
 """
 
 from __future__ import annotations
@@ -11,17 +12,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from sgtool.config import PruneConfig
 from sgtool.map.gaussian_map import GaussianMap
-
-_DEFAULTS = PruneConfig()
 
 
 @dataclass
 class PruneStrategy:
-    min_opacity: float = _DEFAULTS.min_opacity  # remove Gaussians less opaque than this
-    max_radius_fraction: float = _DEFAULTS.max_radius_fraction  # ... or with radius above
-    # this x the scene radius
+    min_opacity: float = 0.005  # remove Gaussians less opaque than this
+    max_radius_fraction: float = 0.1  # ... or with radius above this x the scene radius
 
     def keep_mask(self, gmap: GaussianMap, scene_radius: float) -> Tensor:
         """[N] bool: Gaussians to keep (finite, opaque enough, not too large)."""

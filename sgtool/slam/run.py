@@ -52,21 +52,53 @@ def check_new_run_folder(out: Path) -> None:
 
 
 def default_recipe(seq: Path, fmt: str | None) -> str | None:
-    """The recipe matching the dataset: synthetic for `sgtool synth` output, else the format's
-    own recipe when one exists (tum, replica, scannet), else None (the built-in defaults)."""
-    from sgtool.config import recipe_names
+    """The recipe a run of ``seq`` uses without ``--recipe``
+    (:func:`sgtool.recipe_choice.choose_recipe` of its format, camera size and sensor); None
+    only when the folder cannot be opened (opening it for the run reports why)."""
+    from sgtool.recipe_choice import recipe_for_sequence
 
-    if (Path(seq) / "synth.json").is_file():
-        return "synthetic"
-    if fmt is None:
-        try:
-            from sgtool.data.detect import detect_format
+    choice = recipe_for_sequence(seq, fmt)
+    return None if choice is None else choice.name
 
-            fmt = detect_format(Path(seq))
-        except Exception:  # noqa: BLE001 - open_sequence reports a bad folder properly later
-            return None
-    fmt = fmt.split("_")[0]
-    return fmt if fmt in recipe_names() else None
+
+def build_config(
+    recipe: str | Path | None,
+    overrides: list[str],
+    *,
+    semantics: str | None = None,
+    max_frames: int | None = None,
+    stride: int | None = None,
+    seed: int | None = None,
+    base: dict | None = None,
+    device: str = "auto",
+) -> SlamConfig:
+    """A run's config: the recipe (or a resumed run's stored config ``base``), then the
+    ``--set`` ``overrides``, then the dedicated options (``--semantics``, ``--max-frames``,
+    ``--stride``, ``--seed``) and ``device`` (unless an override sets ``device=``); validated.
+
+    Raises:
+        ConfigError: an unknown recipe or key, or a bad value (one line naming it).
+    """
+    from sgtool.config import apply_override, load_config, validate
+
+    if base is not None:
+        cfg = SlamConfig.from_dict(base, source="checkpoint config")
+        for ov in overrides:
+            apply_override(cfg, ov)
+    else:
+        cfg = load_config(None if recipe is None else str(recipe), overrides)
+    if semantics is not None:
+        cfg.semantics.source = semantics
+    if max_frames is not None:
+        cfg.data.max_frames = max_frames
+    if stride is not None:
+        cfg.data.stride = stride
+    if seed is not None:
+        cfg.seed = seed
+    if device != "auto" and not any(o.strip().startswith("device=") for o in overrides):
+        cfg.device = device
+    validate(cfg)
+    return cfg
 
 
 def _plural(n: int, word: str) -> str:
@@ -114,11 +146,12 @@ def run_slam(
         ConfigError, DataError: bad options or data (one line naming the fix).
         Interrupted: Ctrl-C; the checkpoint is saved and the message says how to resume.
     """
+    from sgtool.device import resolve_device
     from sgtool.errors import ConfigError, DataError, Interrupted, SgtoolError
     from sgtool.slam.frames import open_slam_sequence
     from sgtool.slam.metrics import run_metrics
     from sgtool.slam.outputs import write_config, write_outputs
-    from sgtool.slam.pipeline import SlamPipeline, resolve_device
+    from sgtool.slam.pipeline import SlamPipeline
 
     say = notify or log.warning
     seq_path = Path(seq_path)

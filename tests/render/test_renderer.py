@@ -31,11 +31,16 @@ def test_render_map_is_render_of_the_map_inputs(backend):
     r = Renderer.resolve(backend, "cpu", near=0.3)
     out = r.render_map(gmap, CAM, w2c)
     ref = render(*gmap.render_inputs(), CAM, w2c, backend=backend, near=0.3)
+    # bitwise by design: render_map calls render() on the same inputs, the same code path
     for name in ("rgb", "depth", "silhouette", "features"):
         assert torch.equal(getattr(out, name), getattr(ref, name)), name
     assert out.features.shape == (21, 33, 4)
     plain = r.render_map(gmap, CAM, w2c, features=False)
-    assert plain.features.shape == (21, 33, 0) and torch.equal(plain.rgb, ref.rgb)
+    assert plain.features.shape == (21, 33, 0)
+    # not bitwise: the reference composites the 3 + F + 2 channels in one matmul, so F changes
+    # the BLAS kernel and its summation order (1 ulp on an AVX2 host); float32 sums of < 1
+    for name in ("rgb", "depth", "silhouette"):
+        torch.testing.assert_close(getattr(plain, name), getattr(ref, name), atol=1e-6, rtol=1e-5)
     # the near plane is the handle's: a farther one culls more
     far = Renderer.resolve(backend, "cpu", near=2.0).render_map(gmap, CAM, w2c)
     assert float(far.silhouette.sum()) < float(out.silhouette.sum())
