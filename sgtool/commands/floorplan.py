@@ -11,6 +11,12 @@ import typer
 
 from sgtool.commands.common import console
 
+FLOOR_FROM = {
+    "labels": "from the floor labels",
+    "plane": "the dominant horizontal plane",
+    "lowest points": "the lowest points",
+}
+
 
 def floorplan(
     run: Annotated[Path, typer.Argument(help="Run folder of `sgtool slam`.")],
@@ -71,7 +77,8 @@ def floorplan(
     c = plan.counts
     console.print(
         f"wrote {folder}/ ({g.width} x {g.height} cells of {g.resolution:g} m, origin "
-        f"({g.origin[0]:.2f}, {g.origin[1]:.2f}); floor at z = {plan.floor_z:.3f} m; "
+        f"({g.origin[0]:.2f}, {g.origin[1]:.2f}); floor at z = {plan.floor_z:.3f} m "
+        f"({FLOOR_FROM[plan.floor_from]}{'' if plan.world_to_plan is None else ', levelled'}); "
         f"{c['occupied']} occupied, {c['free']} free, {c['unknown']} unknown, "
         f"from {c['views']} views)",
         markup=False,

@@ -8,10 +8,13 @@
    edge pixels stay. With
    ``occupied_from = "gaussians"`` the occupied cells come from the Gaussian centres
    (opacity >= ``min_opacity``) and their classifier labels instead.
-2. Floor height: the median z of the points labelled ``floor`` (else the 2nd percentile of
-   all points' z). ``band`` is measured from it.
+2. Floor height: the median z of the points labelled ``floor``; a run without floor labels
+   (``--semantics none``, TUM, SUN3D) takes the dominant horizontal plane below the cameras
+   (:mod:`sgtool.floorplan.floor`; a world frame that is not z-up is rotated so the plane is
+   level), else the 2nd percentile of all points' z. ``band`` is measured from it.
 3. Occupied: a cell holding at least ``min_hits`` points with z in the band (points labelled
-   ``floor`` do not count: they are blends at the floor's edges).
+   ``floor`` do not count: they are blends at the floor's edges; without labels every point
+   in the band counts).
    Free: not occupied, and crossed by a camera ray (every ``ray_stride``-th pixel, sampled
    every resolution / 2 from the camera to one cell short of the surface, below the band's
    top) or holding points below the band (observed floor). Unknown: the rest.
@@ -74,6 +77,8 @@ class Floorplan:
     class_names: list[str] | None
     class_colors: list[tuple[int, int, int]] | None
     counts: dict[str, int] = field(default_factory=dict)
+    floor_from: str = "labels"  # labels | plane | lowest points
+    world_to_plan: np.ndarray | None = None  # [3, 3] rotation when the plan is not world xy
 
 
 @dataclass
@@ -161,14 +166,36 @@ def gaussian_points(run: Run, min_opacity: float) -> tuple[np.ndarray, np.ndarra
     return pts, lab
 
 
-def floor_height(points: np.ndarray, labels: np.ndarray, class_names: list[str] | None) -> float:
-    """Median z of the ``floor`` points, else the 2nd percentile of all z (metres)."""
+def floor_from_labels(
+    points: np.ndarray, labels: np.ndarray, class_names: list[str] | None
+) -> float | None:
+    """Median z of the points labelled ``floor`` (metres); None with fewer than 10."""
     names = [n.lower() for n in (class_names or [])]
     if "floor" in names:
         m = labels == names.index("floor")
         if m.sum() >= 10:
             return float(np.median(points[m, 2]))
-    return float(np.percentile(points[:, 2], 2))
+    return None
+
+
+#: a floor plane tilted less than this from world z is taken as level (no rotation)
+LEVEL_TOL_DEG = 2.0
+
+
+def level_floor(pts: np.ndarray, lab: np.ndarray, run: Run) -> tuple[float, str, np.ndarray | None]:
+    """(floor height, how it was found, world-to-plan rotation or None) for ``pts`` [P, 3]."""
+    from sgtool.floorplan.floor import find_floor, rotation_to_z
+
+    z = floor_from_labels(pts, lab, run.class_names) if run.classifier is not None else None
+    if z is not None:
+        return z, "labels", None
+    plane = find_floor(pts, run.c2w)
+    if plane is None:
+        return float(np.percentile(pts[:, 2], 2)), "lowest points", None
+    if np.degrees(np.arccos(np.clip(plane.normal[2], -1, 1))) <= LEVEL_TOL_DEG:
+        on = np.abs(pts @ plane.normal - plane.offset) < 0.02
+        return float(np.median(pts[on, 2])), "plane", None
+    return plane.offset, "plane", rotation_to_z(plane.normal)
 
 
 def _majority(rows: np.ndarray, cols: np.ndarray, labels: np.ndarray, shape) -> np.ndarray:
@@ -240,7 +267,10 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
         pts, lab = g_pts, g_lab
     if len(pts) == 0:
         raise RunFolderError(f"{run.path}: the map renders empty at every frame; nothing to map")
-    floor_z = floor_height(pts, lab, run.class_names)
+    floor_z, floor_from, rot = level_floor(pts, lab, run)
+    if rot is not None:  # draw the plan in the floor's frame: its normal is z there
+        pts, g_pts = pts @ rot.T, g_pts @ rot.T
+        surf.ray_origins, surf.ray_ends = surf.ray_origins @ rot.T, surf.ray_ends @ rot.T
     lo, hi = floor_z + options.band[0], floor_z + options.band[1]
     gz = g_pts[:, 2]
     if not ((gz >= lo) & (gz <= hi)).any():
@@ -251,13 +281,15 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
         )
     names = [n.lower() for n in (run.class_names or [])]
     floor_id = names.index("floor") if "floor" in names and run.classifier is not None else -1
-    blocking = (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
+    # points labelled floor never block (they are blends at the floor's edges); without a
+    # floor label (-1 is also "no label") every point counts
+    not_floor = lab != floor_id if floor_id >= 0 else np.ones(len(lab), dtype=bool)
+    blocking = (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & not_floor
     phase = border_phase(pts[blocking, :2], options.resolution) if blocking.any() else None
     all_xy = np.concatenate([pts[:, :2], g_pts[:, :2]])
     grid = Grid.around(all_xy, options.resolution, phase=phase)
     rows, cols, inside = grid.cells(pts[:, :2])
-    # points labelled floor never block (they are blends at the floor's edges)
-    in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & (lab != floor_id)
+    in_band = inside & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & not_floor
     below = inside & (pts[:, 2] < lo)
     hits = np.zeros(grid.shape, dtype=np.int64)
     np.add.at(hits, (rows[in_band], cols[in_band]), 1)
@@ -290,4 +322,6 @@ def build_floorplan(run: Run, options: FloorplanOptions, device: str = "cpu") ->
             "unknown": int((codes == CODE_UNKNOWN).sum()),
             "views": int(len(view_indices(len(run.c2w), options.max_views))),
         },
+        floor_from=floor_from,
+        world_to_plan=rot,
     )

@@ -4,7 +4,9 @@ map.pgm, map.yaml   ROS map_server occupancy map (sgtool.floorplan.rosmap)
 semantic.png        class colours, legend, scale bar (sgtool.floorplan.picture)
 semantic.npy        [rows, cols] int64 class id per cell, -1 unknown; image order like
                     map.pgm (row 0 = largest y)
-floorplan.json      grid, floor height, band, counts, class names
+floorplan.json      grid, floor height and how it was found (labels / plane / lowest points),
+                    the world-to-plan rotation (null: the plan is world xy), band, counts,
+                    class names
 """
 
 from __future__ import annotations
@@ -46,6 +48,10 @@ def write_floorplan(run_dir: Path, plan: Floorplan, semantic: bool = True) -> Pa
                     "width": g.width,
                     "height": g.height,
                     "floor_z_m": plan.floor_z,
+                    "floor_from": plan.floor_from,
+                    "world_to_plan": None
+                    if plan.world_to_plan is None
+                    else plan.world_to_plan.tolist(),
                     "height_band_m": list(plan.band),
                     "counts": plan.counts,
                     "class_names": plan.class_names,

@@ -38,10 +38,13 @@ def gt_occupied_keys(
     area = float(triangle_areas(mesh.vertices, mesh.faces).sum())
     n = int(min(4_000_000, max(10_000, SAMPLES_PER_CELL * area / plan.grid.resolution**2)))
     pts = sample_surface(mesh, n, seed).points
-    floor_z = float(np.percentile(pts[:, 2], 2))
+    # in the plan's frame (world unless the floor was levelled: Floorplan.world_to_plan)
+    flat = pts if plan.world_to_plan is None else pts @ plan.world_to_plan.T
+    floor_z = float(np.percentile(flat[:, 2], 2))
     lo, hi = floor_z + plan.band[0], floor_z + plan.band[1]
-    sel = pts[(pts[:, 2] >= lo) & (pts[:, 2] <= hi)]
-    keys, inv = np.unique(plan.grid.lattice_keys(sel[:, :2]), axis=0, return_inverse=True)
+    band = (flat[:, 2] >= lo) & (flat[:, 2] <= hi)
+    sel = pts[band]
+    keys, inv = np.unique(plan.grid.lattice_keys(flat[band, :2]), axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     observed = np.ones(len(keys), dtype=bool)
     if camera is not None and c2w is not None:

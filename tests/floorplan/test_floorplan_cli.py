@@ -76,3 +76,43 @@ def test_height_band_without_gaussians_is_a_one_line_error(room, monkeypatch, ca
     with pytest.raises(SystemExit) as exc:
         main()
     assert exc.value.code == 2 and "--height-band" in capsys.readouterr().err
+
+
+def _floorplan_json(run_dir, gt):
+    res = CliRunner().invoke(app, ["floorplan", str(run_dir), "--gt", str(gt), "--json"])
+    assert res.exit_code == 0, res.output
+    meta = json.loads((run_dir / "floorplan" / "floorplan.json").read_text())
+    return json.loads(res.output.strip().splitlines()[-1]), meta
+
+
+def test_floorplan_without_semantics_is_geometry_only(tmp_path):
+    """Issue 31: without a classifier every point counted as floor (floor_id = -1 is also
+    "no label"): 0 occupied cells. The floor is now the dominant horizontal plane."""
+    room = room_run(tmp_path / "run", semantic=False, with_gt=tmp_path / "scene")
+    score, meta = _floorplan_json(room.run_dir, tmp_path / "scene" / "mesh.ply")
+    assert score["occupancy_iou"] > 0.85 and score["cells"] > 4 * ROOM[0] / 0.05
+    assert meta["floor_from"] == "plane" and meta["world_to_plan"] is None
+    assert meta["floor_z_m"] == pytest.approx(0.0, abs=0.01)
+    assert meta["counts"]["occupied"] > 4 * ROOM[0] / 0.05
+    m = read_ros_map(room.run_dir / "floorplan" / "map.yaml")
+    assert _cell(m, 0.01, 1.5) == CODE_OCCUPIED and _cell(m, 2.99, 1.5) == CODE_OCCUPIED
+    assert _cell(m, 0.7, 0.7) == CODE_OCCUPIED and _cell(m, 1.5, 2.1) == CODE_OCCUPIED
+    assert _cell(m, 1.5, 1.3) == CODE_FREE and _cell(m, 1.2, 0.9) == CODE_FREE
+    assert not (room.run_dir / "floorplan" / "semantic.npy").exists()
+
+
+def test_floorplan_levels_a_world_that_is_not_z_up(tmp_path):
+    """A SUN3D-like world (y down, tilted 8 degrees): the floor plane is found and levelled."""
+    from scipy.spatial.transform import Rotation
+
+    world = np.eye(4)
+    world[:3, :3] = Rotation.from_euler("xz", [98.0, 20.0], degrees=True).as_matrix()
+    world[:3, 3] = (0.3, -1.0, 2.0)
+    room = room_run(tmp_path / "run", semantic=False, with_gt=tmp_path / "scene", world=world)
+    score, meta = _floorplan_json(room.run_dir, tmp_path / "scene" / "mesh.ply")
+    assert meta["floor_from"] == "plane"
+    rot = np.asarray(meta["world_to_plan"])
+    up = world[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the room's up in this world
+    np.testing.assert_allclose(rot @ up, [0.0, 0.0, 1.0], atol=0.01)
+    assert score["occupancy_iou"] > 0.8 and score["cells"] > 4 * ROOM[0] / 0.05
+    assert meta["counts"]["occupied"] > 4 * ROOM[0] / 0.05

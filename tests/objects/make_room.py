@@ -69,9 +69,20 @@ def gt_objects(verts: np.ndarray, tris: np.ndarray, tri_labels: np.ndarray) -> l
     return out
 
 
-def room_run(run_dir: Path, *, semantic: bool = True, with_gt: Path | None = None) -> Room:
-    """Write the room as a run folder; with ``with_gt`` also SCENE/objects.json + mesh.ply."""
+def room_run(
+    run_dir: Path,
+    *,
+    semantic: bool = True,
+    with_gt: Path | None = None,
+    world: np.ndarray | None = None,
+) -> Room:
+    """Write the room as a run folder; with ``with_gt`` also SCENE/objects.json + mesh.ply.
+    ``world`` [4, 4]: a rigid transform applied to the room and the cameras (a world frame
+    that is not z-up, as SUN3D's first-camera frame)."""
     verts, _normals, tris, tri_labels = build_mesh()
+    gt = gt_objects(verts, tris, tri_labels)  # boxes in the room's own z-up frame
+    if world is not None:
+        verts = verts @ world[:3, :3].T + world[:3, 3]
     vlab = np.empty(len(verts), dtype=np.int64)
     vlab[tris.ravel()] = np.repeat(tri_labels, 3)
     nf = 16
@@ -89,6 +100,8 @@ def room_run(run_dir: Path, *, semantic: bool = True, with_gt: Path | None = Non
     c2w = np.stack(
         [look_at(eye, (1.5 + dx, 1.5 + dy, 0.3)) for dx, dy in ((1, 0), (0, 1), (-1, 0), (0, -1))]
     )
+    if world is not None:
+        c2w = world[None] @ c2w
     camera = Camera(128, 96, 64.0, 64.0, 63.5, 47.5)
     write_run(
         run_dir,
@@ -101,7 +114,6 @@ def room_run(run_dir: Path, *, semantic: bool = True, with_gt: Path | None = Non
         gt_c2w=c2w,
     )
     mesh = MeshData(verts, tris, None, vlab, list(CLASS_NAMES))
-    gt = gt_objects(verts, tris, tri_labels)
     if with_gt is not None:
         from sgtool.export.meshio import write_mesh_ply
 
