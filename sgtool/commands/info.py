@@ -63,24 +63,36 @@ def describe(seq, samples: int = 5) -> dict:
     }
 
 
+#: bad frames named in `info --check`'s error (the count says how many there are)
+NAMED_BAD_FRAMES = 5
+
+
 def check_frames(seq, progress=None) -> int:
     """Read every frame of ``seq`` (colour, depth, labels); returns how many were read.
 
-    Raises DataError naming the first unreadable frame's file and how many are bad."""
+    Raises DataError with how many frames are bad, the first :data:`NAMED_BAD_FRAMES` of them
+    (index and colour file) and the first one's error (which names the file)."""
     from sgtool.errors import DataError
 
-    bad: list[str] = []
+    bad: list[tuple[int, str]] = []
     n = len(seq)
     for i in range(n):
         try:
             seq[i]
         except DataError as exc:
-            bad.append(str(exc))
+            bad.append((i, str(exc)))
         if progress is not None:
             progress(i + 1, n)
     if bad:
+        entries = getattr(seq, "entries", None)
+        names = [
+            f"{i} ({entries[i].rgb.name})" if entries is not None else str(i)
+            for i, _ in bad[:NAMED_BAD_FRAMES]
+        ]
+        more = f" and {len(bad) - NAMED_BAD_FRAMES} more" if len(bad) > NAMED_BAD_FRAMES else ""
         raise DataError(
-            f"{len(bad)} of {n} frames cannot be read; the first: {bad[0]} "
+            f"{len(bad)} of {n} frames cannot be read: frame{'s' if len(bad) > 1 else ''} "
+            f"{', '.join(names)}{more}; the first: {bad[0][1]} "
             "(fix or remove those frames before `sgtool slam`)"
         )
     return n
@@ -108,17 +120,18 @@ def info(
     from sgtool.data import open_sequence
 
     seq = open_sequence(seq_path, format, camera=camera)
-    d = describe(seq)
-    if check:
+    checked = None
+    if check:  # before the 5 samples of describe(): a bad sampled frame must not stop it first
         from rich.progress import Progress
 
         from sgtool.commands.common import err_console
 
         with Progress(console=err_console, transient=True) as bar:
             task = bar.add_task("reading frames", total=len(seq))
-            d["frames_checked"] = check_frames(
-                seq, progress=lambda i, n: bar.update(task, completed=i)
-            )
+            checked = check_frames(seq, progress=lambda i, n: bar.update(task, completed=i))
+    d = describe(seq)
+    if checked is not None:
+        d["frames_checked"] = checked
     if as_json:
         print(json.dumps(d, indent=2))
         return

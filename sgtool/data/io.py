@@ -21,10 +21,23 @@ def _imread(path: Path, flags: int, what: str) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{what} {path} does not exist; check the dataset folder")
-    img = cv2.imread(str(path), flags)
+    data = path.read_bytes()
+    if _truncated(data):  # caught here: libpng would print "libpng error: ..." to stderr
+        raise DataError(f"cannot read {what} {path}; the file is truncated (re-copy it)")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if img is None or img.size == 0:
         raise DataError(f"cannot read {what} {path}; the file is corrupt or not an image")
     return img
+
+
+def _truncated(data: bytes) -> bool:
+    """A PNG without its closing IEND chunk, or a JPEG without its end-of-image marker
+    (trailing zero padding allowed); other files are left to the decoder."""
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return b"IEND" not in data[-16:]
+    if data.startswith(b"\xff\xd8"):
+        return not data.rstrip(b"\x00").endswith(b"\xff\xd9")
+    return False
 
 
 def read_rgb(path: Path) -> np.ndarray:

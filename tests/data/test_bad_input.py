@@ -176,6 +176,15 @@ def test_info_check_reads_every_frame(sgtool_cli, one_line_error, make_folder):
     assert code == 0, err
     code, _, err = sgtool_cli("info", root, "--check")
     one_line_error(code, err, "1 of 9 frames cannot be read", str(bad))
+    # issue 31: bad frames among the sampled ones (0, 4, 8) are all listed too, not the first
+    for i in (0, 4, 5, 6, 7, 8):
+        f = root / "depth" / f"{i}.png"
+        f.write_bytes(f.read_bytes()[:40])
+    code, _, err = sgtool_cli("info", root, "--check")
+    one_line_error(code, err, "7 of 9 frames cannot be read: frames 0 (0.png), 3 (3.png), "
+                   "4 (4.png), 5 (5.png), 6 (6.png) and 2 more; the first: ",
+                   str(root / "depth" / "0.png"))  # fmt: skip
+    make_folder(9)  # fresh files
     bad.unlink()
     (root / "rgb" / "3.png").unlink()
     (root / "labels" / "3.png").unlink()
@@ -184,3 +193,31 @@ def test_info_check_reads_every_frame(sgtool_cli, one_line_error, make_folder):
     code, out, err = sgtool_cli("info", root, "--check")
     assert code == 0, err
     assert "check       all 8 frames read" in out
+
+
+@pytest.mark.parametrize("ext", ["png", "jpg"])
+def test_truncated_image_is_one_error_and_nothing_leaks_onto_stderr(tmp_path, capfd, ext):
+    """Issue 31: libpng printed "libpng error: Read Error" on the process's stderr (fd 2)
+    before the clean error line; a truncated JPEG decoded silently with a grey bottom."""
+    import cv2
+
+    from sgtool.data.io import read_depth, read_rgb
+    from sgtool.errors import DataError
+
+    img = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+    whole = tmp_path / f"whole.{ext}"
+    cv2.imwrite(str(whole), img)
+    assert read_rgb(whole).shape == (48, 64, 3)
+    cut = tmp_path / f"cut.{ext}"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])
+    with pytest.raises(DataError, match=f"cannot read colour image {cut}; the file is truncated"):
+        read_rgb(cut)
+    if ext == "png":
+        depth = tmp_path / "d.png"
+        cv2.imwrite(str(depth), np.full((8, 8), 1000, np.uint16))
+        np.testing.assert_allclose(read_depth(depth, 1000.0), 1.0)
+        depth.write_bytes(depth.read_bytes()[:-20])
+        with pytest.raises(DataError, match="truncated"):
+            read_depth(depth, 1000.0)
+    out, err = capfd.readouterr()
+    assert err == "" and out == ""
