@@ -27,7 +27,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -52,6 +52,9 @@ from sgtool.metrics.image import (
 from sgtool.metrics.semantic import ConfusionMatrix, PerFrameMIoU
 from sgtool.metrics.trajectory import ate, ate_errors, rpe
 from sgtool.run_folder import Run, json_safe, load_run
+
+if TYPE_CHECKING:
+    from sgtool.config import DataConfig
 
 log = logging.getLogger(__name__)
 
@@ -283,6 +286,12 @@ def evaluate_run(
     gt = _gt_poses(run, sequence, src)
     traj = _trajectory_part(run, gt)
     warnings = list(traj.warnings)
+    processed, in_sequence = len(run.c2w), frames_in_sequence(len(sequence), dc)
+    if processed < in_sequence:
+        warnings.append(
+            f"unfinished run: it covers {processed} of the sequence's {in_sequence} frames "
+            "(continue it with `sgtool slam SEQ --out RUN --resume`)"
+        )
     plan = _plan_frames(run, gt, traj.aligned, every, novel, seq, fmt, dc, warnings)
     lp_path = lpips_weights_path(lpips_weights)
     lp_model = load_lpips(lp_path) if lp_path is not None else None
@@ -294,6 +303,8 @@ def evaluate_run(
     )  # fmt: skip
 
     metrics = dict(traj.metrics)
+    metrics["frames_processed"] = processed
+    metrics["frames_in_sequence"] = in_sequence
     for kind, prefix in SETS.items():
         if kind != "tracked" and not scored.accs[kind].frames:
             continue
@@ -315,6 +326,13 @@ def evaluate_run(
     per_frame["frames"] = {k: {str(i): r for i, r in v.items()} for k, v in scored.records.items()}
     palette = class_palette(run, num_classes) if num_classes else None
     return EvalResult(metrics, per_frame, scored.samples, names, palette, traj.traj, warnings)
+
+
+def frames_in_sequence(num_raw: int, data: DataConfig) -> int:
+    """How many frames `sgtool slam` processes of a sequence of ``num_raw`` frames under the
+    run's ``[data]`` selection (``range(start, num_raw, stride)``, at most ``max_frames``)."""
+    n = len(range(data.start, num_raw, data.stride))
+    return min(n, data.max_frames) if data.max_frames else n
 
 
 # the steps of evaluate_run --------------------------------------------------------------------

@@ -141,6 +141,10 @@ def _fmt(v: Any, digits: int = 3) -> str:
 def summary_rows(m: dict[str, Any]) -> list[tuple[str, str, str]]:
     """(section, metric name with its convention, value) rows shared by the table and report.md."""
     rows: list[tuple[str, str, str]] = []
+    done, total = m.get("frames_processed"), m.get("frames_in_sequence")
+    if done is not None and total is not None:
+        left = " (unfinished)" if done < total else ""
+        rows.append(("run", "frames processed", f"{done} of {total}{left}"))
     if m.get("ate_rmse_cm") is not None:
         rows += [
             ("trajectory", "ATE RMSE (cm)", _fmt(m["ate_rmse_cm"])),

@@ -244,7 +244,8 @@ def ms_ssim(pred, gt, data_range: float = 1.0) -> float:
     if levels < len(MS_SSIM_WEIGHTS):
         if (h, w) not in _WARNED_SIZES:
             _WARNED_SIZES.add((h, w))
-            log.warning(
+            # debug, not a warning: the eval table / report say it once (eval.ms_ssim_scales)
+            log.debug(
                 "MS-SSIM on a %d x %d image uses %d of 5 scales (needs min side > 160 for all)",
                 h,
                 w,

@@ -42,8 +42,10 @@ def make_fake_run(
     keyframe_every: int = 2,
     noise_cm: float = 0.5,
     seed: int = 0,
+    frames: int | None = None,
 ) -> dict:
-    """Write RUN/checkpoint.pt (the run-folder contract) for ``scene``; returns the state."""
+    """Write RUN/checkpoint.pt (the run-folder contract) for ``scene``; returns the state.
+    ``frames``: only the first ``frames`` frames processed (an unfinished run)."""
     from sgtool.config import SlamConfig
     from sgtool.data import open_sequence
     from sgtool.map.gaussian_map import GaussianMap
@@ -57,7 +59,7 @@ def make_fake_run(
     cfg.data.downscale = 1.0
     cfg.eval.holdout_every = holdout_every
     rng = np.random.default_rng(seed)
-    n = len(seq)
+    n = len(seq) if frames is None else frames
     holdout = [i for i in range(n) if holdout_every and i > 0 and i % holdout_every == 0]
     keyframes = [i for i in range(0, n, keyframe_every) if i not in holdout]
     protos = class_prototypes(len(seq.class_names), 16, seed)

@@ -136,3 +136,24 @@ def test_render_width_height_and_scale(fake_run, tmp_path):
     res = _invoke("render", str(fake_run), "--frame", "1", "--out", str(tmp_path / "x"),
                   "--scale", "2", "--width", "10")  # fmt: skip
     assert "not both" in str(res.exception)
+
+
+def test_eval_of_an_unfinished_run_says_how_many_frames_it_covers(synth_scene, tmp_path, make_run):
+    """Issue 31: a checkpoint of 4 frames got a full table and nothing saying so."""
+    from sgtool.data import open_sequence
+
+    total = len(open_sequence(synth_scene))
+    run = tmp_path / "run"
+    make_run(synth_scene, run, frames=4)
+    res = _invoke("eval", str(run), "--no-report", "--backend", "reference")
+    assert res.exit_code == 0, res.output
+    assert f"4 of {total} (unfinished)" in res.output
+    m = json.loads((run / "metrics.json").read_text())
+    assert (m["frames_processed"], m["frames_in_sequence"]) == (4, total)
+    assert any(f"covers 4 of the sequence's {total} frames" in w for w in m["eval"]["warnings"])
+    make_run(synth_scene, run)  # the whole sequence: no "unfinished"
+    res = _invoke("eval", str(run), "--no-report", "--backend", "reference")
+    assert res.exit_code == 0, res.output
+    assert f"{total} of {total}" in res.output and "(unfinished)" not in res.output
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["frames_processed"] == m["frames_in_sequence"] == total

@@ -147,9 +147,10 @@ def test_ms_ssim_small_images_use_fewer_scales(frames, caplog):
     from sgtool.metrics import image
 
     image._WARNED_SIZES.discard((20, 30))
-    with caplog.at_level("WARNING"):
+    with caplog.at_level("DEBUG"):
         v = ms_ssim(small_p, small_g)
-    assert "1 of 5 scales" in caplog.text
+    # issue 31: a debug line, not a warning at every eval (the report says it once)
+    assert [r.levelname for r in caplog.records if "1 of 5 scales" in r.message] == ["DEBUG"]
     assert v == pytest.approx(max(ssim(small_p, small_g), 0.0), abs=1e-9)  # one scale = SSIM
     with pytest.raises(ValueError, match="at least 11"):
         ms_ssim(pred[:10, :30], gt[:10, :30])
