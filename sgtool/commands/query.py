@@ -58,8 +58,7 @@ def query(
         print(json.dumps(out))
         return
     if not hits:
-        within = f" within {radius:g} m" if radius is not None else ""
-        console.print(f"no {names[cid]} instances{within} of {where}", markup=False)
+        console.print(no_hits_line(names[cid], path, radius, where, point), markup=False)
         return
     from rich.table import Table
 
@@ -77,6 +76,14 @@ def query(
             f"{o.confidence:.3f}",
         )
     console.print(table)
+
+
+def no_hits_line(name: str, objects_json: Path, radius: float | None, where: str, point) -> str:
+    """What `query` prints when no instance matches: none at all, or none within the radius."""
+    if radius is None:
+        return f"no {name} instances in {objects_json}"
+    xyz = ", ".join(f"{v:.2f}" for v in point)
+    return f"no {name} instances within {radius:g} m of {where} ({xyz})"
 
 
 def register(app: typer.Typer) -> None:

@@ -130,6 +130,15 @@ def test_query_nearest_first_and_unknown_class(room, monkeypatch, capsys):
         "query", room.run_dir, "--class", "CHAIR", "--near", "2.5,0.5,0", "--radius", "1", "--json"
     )
     assert len(json.loads(res.output)) == 1
+    # issue 31: no hits read "no chair instances of the last camera position"
+    res = _invoke("query", room.run_dir, "--class", "chair", "--near", "9,9,0", "--radius", "0.5")
+    assert res.exit_code == 0, res.output
+    assert res.output.strip() == (
+        "no chair instances within 0.5 m of the given point (9.00, 9.00, 0.00)"
+    )
+    res = _invoke("query", room.run_dir, "--class", "floor")
+    assert res.exit_code == 0, res.output
+    assert res.output.strip() == f"no floor instances in {room.run_dir / 'objects.json'}"
     code, err = _main(monkeypatch, capsys, "query", room.run_dir, "--class", "chiar")
     assert code == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
     assert "did you mean chair" in err and "table" in err
