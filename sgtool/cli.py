@@ -173,6 +173,51 @@ def _guard_commands(typer_app: typer.Typer) -> None:
             _guard_commands(group.typer_instance)
 
 
+#: commands that compute and take ``--device`` after their name too (it also goes before the
+#: command, for every command: ``sgtool --device cuda slam ...``)
+DEVICE_COMMANDS = frozenset(
+    {"slam", "eval", "render", "train-seg", "seg", "batch", "bench", "export", "compare",
+     "objects", "floorplan", "demo"}
+)  # fmt: skip
+
+_DEVICE_HELP = "auto (cuda if available, else cpu), cpu or cuda (as the root --device)."
+
+
+def _with_device(callback: Any) -> Any:
+    """``callback`` with a ``--device`` option of its own that sets the root ``--device``."""
+    import inspect
+
+    if "device" in inspect.signature(callback).parameters:
+        return callback
+
+    @functools.wraps(callback)
+    def with_device(*args: Any, device: str | None = None, **kwargs: Any) -> Any:
+        if device is not None:
+            STATE.device = device
+        return callback(*args, **kwargs)
+
+    annotation = Annotated[str | None, typer.Option("--device", help=_DEVICE_HELP)]
+    sig = inspect.signature(callback)
+    param = inspect.Parameter("device", inspect.Parameter.KEYWORD_ONLY, default=None,
+                              annotation=annotation)  # fmt: skip
+    with_device.__signature__ = sig.replace(  # type: ignore[attr-defined]
+        parameters=[*sig.parameters.values(), param]
+    )
+    with_device.__annotations__ = {**callback.__annotations__, "device": annotation}
+    return with_device
+
+
+def _add_device_options(typer_app: typer.Typer, every: bool = False) -> None:
+    """Give the :data:`DEVICE_COMMANDS` (every command of their sub-apps) ``--device``."""
+    for info in typer_app.registered_commands:
+        name = info.name or (info.callback.__name__ if info.callback else "")
+        if info.callback is not None and (every or name in DEVICE_COMMANDS):
+            info.callback = _with_device(info.callback)
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _add_device_options(group.typer_instance, every or group.name in DEVICE_COMMANDS)
+
+
 try:
     for _name in COMMAND_MODULES:
         try:
@@ -182,6 +227,7 @@ try:
                 raise
             continue
         _mod.register(app)
+    _add_device_options(app)
     _guard_commands(app)
     _hide_flag_types()
 except KeyboardInterrupt:
