@@ -28,13 +28,47 @@ def opener(format: str) -> Callable[..., Sequence]:  # noqa: A002
     return getattr(importlib.import_module(module), fn)
 
 
+#: format -> the entries its detection looks for (a trailing / = a folder), to name what a
+#: near miss lacks
+_SIGNATURES = {
+    "folder": ("camera.json", "rgb/", "depth/"),
+    "tum": ("rgb.txt", "depth.txt", "rgb/", "depth/"),
+    "scannet": ("color/", "depth/", "intrinsic/"),
+    "replica_semnerf": ("rgb/", "depth/", "traj_w_c.txt"),
+    "replica": ("results/", "traj.txt"),
+}
+
+
 def detect_format(path: Path) -> str:
-    """Name of the format of the folder ``path``; DataError when none matches."""
+    """Name of the format of the folder ``path``; DataError when none matches (naming what
+    the nearest format lacks, when some of its entries are there)."""
     path = Path(path)
     for name, (module, _, test) in _OPENERS.items():
         if getattr(importlib.import_module(module), test)(path):
             return name
+    near = nearest_format(path)
+    if near is not None:
+        fmt, missing = near
+        raise DataError(
+            f"{path} is not a dataset folder of any known format: the nearest, {fmt}, also "
+            f"needs {' and '.join(missing)} (see docs/formats/{fmt}.md); or pass --format"
+        )
     raise DataError(
         f"{path} is not a dataset folder of any known format ({', '.join(_OPENERS)}); "
         "see docs/formats/ or pass --format"
     )
+
+
+def nearest_format(path: Path) -> tuple[str, list[str]] | None:
+    """(format, its missing entries) of the format with the most of its entries in ``path``
+    (ties: detection order); None when no format has any."""
+    best: tuple[int, str, list[str]] | None = None
+    for name, entries in _SIGNATURES.items():
+        present = [e for e in entries if _has(path, e)]
+        if present and (best is None or len(present) > best[0]):
+            best = (len(present), name, [e for e in entries if e not in present])
+    return None if best is None or not best[2] else (best[1], best[2])
+
+
+def _has(path: Path, entry: str) -> bool:
+    return (path / entry).is_dir() if entry.endswith("/") else (path / entry).is_file()

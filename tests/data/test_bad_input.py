@@ -41,6 +41,28 @@ def test_folder_of_no_known_format(sgtool_cli, one_line_error, tmp_path):
     one_line_error(code, err, "junk", "not a dataset folder", "--format")
 
 
+@pytest.mark.parametrize(
+    ("entries", "fmt", "missing"),
+    [
+        (("rgb/", "depth/", "poses.txt"), "folder", "camera.json"),  # issue 31
+        (("rgb.txt", "rgb/", "depth/"), "tum", "depth.txt"),
+        (("color/", "depth/"), "scannet", "intrinsic/"),
+        (("camera.json",), "folder", "rgb/ and depth/"),
+    ],
+)
+def test_a_near_miss_names_what_the_nearest_format_lacks(
+    sgtool_cli, one_line_error, tmp_path, entries, fmt, missing
+):
+    root = tmp_path / "seq"
+    root.mkdir()
+    for e in entries:
+        (root / e).mkdir() if e.endswith("/") else (root / e).touch()
+    code, _, err = sgtool_cli("info", root)
+    one_line_error(code, err, f"the nearest, {fmt}, also needs {missing} "
+                   f"(see docs/formats/{fmt}.md); or pass --format")  # fmt: skip
+    assert (Path(__file__).parents[2] / "docs" / "formats" / f"{fmt}.md").is_file()
+
+
 def test_colour_depth_count_mismatch_folder(sgtool_cli, one_line_error, make_folder):
     root, _ = make_folder(3)
     (root / "depth" / "2.png").unlink()
