@@ -24,7 +24,9 @@ native: setup
 demo: setup
 	$(BIN)/sgtool demo
 
+# chromium (the viewer's browser test) is installed here, not in setup: the demo never needs it
 test: setup
+	bash scripts/system-deps.sh --browser
 	$(BIN)/python -m pytest -q
 
 # the CLI tests under the lowest and the highest typer that pyproject.toml allows
