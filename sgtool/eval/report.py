@@ -1,7 +1,7 @@
 """The visual report of ``sgtool eval``: RUN/report/ with plots, an image grid and report.md.
 
 trajectory.png   top view (the two axes of largest ground-truth spread), ground truth as a
-                 grey line, the aligned estimate as points coloured by ATE (cm)
+                 thin black line over the aligned estimate's points, coloured by ATE (cm)
 per_frame.png    ATE per frame, PSNR and mIoU per evaluated frame (tracked / held-out)
 grid.png         per sample frame: GT | render | depth error | GT labels | rendered labels,
                  with a legend of the classes shown

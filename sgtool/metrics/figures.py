@@ -52,24 +52,38 @@ def plot_trajectory(
     gt: np.ndarray | None = None,  # [T, 3] ground-truth centres, or None
     err_cm: np.ndarray | None = None,  # [T] ATE per frame, or None
 ) -> None:
-    """trajectory.png: top view (the two axes of largest spread), ground truth as a grey line,
-    the estimate as points coloured by ATE (cm) when known."""
+    """trajectory.png: top view (the two axes of largest spread), the estimate as points
+    coloured by ATE (cm) when known, and the ground truth as a thin black line drawn over
+    them (under the dots it was hidden wherever the estimate is close)."""
+    plt = pyplot()
+    fig, _ = trajectory_figure(est, gt, err_cm)
+    save_png(fig, path)
+    plt.close(fig)
+
+
+#: drawing order: the estimate's dots below, the ground-truth line on top
+EST_ZORDER, GT_ZORDER = 2, 4
+GT_COLOR = "black"
+
+
+def trajectory_figure(est: np.ndarray, gt: np.ndarray | None = None, err_cm=None):
+    """The (figure, axes) of :func:`plot_trajectory` (same arguments), not saved."""
     plt = pyplot()
     a, b = top_view_axes(gt if gt is not None and len(gt) else est)
     fig, ax = plt.subplots(figsize=(5.5, 5))
-    if gt is not None and len(gt):
-        ax.plot(gt[:, a], gt[:, b], "-", color="0.6", lw=2, label="ground truth")
     if err_cm is not None and len(err_cm) == len(est):
         sc = ax.scatter(est[:, a], est[:, b], c=err_cm, cmap="viridis", s=14,
-                        label="estimate (aligned)", zorder=3)  # fmt: skip
+                        label="estimate (aligned)", zorder=EST_ZORDER)  # fmt: skip
         fig.colorbar(sc, ax=ax, label="ATE (cm)")
     else:
-        ax.plot(est[:, a], est[:, b], ".-", color="C3", ms=4, label="estimate", zorder=3)
+        ax.plot(est[:, a], est[:, b], ".-", color="C3", ms=4, label="estimate", zorder=EST_ZORDER)
+    if gt is not None and len(gt):
+        ax.plot(gt[:, a], gt[:, b], "-", color=GT_COLOR, lw=1.0, label="ground truth",
+                zorder=GT_ZORDER)  # fmt: skip
     names = "xyz"
     ax.set_xlabel(f"{names[a]} (m)")
     ax.set_ylabel(f"{names[b]} (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=8)
     ax.set_title("trajectory, top view")
-    save_png(fig, path)
-    plt.close(fig)
+    return fig, ax

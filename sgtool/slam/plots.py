@@ -1,7 +1,7 @@
 """plots/*.png of a run (matplotlib, Agg):
 
 trajectory.png      the same drawing as RUN/report/trajectory.png (sgtool.metrics.figures): top
-                    view, ground truth grey, the rigidly aligned estimate coloured by ATE (cm)
+                    view, ground truth a black line over the aligned estimate coloured by ATE
 tracking.png        per frame: ATE (with ground truth), seconds, Gaussian count, tracking loss
 render_metrics.png  PSNR, SSIM and depth L1 of the evaluated frames
 """
