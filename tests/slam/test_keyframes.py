@@ -74,5 +74,7 @@ def test_overlap_fractions_of_many_keyframes_are_each_keyframes_own():
     cur = _pose(yaw_deg=10).float()
     frac = overlap_fractions(depth, cur, kfs, CAM, 200, np.random.default_rng(3))
     one = [overlap_fractions(depth, cur, [k], CAM, 200, np.random.default_rng(3)) for k in kfs]
+    # bitwise by design: overlap_fractions projects with element-wise ops in a fixed order
+    # (no matmul, no reduction across keyframes), so the batch cannot change a keyframe's sum
     assert torch.equal(frac, torch.cat(one))
     assert 0 < int((frac > 0).sum()) < len(kfs)

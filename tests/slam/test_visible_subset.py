@@ -82,6 +82,9 @@ def test_visible_subset_mapping_is_bitwise_the_full_maps(backend: str, semantic:
         results.append((g, clf, mapper.last_subset_size))
     (ga, ca, na), (gb, cb, nb) = results
     assert nb == -1 and 0 < na < len(gmap)  # the subset really left Gaussians out
+    # bitwise by design: the subset keeps the visible Gaussians in their order, and both
+    # backends composite only Gaussians whose footprint reaches a pixel (the others never
+    # enter a tile list), so every render, gradient and Adam step is the same arithmetic
     for k in gmap.params:
         assert torch.equal(ga.params[k], gb.params[k]), k
         assert not ga.params[k].requires_grad
