@@ -19,8 +19,8 @@ err_console = Console(stderr=True, soft_wrap=True)
 def recipe_option(panel: str | None = None) -> typer.models.OptionInfo:
     """The ``--recipe`` option of every command that runs SLAM (slam, batch, bench slam)."""
     return typer.Option(
-        help="Recipe name (synthetic, tum, replica, scannet) or .toml path "
-        "(default: the one matching the sequence format).",
+        help="Recipe name (synthetic, tum, replica, scannet, rgbd-vga, ...) or .toml path "
+        "(default: chosen from the format, image size and sensor; printed at the start).",
         rich_help_panel=panel,
     )
 
