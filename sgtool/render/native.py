@@ -68,10 +68,15 @@ def _bind(path: Path) -> ctypes.CDLL:
     return lib
 
 
+def switched_off() -> bool:
+    """True when the environment says ``SGTOOL_NATIVE=0`` (the torch reference renders)."""
+    return os.environ.get("SGTOOL_NATIVE", "1").strip().lower() in ("0", "off", "false", "no")
+
+
 def _library(build_if_missing: bool = True) -> ctypes.CDLL | None:
     if _state["lib"] is not None:
         return _state["lib"]  # type: ignore[return-value]
-    if os.environ.get("SGTOOL_NATIVE", "1").strip().lower() in ("0", "off", "false", "no"):
+    if switched_off():
         return None
     if _state["error"] is not None:
         return None

@@ -24,6 +24,8 @@ INPUTS = ("means", "radii", "rgb", "opacity", "features")
 
 if native_build.compiler() is None:
     pytest.skip("no C++ compiler: the native backend cannot be built", allow_module_level=True)
+if native.switched_off():  # the suite on the reference backend
+    pytest.skip("SGTOOL_NATIVE=0 switches the native backend off", allow_module_level=True)
 
 
 @pytest.fixture(scope="module", autouse=True)
