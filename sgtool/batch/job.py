@@ -169,10 +169,27 @@ def _slam_step(spec: JobSpec, run_dir: Path, seq: Path) -> str | None:
     if state == INTERRUPTED:
         ck = load_checkpoint_dict(run_dir)
         cfg = build_job_config(spec, base=ck["config"])
+        print("recipe: the run's own config.toml (resumed)", flush=True)  # into the job's log
         run_slam(seq, run_dir, cfg, resume=True, checkpoint=ck)
         return "slam (resumed)"
-    run_slam(seq, run_dir, build_job_config(spec))
+    cfg = build_job_config(spec)
+    print(recipe_line(spec), flush=True)
+    run_slam(seq, run_dir, cfg)
     return "slam"
+
+
+def recipe_line(spec: JobSpec) -> str:
+    """The job log's ``recipe: NAME (why)`` line, as `sgtool slam` prints it."""
+    from sgtool.recipe_choice import recipe_for_sequence
+
+    if spec.recipe is not None:
+        return f"recipe: {spec.recipe} (--recipe)"
+    choice = recipe_for_sequence(Path(spec.seq))
+    return (
+        "recipe: (the folder does not open)"
+        if choice is None
+        else (f"recipe: {choice.name} ({choice.reason})")
+    )
 
 
 def _eval_step(run_dir: Path, device: str) -> None:

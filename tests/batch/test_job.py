@@ -46,6 +46,8 @@ def test_interrupted_run_is_resumed_then_skipped_then_evaluated(tiny_seqs, tmp_p
     assert m["ate_rmse_cm"] < 20.0  # 4 frames at 32x24 with a cheap recipe: coarse, not lost
     log = Path(spec.log_path).read_text()
     assert "1 torch threads" in log and "--- done" in log
+    assert "recipe: synthetic (chosen for a 64x48 sgtool synth scene" in log  # issue 31
+    assert "recipe: the run's own config.toml (resumed)" in log
 
     stamp = (run / "checkpoint.pt").stat().st_mtime_ns
     assert pending_steps(spec) == []
@@ -71,7 +73,7 @@ def test_corrupt_sequence_fails_alone_with_one_line(tiny_seqs, tmp_path):
     res = run_job(spec)
     assert res.status == "failed" and res.steps == []
     assert res.error.startswith("slam: cannot read depth image ")
-    assert "depth000002.png; the file is corrupt or not an image" in res.error
+    assert "depth000002.png; the file is truncated (re-copy it)" in res.error  # cut at 100 B
     assert res.error.endswith("--resume)")  # slam's hint: the frames done are checkpointed
     assert "\n" not in res.error
     log = Path(spec.log_path).read_text()
