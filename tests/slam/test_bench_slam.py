@@ -29,7 +29,10 @@ def test_bench_slam_runs_sgtool_and_the_peer_on_the_same_frames(scene):
             "--set", "tracking.iterations=8"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
-    rows = [json.loads(line) for line in result.output.strip().splitlines()]
+    # one JSON object per line on stdout; the recipe line goes to stderr (mixed in here)
+    lines = result.output.strip().splitlines()
+    assert "recipe: synthetic (chosen for a 160x120 sgtool synth scene" in result.output
+    rows = [json.loads(line) for line in lines if line.startswith("{")]
     assert [r["system"] for r in rows] == ["sgtool", "open3d"]
     ours, peer = rows
     for r in rows:

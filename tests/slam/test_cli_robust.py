@@ -116,7 +116,10 @@ def test_corrupt_frame_keeps_the_checkpoint_and_says_how_to_resume(
     depth.write_bytes(good[: len(good) // 3])  # a truncated PNG
     run = tmp_path / "run"
     code, _, err = sgtool_cli("slam", seq, "--out", run)
-    assert code == 2 and len(_lines(err)) == 1, err
+    # the run's start line (issue 31: the recipe it uses), then the one error line
+    lines = _lines(err)
+    assert code == 2 and len(lines) == 2 and lines[0].startswith("recipe: synthetic ("), err
+    assert lines[1].startswith("error: ")
     assert "depth000002.png" in err and "keeps frames 0-1" in err
     assert f"sgtool slam {seq} --out {run} --resume" in err
     depth.write_bytes(good)
@@ -142,7 +145,9 @@ def test_ctrl_c_prints_one_resume_line_and_exits_130(sgtool_cli, monkeypatch, sc
     run = tmp_path / "run"
     code, _, err = sgtool_cli("slam", scene, "--out", run)
     assert code == 130
-    assert _lines(err) == [
+    lines = _lines(err)
+    assert lines[0].startswith("recipe: synthetic (")  # the run's start line (issue 31)
+    assert lines[1:] == [
         f"interrupted after 1 frame; checkpoint saved. Continue with: "
         f"sgtool slam {scene} --out {run} --resume"
     ]
