@@ -66,16 +66,12 @@ def read_metrics(run_dir: Path) -> dict[str, Any]:
 def build_job_config(spec: JobSpec, base: dict | None = None):
     """The SlamConfig of a job: recipe (default: the sequence's own) or a resumed run's
     config ``base``, then ``--set``, then the root ``--device``."""
-    from sgtool.commands.slam import build_config
-    from sgtool.slam.run import default_recipe
+    from sgtool.slam.run import build_config, default_recipe
 
     recipe = spec.recipe
     if recipe is None and base is None:
         recipe = default_recipe(Path(spec.seq), None)
-    cfg = build_config(recipe, list(spec.overrides), base=base)
-    if spec.device != "auto" and not any(o.strip().startswith("device=") for o in spec.overrides):
-        cfg.device = spec.device
-    return cfg
+    return build_config(recipe, list(spec.overrides), base=base, device=spec.device)
 
 
 def run_config(spec: JobSpec):
@@ -173,10 +169,27 @@ def _slam_step(spec: JobSpec, run_dir: Path, seq: Path) -> str | None:
     if state == INTERRUPTED:
         ck = load_checkpoint_dict(run_dir)
         cfg = build_job_config(spec, base=ck["config"])
+        print("recipe: the run's own config.toml (resumed)", flush=True)  # into the job's log
         run_slam(seq, run_dir, cfg, resume=True, checkpoint=ck)
         return "slam (resumed)"
-    run_slam(seq, run_dir, build_job_config(spec))
+    cfg = build_job_config(spec)
+    print(recipe_line(spec), flush=True)
+    run_slam(seq, run_dir, cfg)
     return "slam"
+
+
+def recipe_line(spec: JobSpec) -> str:
+    """The job log's ``recipe: NAME (why)`` line, as `sgtool slam` prints it."""
+    from sgtool.recipe_choice import recipe_for_sequence
+
+    if spec.recipe is not None:
+        return f"recipe: {spec.recipe} (--recipe)"
+    choice = recipe_for_sequence(Path(spec.seq))
+    return (
+        "recipe: (the folder does not open)"
+        if choice is None
+        else (f"recipe: {choice.name} ({choice.reason})")
+    )
 
 
 def _eval_step(run_dir: Path, device: str) -> None:
@@ -232,7 +245,7 @@ def run_job(spec: JobSpec, report: Reporter | None = None) -> JobResult:
             f"{torch.get_num_threads()} torch threads"
         )
         try:
-            from sgtool.commands.common import resolve_device
+            from sgtool.device import resolve_device
 
             start("slam")
             slam_label = _slam_step(spec, run_dir, seq)
