@@ -237,13 +237,19 @@ inline void Footprint<float>::offsets(int tx0, int ty0, float u, float v, float 
   const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7), mhalf = _mm256_set1_ps(-0.5f);
   const __m256 vu = _mm256_set1_ps(u), vsu = _mm256_set1_ps(su);
   const __m256 vv = _mm256_set1_ps(v), vsv = _mm256_set1_ps(sv);
+  // only the half rows / half columns the box touches (set by clip): every reader loads whole
+  // halves of 8 lanes, and only halves that hold some of the box's columns or rows
   for (int q = 0; q < TILE; q += 8) {
+    if (!((cols >> q) & 0xffu)) continue;
     const __m256 x = _mm256_add_ps(_mm256_set1_ps(float(tx0 + q)), lane);
     const __m256 d = _mm256_div_ps(_mm256_sub_ps(x, vu), vsu);
     const __m256 d2 = _mm256_mul_ps(d, d);
     _mm256_storeu_ps(dx + q, d);
     _mm256_storeu_ps(ax + q, d2);
     _mm256_storeu_ps(ex + q, exp_neg8(_mm256_mul_ps(mhalf, d2)));
+  }
+  for (int q = 0; q < TILE; q += 8) {
+    if (rb < q || ra > q + 7) continue;
     const __m256 y = _mm256_add_ps(_mm256_set1_ps(float(ty0 + q)), lane);
     const __m256 e = _mm256_div_ps(_mm256_sub_ps(y, vv), vsv);
     const __m256 e2 = _mm256_mul_ps(e, e);
@@ -1015,7 +1021,7 @@ void composite_tile(const Frame<T>& fr, int64_t tile, ForwardScratch<T>& ws, con
   std::fill(ws.acc.begin(), ws.acc.end(), T(0));
   std::fill(ws.tr.begin(), ws.tr.end(), T(1));
   std::fill(ws.last.begin(), ws.last.end(), -1);
-  Footprint<T> fp;
+  Footprint<T> fp{};
   T w[TILE];
   uint32_t live_row[TILE];  // bit b of row r: pixel still compositing
   for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
@@ -1054,6 +1060,252 @@ void composite_tile(const Frame<T>& fr, int64_t tile, ForwardScratch<T>& ws, con
     }
   }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Forward compositing by half tile rows, AVX2 (float; CPUs without AVX-512)
+//
+// composite_tile_rows' organisation with 8 lanes: a tile row is two half rows of 8 pixels. The
+// tile list is taken ROW_CHUNK entries at a time (footprint factors computed once per entry,
+// only for the half rows and half columns its box touches), every half row gets the list of
+// the chunk's entries that reach it, and runs it in two passes: the first does row_forward's
+// operations (alphas, transmittances, stops, last positions) and writes each entry's weights
+// w = alpha T (0 off the hit lanes) for the entries that hit a lane; the second adds w * chan
+// channel by channel, a group of channels held in registers over the whole list (16 registers
+// cannot hold all of them, as the AVX-512 path's 32 do). Per pixel and channel these are the
+// same FMAs in the same depth order as row_accumulate_avx, so the images, transmittances and
+// last positions are bitwise those of composite_tile and of the AVX-512 path.
+
+#if defined(__AVX2__)
+constexpr int HALF_MAX_CH = 24;  // channels (3 + F + 2) of this path: F <= 19
+constexpr int HALF_CHUNK = 128;
+constexpr int HALF_GROUP = 12;  // channel sums held in registers at once
+
+struct HalfScratch {
+  avector<float> ax, ex, ay, ey;   // [HALF_CHUNK, 16] Footprint's factors per column / row
+  std::vector<float> opac;         // [HALF_CHUNK]
+  std::vector<const float*> chan;  // [HALF_CHUNK] packed channel rows
+  std::vector<int32_t> jl;         // [HALF_CHUNK] tile-list positions
+  std::vector<uint32_t> cols;      // [HALF_CHUNK] box columns
+  std::vector<uint32_t> rowmask;   // [2, HALF_CHUNK] bit r: entry reaches half h of tile row r
+  std::vector<int32_t> list;       // [HALF_CHUNK + 8] the entries of one half row
+  avector<float> w;                // [HALF_CHUNK, 8] weights of the contributing entries
+  std::vector<const float*> wchan; // [HALF_CHUNK] their channel rows
+  avector<float> acc;              // [TILE, 2, NC, 8] channel sums, channel-major per half row
+  avector<float> tr;               // [TILE, 16] transmittance
+  avector<int32_t> last;           // [TILE, 16] last contributing list position
+  // zero-filled: a factor array is only written for the halves a box touches, and the other
+  // halves (never used) must not hold subnormals or NaNs
+  explicit HalfScratch(int nc)
+      : ax(HALF_CHUNK * 16, 0.0f), ex(HALF_CHUNK * 16, 0.0f), ay(HALF_CHUNK * 16, 0.0f),
+        ey(HALF_CHUNK * 16, 0.0f), opac(HALF_CHUNK), chan(HALF_CHUNK), jl(HALF_CHUNK),
+        cols(HALF_CHUNK), rowmask(2 * HALF_CHUNK), list(HALF_CHUNK + 8), w(HALF_CHUNK * 8),
+        wchan(HALF_CHUNK), acc(size_t(TILE) * 2 * nc * 8), tr(TILE_PIX), last(TILE_PIX) {}
+};
+
+// acc[C0..C1) (channel-major, 8 lanes each) += w_q * chan_q[c] over the k contributing entries
+template <int C0, int C1>
+inline void accumulate_group(const float* w, const float* const* wchan, int k, float* acc) {
+  __m256 a[C1 - C0];
+#pragma GCC unroll 16
+  for (int c = 0; c < C1 - C0; ++c) a[c] = _mm256_load_ps(acc + 8 * (C0 + c));
+  for (int q = 0; q < k; ++q) {
+    const __m256 vw = _mm256_load_ps(w + 8 * q);
+    const float* cg = wchan[q];
+#pragma GCC unroll 16
+    for (int c = 0; c < C1 - C0; ++c) a[c] = madd(vw, _mm256_broadcast_ss(cg + C0 + c), a[c]);
+  }
+#pragma GCC unroll 16
+  for (int c = 0; c < C1 - C0; ++c) _mm256_store_ps(acc + 8 * (C0 + c), a[c]);
+}
+
+// Half h of tile row r over the n chunk entries of `list` (depth order); returns the half
+// row's still-live pixels (8 bits). acc [NC, 8], tr [8], last [8] are the half row's state.
+template <int NC>
+uint32_t composite_half(HalfScratch& rs, int n, int r, int h, float* acc, float* tr,
+                        int32_t* last, uint32_t live) {
+  const __m256 half = _mm256_set1_ps(0.5f), one = _mm256_set1_ps(1.0f);
+  const __m256 pmax = _mm256_set1_ps(float(POWER_MAX)), amin = _mm256_set1_ps(float(ALPHA_MIN));
+  const __m256 amax = _mm256_set1_ps(float(ALPHA_MAX)), tmin = _mm256_set1_ps(float(T_MIN));
+  const int q8 = 8 * h;
+  __m256 t = _mm256_load_ps(tr);
+  __m256 lastv = _mm256_load_ps(reinterpret_cast<const float*>(last));  // int32 lanes as bits
+  __m256 lv = lane_mask(live, 0);
+  int k = 0;
+  for (int i = 0; i < n; ++i) {
+    const int p = rs.list[i];
+    const __m256 power = _mm256_mul_ps(
+        half, _mm256_add_ps(_mm256_load_ps(&rs.ax[p * 16 + q8]), _mm256_set1_ps(rs.ay[p * 16 + r])));
+    const __m256 alpha = _mm256_min_ps(
+        _mm256_mul_ps(_mm256_set1_ps(rs.opac[p]),
+                      _mm256_mul_ps(_mm256_set1_ps(rs.ey[p * 16 + r]), _mm256_load_ps(&rs.ex[p * 16 + q8]))),
+        amax);
+    const __m256 ok = _mm256_and_ps(
+        _mm256_and_ps(lv, lane_mask(rs.cols[p], q8)),
+        _mm256_and_ps(_mm256_cmp_ps(power, pmax, _CMP_LE_OQ), _mm256_cmp_ps(alpha, amin, _CMP_GE_OQ)));
+    const __m256 t_next = _mm256_mul_ps(t, _mm256_sub_ps(one, alpha));
+    const __m256 low = _mm256_and_ps(ok, _mm256_cmp_ps(t_next, tmin, _CMP_LT_OQ));
+    const __m256 go = _mm256_andnot_ps(low, ok);
+    _mm256_store_ps(&rs.w[8 * k], _mm256_and_ps(go, _mm256_mul_ps(alpha, t)));
+    rs.wchan[k] = rs.chan[p];
+    t = _mm256_blendv_ps(t, t_next, go);
+    lastv = _mm256_blendv_ps(lastv, _mm256_castsi256_ps(_mm256_set1_epi32(rs.jl[p])), go);
+    lv = _mm256_andnot_ps(low, lv);  // the stopped pixels leave
+    k += _mm256_movemask_ps(go) != 0;
+    if (_mm256_testz_ps(lv, lv)) break;
+  }
+  _mm256_store_ps(tr, t);
+  _mm256_store_ps(reinterpret_cast<float*>(last), lastv);
+  if constexpr (NC <= HALF_GROUP) {
+    accumulate_group<0, NC>(rs.w.data(), rs.wchan.data(), k, acc);
+  } else {
+    accumulate_group<0, HALF_GROUP>(rs.w.data(), rs.wchan.data(), k, acc);
+    accumulate_group<HALF_GROUP, NC>(rs.w.data(), rs.wchan.data(), k, acc);
+  }
+  return uint32_t(_mm256_movemask_ps(lv));
+}
+
+using HalfFn = uint32_t (*)(HalfScratch&, int, int, int, float*, float*, int32_t*, uint32_t);
+
+template <int... K>
+HalfFn half_fn_for(int nc, std::integer_sequence<int, K...>) {
+  HalfFn fn = nullptr;
+  ((nc == K + 1 ? (fn = &composite_half<K + 1>, 0) : 0), ...);
+  return fn;
+}
+
+// composite_half for nc channels, null when nc > HALF_MAX_CH
+inline HalfFn half_fn(int nc) {
+  return half_fn_for(nc, std::make_integer_sequence<int, HALF_MAX_CH>{});
+}
+
+// For every 8-bit mask m, the positions of its set bits in ascending order, 3 bits each.
+struct CompressTable {
+  uint32_t packed[256];
+  constexpr CompressTable() : packed() {
+    for (int m = 0; m < 256; ++m) {
+      uint32_t v = 0;
+      int k = 0;
+      for (int b = 0; b < 8; ++b)
+        if (m & (1 << b)) v |= uint32_t(b) << (3 * k++);
+      packed[m] = v;
+    }
+  }
+};
+constexpr CompressTable COMPRESS{};
+
+// The entries p < n whose rowmask[p] has bit r, in order, written to list (room for n + 8);
+// returns how many. 8 entries per step, compressed by table lookup (AVX2 has no compress).
+inline int entries_of_half_row(const uint32_t* rowmask, int n, int r, int32_t* list) {
+  const __m256i bit = _mm256_set1_epi32(int(uint32_t(1) << r)), zero = _mm256_setzero_si256();
+  const __m256i shifts = _mm256_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21), seven = _mm256_set1_epi32(7);
+  int count = 0;
+  for (int p0 = 0; p0 < n; p0 += 8) {  // rowmask has room for whole groups of 8
+    const __m256i has = _mm256_cmpeq_epi32(
+        _mm256_and_si256(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(rowmask + p0)), bit),
+        zero);
+    const uint32_t valid = n - p0 >= 8 ? 0xffu : (uint32_t(1) << (n - p0)) - 1;
+    const uint32_t m = ~uint32_t(_mm256_movemask_ps(_mm256_castsi256_ps(has))) & valid;
+    const __m256i idx = _mm256_and_si256(
+        _mm256_srlv_epi32(_mm256_set1_epi32(int(COMPRESS.packed[m])), shifts), seven);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(list + count),
+                        _mm256_add_epi32(idx, _mm256_set1_epi32(p0)));
+    count += __builtin_popcount(m);
+  }
+  return count;
+}
+
+// bits r (of 16) where v[r] (16 int32) and `bits` share a bit
+inline uint32_t rows_sharing(const uint32_t* v, uint32_t bits) {
+  const __m256i b = _mm256_set1_epi32(int(bits)), zero = _mm256_setzero_si256();
+  const __m256i lo = _mm256_cmpeq_epi32(
+      _mm256_and_si256(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(v)), b), zero);
+  const __m256i hi = _mm256_cmpeq_epi32(
+      _mm256_and_si256(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(v + 8)), b), zero);
+  return ~(uint32_t(_mm256_movemask_ps(_mm256_castsi256_ps(lo))) |
+           (uint32_t(_mm256_movemask_ps(_mm256_castsi256_ps(hi))) << 8)) & 0xffffu;
+}
+
+void composite_tile_halves(const Frame<float>& fr, int64_t tile, HalfScratch& rs, HalfFn fn,
+                           int nc, const Images<float>& img, float* tfinal, int32_t* last_out) {
+  const int64_t CP = fr.CP, F = fr.F;
+  const int W = fr.W;
+  const Bins& bins = fr.bins;
+  const float* uv = fr.uv.data();
+  const float* sigma = fr.sigma.data();
+  const float* opac = fr.opac.data();
+  const float* chan = fr.chan.data();
+  const TileRect rect(tile, bins.ntx, W, fr.H);
+  std::fill(rs.acc.begin(), rs.acc.end(), 0.0f);
+  std::fill(rs.tr.begin(), rs.tr.end(), 1.0f);
+  std::fill(rs.last.begin(), rs.last.end(), -1);
+  alignas(32) uint32_t live_row[TILE];
+  for (int r = 0; r < TILE; ++r) live_row[r] = r < rect.th ? (uint32_t(1) << rect.tw) - 1 : 0;
+  const __m256 half = _mm256_set1_ps(0.5f), pmax = _mm256_set1_ps(float(POWER_MAX));
+  Footprint<float> fp{};
+  const int64_t s = bins.start[tile], e = bins.start[tile + 1];
+  for (int64_t j = s; j < e;) {
+    uint32_t any_live = 0;
+    for (int r = 0; r < TILE; ++r) any_live |= live_row[r];
+    if (!any_live) break;  // every pixel of the tile has stopped
+    int n = 0;
+    for (; j < e && n < HALF_CHUNK; ++j) {
+      if (j + PREFETCH < e) prefetch_gaussian(bins, uv, sigma, opac, chan, CP, j + PREFETCH);
+      const int64_t g = bins.gauss[j];
+      if (!fp.clip(bins.box[g], rect.tx0, rect.tx1, rect.ty0, rect.ty1)) continue;
+      // rows of the box with a live pixel in its columns
+      uint32_t rows = fp.rows() & rows_sharing(live_row, fp.cols);
+      if (!rows) continue;
+      fp.offsets(rect.tx0, rect.ty0, uv[2 * g], uv[2 * g + 1], sigma[2 * g], sigma[2 * g + 1]);
+      // ... and power >= ay / 2 not too large (rows outside the box hold stale finite values)
+      const __m256 ay0 = _mm256_loadu_ps(fp.ay), ay1 = _mm256_loadu_ps(fp.ay + 8);
+      rows &= uint32_t(_mm256_movemask_ps(_mm256_cmp_ps(_mm256_mul_ps(half, ay0), pmax, _CMP_LE_OQ))) |
+              (uint32_t(_mm256_movemask_ps(_mm256_cmp_ps(_mm256_mul_ps(half, ay1), pmax, _CMP_LE_OQ)))
+               << 8);
+      if (!rows) continue;
+      float* ax = &rs.ax[n * 16];
+      float* ex = &rs.ex[n * 16];
+      float* ay = &rs.ay[n * 16];
+      float* ey = &rs.ey[n * 16];
+      for (int q = 0; q < TILE; q += 8) {
+        _mm256_store_ps(ax + q, _mm256_loadu_ps(fp.ax + q));
+        _mm256_store_ps(ex + q, _mm256_loadu_ps(fp.ex + q));
+        _mm256_store_ps(ay + q, _mm256_loadu_ps(fp.ay + q));
+        _mm256_store_ps(ey + q, _mm256_loadu_ps(fp.ey + q));
+      }
+      rs.rowmask[n] = fp.cols & 0xffu ? rows : 0;
+      rs.rowmask[HALF_CHUNK + n] = fp.cols & 0xff00u ? rows : 0;
+      rs.opac[n] = opac[g];
+      rs.chan[n] = chan + g * CP;
+      rs.cols[n] = fp.cols;
+      rs.jl[n] = int32_t(j - s);
+      ++n;
+    }
+    for (int r = 0; r < rect.th; ++r) {
+      for (int h = 0; h < 2; ++h) {
+        const uint32_t live = (live_row[r] >> (8 * h)) & 0xffu;
+        if (!live) continue;
+        const int count = entries_of_half_row(&rs.rowmask[h * HALF_CHUNK], n, r, rs.list.data());
+        if (!count) continue;
+        const uint32_t left = fn(rs, count, r, h, rs.acc.data() + size_t(2 * r + h) * nc * 8,
+                                 rs.tr.data() + r * TILE + 8 * h,
+                                 rs.last.data() + r * TILE + 8 * h, live);
+        live_row[r] = (live_row[r] & ~(uint32_t(0xff) << (8 * h))) | (left << (8 * h));
+      }
+    }
+  }
+  for (int r = 0; r < rect.th; ++r) {
+    for (int b = 0; b < rect.tw; ++b) {
+      const int k = r * TILE + b;
+      const int64_t p = int64_t(rect.ty0 + r) * W + rect.tx0 + b;
+      store_pixel(img, p, F, rs.acc.data() + (size_t(2 * r + b / 8) * nc) * 8 + (b % 8), 8);
+      if (tfinal) {
+        tfinal[p] = rs.tr[k];
+        last_out[p] = rs.last[k];
+      }
+    }
+  }
+}
+#endif  // __AVX2__
 
 
 // ---------------------------------------------------------------------------------------------
@@ -1383,6 +1635,25 @@ int render_forward(const Scene<T>& sc, int H, int W, const Images<T>& img, T* ra
       }
     }
 #endif
+#if defined(__AVX2__)
+    if constexpr (std::is_same_v<T, float>) {
+      const int nc = int(sc.C + 1);
+      if (HalfFn fn = half_fn(nc)) {
+        std::unique_ptr<HalfScratch> hs;
+        try {
+          hs.reset(new HalfScratch(nc));
+        } catch (...) {
+          failed = true;
+          return;
+        }
+        composited.run(n_tiles, [&](int64_t tile) {
+          composite_tile_halves(fr, tile, *hs, fn, nc, img, keep ? fr.tfinal.data() : nullptr,
+                                keep ? fr.last.data() : nullptr);
+        });
+        return;
+      }
+    }
+#endif
     std::unique_ptr<ForwardScratch<T>> ws;
     try {
       ws.reset(new ForwardScratch<T>(fr.CP));
@@ -1469,7 +1740,7 @@ void replay_tile(const Frame<T>& fr, int64_t tile, BackwardScratch<T>& ws,
   }
   const int64_t jmax = s + lmax;
   zero_rows(bins, jmax + 1, e, rows, stride);  // behind every pixel's last contribution
-  Footprint<T> fp;
+  Footprint<T> fp{};
   T om[TILE], w[TILE], ex[TILE], raw[TILE];
   std::fill(om, om + TILE, T(1));
   std::fill(w, w + TILE, T(0));
