@@ -166,7 +166,7 @@ def test_tum_bag_gets_freiburg_intrinsics(tmp_path):
     renamed = path.rename(tmp_path / "mine.bag")
     assert open_sequence(renamed).preset is None
     assert open_sequence(renamed, camera="freiburg1").raw_camera == cam
-    assert default_recipe(renamed, None) is None
+    assert default_recipe(renamed, None) == "rgbd-vga"  # a generic 640x480 RGB-D recording
 
 
 # bad input -----------------------------------------------------------------------------------
