@@ -54,6 +54,28 @@ def synth(
         float,
         typer.Option(help="Hand-held jitter amplitude in metres (and shake / 1 m radians)."),
     ] = 0.0,
+    laps: Annotated[
+        int,
+        typer.Option(
+            help="Drive one closed loop around the room this many times, the frames spread "
+            "over the laps, so later laps revisit the first one's views (1 = the default path)."
+        ),
+    ] = 1,
+    kidnap: Annotated[
+        str | None,
+        typer.Option(
+            help="START:END: replace frames START..END-1 (see --kidnap-mode); traj.txt keeps "
+            "the true poses there.",
+        ),
+    ] = None,
+    kidnap_mode: Annotated[
+        str,
+        typer.Option(
+            "--kidnap-mode",
+            help="zero (those frames get depth 0, colour kept) or other (frames of seed + 1's "
+            "scene and path).",
+        ),
+    ] = "zero",
     overwrite: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
 ) -> None:
     """Render a synthetic room (colour, depth, labels, poses, mesh); same seed, same bytes."""
@@ -62,11 +84,13 @@ def synth(
     from rich.progress import Progress
 
     from sgtool.synth import SynthConfig, write_scene
+    from sgtool.synth.writer import parse_frame_range
 
     cfg = SynthConfig(
         frames=frames, width=width, height=height, seed=seed, depth_noise=depth_noise, novel=novel,
         novel_placement=novel_placement,
-        label_noise=label_noise, appearance=appearance, speed=speed, shake=shake,
+        label_noise=label_noise, appearance=appearance, speed=speed, shake=shake, laps=laps,
+        kidnap=parse_frame_range(kidnap) if kidnap is not None else None, kidnap_mode=kidnap_mode,
     )  # fmt: skip
     cfg.check()
     t0 = time.perf_counter()

@@ -7,7 +7,7 @@ with exact colour, depth and labels.
 
 from sgtool.synth.render import RoomRenderer
 from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
-from sgtool.synth.trajectory import novel_views, orbit_trajectory
+from sgtool.synth.trajectory import lap_trajectory, novel_views, orbit_trajectory
 from sgtool.synth.writer import SynthConfig, synth_camera, write_scene
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "RoomRenderer",
     "SynthConfig",
     "build_room",
+    "lap_trajectory",
     "novel_views",
     "orbit_trajectory",
     "synth_camera",

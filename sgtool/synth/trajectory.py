@@ -66,6 +66,61 @@ def orbit_trajectory(
     return out
 
 
+def lap_trajectory(
+    room_size: np.ndarray, frames: int, laps: int, seed: int = 0, shake: float = 0.0
+) -> np.ndarray:
+    """A look-around that closes on itself: ``frames`` spread over ``laps`` laps of one loop
+    (``frames / laps`` frames each), so every later lap comes back to the views of the first.
+
+    One lap: the camera circles the room centre once on the seed's ellipse (the radii, height
+    and phases of :func:`orbit_trajectory`) while turning once about the vertical (360
+    degrees), with 3 bobs of 5 cm, 2 pitch swings (-24 to -8 degrees) and 3 roll wobbles of 2
+    degrees: all periodic in the lap. Laps differ a little: the ellipse's centre wanders up to
+    3 cm, its radii up to 4 %, the height 2 cm, the heading 2.5 degrees and the pitch 2 degrees,
+    along sinusoids of 0.3-0.7 cycles per lap (seeded), so frame k + frames / laps is within a
+    few centimetres and degrees of frame k, not on it. ``shake`` adds the per-frame jitter of
+    :func:`orbit_trajectory` (same draws, seeded by ``(seed, k)``).
+
+    Returns:
+        c2w: [frames, 4, 4] float64.
+    """
+    rng = np.random.default_rng([seed, 37])  # the same draws as orbit_trajectory's first ones
+    centre = np.array([room_size[0] / 2, room_size[1] / 2])
+    rx, ry = rng.uniform(0.35, 0.55), rng.uniform(0.3, 0.45)
+    orbit_sign = np.sign(rng.uniform(0.035, 0.05) * rng.choice([-1.0, 1.0]))
+    yaw_sign = np.sign(rng.uniform(1.1, 1.5) * rng.choice([-1.0, 1.0]))
+    ph = rng.uniform(0, 2 * np.pi, size=6)
+    height = rng.uniform(1.3, 1.5)
+    var = np.random.default_rng([seed, 38])
+    freq = var.uniform(0.3, 0.7, size=6)  # cycles per lap of the lap-to-lap variations
+    q = var.uniform(0, 2 * np.pi, size=6)
+    t = np.arange(frames, dtype=np.float64) * laps / frames  # laps done at each frame
+    theta = 2 * np.pi * t  # lap phase
+
+    def wander(j: int, amplitude: float) -> np.ndarray:
+        return amplitude * np.sin(2 * np.pi * freq[j] * t + q[j])
+
+    scale = 1.0 + wander(2, 0.04)
+    pos = np.stack(
+        [
+            centre[0] + wander(0, 0.03) + rx * scale * np.cos(orbit_sign * theta + ph[0]),
+            centre[1] + wander(1, 0.03) + ry * scale * np.sin(orbit_sign * theta + ph[0]),
+            height + wander(3, 0.02) + 0.05 * np.sin(3 * theta + ph[1]),
+        ],
+        1,
+    )
+    yaw = ph[2] + yaw_sign * theta + np.deg2rad(wander(4, 2.5)) + 0.12 * np.sin(theta + ph[3])
+    pitch = np.deg2rad(-16.0 + 8.0 * np.sin(2 * theta + ph[4]) + wander(5, 2.0))
+    roll = np.deg2rad(2.0 * np.sin(3 * theta + ph[5]))
+    out = np.tile(np.eye(4), (frames, 1, 1))
+    for i in range(frames):
+        out[i, :3, :3] = look_rotation(yaw[i], pitch[i], roll[i])
+        out[i, :3, 3] = pos[i]
+        if shake > 0:
+            out[i] = out[i] @ _jitter(seed, i, shake)
+    return out
+
+
 def _jitter(seed: int, k: int, shake: float) -> np.ndarray:
     """[4, 4] hand-held jitter of frame ``k`` in the camera frame (see ``orbit_trajectory``)."""
     r = np.random.default_rng([seed, 43, k])

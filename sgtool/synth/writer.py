@@ -39,7 +39,12 @@ from sgtool.synth.label_noise import noisy_labels
 from sgtool.synth.objects import objects_json
 from sgtool.synth.render import RoomRenderer
 from sgtool.synth.scene import CLASSES, LABEL_IGNORE_VALUE, Room, build_room
-from sgtool.synth.trajectory import NOVEL_PLACEMENTS, novel_views, orbit_trajectory
+from sgtool.synth.trajectory import (
+    NOVEL_PLACEMENTS,
+    lap_trajectory,
+    novel_views,
+    orbit_trajectory,
+)
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +70,9 @@ class SynthConfig:
     appearance: str = "class"  # class (albedo per class) | varied (per instance, shared palette)
     speed: float = 1.0  # per-frame motion multiplier along the path (1 = the default path)
     shake: float = 0.0  # hand-held jitter amplitude, metres (0 = off)
+    laps: int = 1  # > 1: the path is one closed loop driven this many times (revisits)
+    kidnap: tuple[int, int] | None = None  # frames [start, end) replaced (a tracking gap)
+    kidnap_mode: str = "zero"  # zero (depth 0 there) | other (seed + 1's scene and path)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -90,6 +98,71 @@ class SynthConfig:
             raise ConfigError(f"--speed must be in (0, 20]; got {self.speed}")
         if not 0 <= self.shake <= 0.2:
             raise ConfigError(f"--shake must be 0..0.2 metres; got {self.shake}")
+        if not 1 <= self.laps <= 100:
+            raise ConfigError(f"--laps must be 1..100; got {self.laps}")
+        if self.laps > 1 and self.frames < 20 * self.laps:
+            raise ConfigError(
+                f"--laps {self.laps} needs at least {20 * self.laps} frames (20 a lap); "
+                f"got --frames {self.frames}"
+            )
+        if self.laps > 1 and self.speed != 1.0:
+            raise ConfigError(
+                "--speed does not apply with --laps > 1 (a lap is --frames / --laps frames "
+                "long); set the motion per frame with --frames instead"
+            )
+        if self.kidnap_mode not in KIDNAP_MODES:
+            raise ConfigError(
+                f"unknown --kidnap-mode {self.kidnap_mode!r}; use {' or '.join(KIDNAP_MODES)}"
+            )
+        if self.kidnap is not None:
+            a, b = self.kidnap
+            if not 0 < a < b <= self.frames:
+                raise ConfigError(
+                    f"--kidnap {a}:{b} must be START:END with 0 < START < END <= --frames "
+                    f"({self.frames}); frames START..END-1 are replaced"
+                )
+
+    def settings(self) -> dict:
+        """What ``synth.json`` records: every field, less laps / kidnap at their defaults
+        (so scenes written before those options existed keep their bytes)."""
+        out = asdict(self)
+        if self.laps == 1:
+            del out["laps"]
+        if self.kidnap is None:
+            del out["kidnap"], out["kidnap_mode"]
+        else:
+            out["kidnap"] = list(self.kidnap)
+            if self.kidnap_mode == "other":
+                out["kidnap_seed"] = self.seed + 1
+        return out
+
+    def is_kidnapped(self, i: int) -> bool:
+        """Whether path frame ``i`` is one that ``kidnap`` replaces."""
+        return self.kidnap is not None and self.kidnap[0] <= i < self.kidnap[1]
+
+    def path(self, room_size: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """[frames, 4, 4] c2w of the camera path (of this or another ``seed``'s room)."""
+        seed = self.seed if seed is None else seed
+        if self.laps > 1:
+            return lap_trajectory(room_size, self.frames, self.laps, seed, self.shake)
+        return orbit_trajectory(room_size, self.frames, seed, self.speed, self.shake)
+
+
+#: what ``SynthConfig.kidnap`` puts in the replaced frames (``sgtool synth --kidnap-mode``)
+KIDNAP_MODES = ("zero", "other")
+
+
+def parse_frame_range(text: str) -> tuple[int, int]:
+    """``"100:120"`` -> (100, 120): frames 100..119 (the ``--kidnap`` syntax)."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return int(parts[0]), int(parts[1])
+    except ValueError:
+        raise ConfigError(
+            f"--kidnap must be START:END (frames START..END-1, e.g. 100:120); got {text!r}"
+        ) from None
 
 
 def synth_camera(width: int, height: int) -> Camera:
@@ -150,12 +223,16 @@ def _write_views(
     cfg: SynthConfig,
     noise_stream: int,
     progress: Callable[[int, int], None] | None,
+    kidnapped: Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
 ) -> None:
     results = folder / "results"
     results.mkdir(parents=True)
     lines = []
     for i, c2w in enumerate(poses):
-        rgb, depth, labels = renderer.render(camera, c2w)
+        if kidnapped is not None and cfg.is_kidnapped(i):
+            rgb, depth, labels = kidnapped(i)
+        else:
+            rgb, depth, labels = renderer.render(camera, c2w)
         if cfg.depth_noise > 0:
             rng = np.random.default_rng([cfg.seed, noise_stream, i])
             noisy = depth + rng.normal(0.0, cfg.depth_noise, size=depth.shape).astype(np.float32)
@@ -229,10 +306,11 @@ def write_scene(
         vary_appearance(room, cfg.seed)
     renderer = RoomRenderer(room)
     camera = synth_camera(cfg.width, cfg.height)
-    poses = orbit_trajectory(room.size, cfg.frames, cfg.seed, cfg.speed, cfg.shake)
+    poses = cfg.path(room.size)
+    kidnapped = _kidnap_views(renderer, camera, poses, cfg) if cfg.kidnap else None
     tmp = temp_dir(out.parent, prefix=f".{out.name}.")
     try:
-        _write_views(tmp, renderer, camera, poses, cfg, 0, progress)
+        _write_views(tmp, renderer, camera, poses, cfg, 0, progress, kidnapped)
         write_ply(
             tmp / "mesh.ply",
             room.vertices,
@@ -251,7 +329,7 @@ def write_scene(
                 1,
                 None,
             )
-        _write_json(tmp / "synth.json", {"generator": "sgtool synth", **asdict(cfg)})
+        _write_json(tmp / "synth.json", {"generator": "sgtool synth", **cfg.settings()})
         replace_dir_atomic(tmp, out)  # an old OUT is removed only once the new one is in place
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -261,6 +339,28 @@ def write_scene(
         raise
     log.info("wrote %d frames of a synthetic room to %s", cfg.frames, out)
     return out
+
+
+def _kidnap_views(
+    renderer: RoomRenderer, camera: Camera, poses: np.ndarray, cfg: SynthConfig
+) -> Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """What a kidnapped frame ``i`` shows: ``zero``: this room at its path pose with every
+    depth 0 (colour and labels kept: a depth sensor that drops out); ``other``: frame ``i``
+    of seed + 1's room on its own path (what ``sgtool synth --seed S+1`` with the same
+    options renders there). ``traj.txt`` keeps this room's path pose either way."""
+    if cfg.kidnap_mode == "zero":
+
+        def zero(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            rgb, depth, labels = renderer.render(camera, poses[i])
+            return rgb, np.zeros_like(depth), labels
+
+        return zero
+    other = build_room(cfg.seed + 1)
+    if cfg.appearance == "varied":
+        vary_appearance(other, cfg.seed + 1)
+    other_renderer = RoomRenderer(other)
+    other_poses = cfg.path(other.size, cfg.seed + 1)
+    return lambda i: other_renderer.render(camera, other_poses[i])
 
 
 def _novel_poses(
