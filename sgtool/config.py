@@ -127,6 +127,9 @@ class TrackingConfig:
     min_inlier_share: float = 0.0  # fewer inliers among the tracked pixels = failure (0 = off)
     fail_factor: float = 0.0  # final loss above this x the running median = failure and a
     # retry from the other guess (0 = off; explode_factor is the last-resort bound)
+    odometry_noise_m: float = 0.0  # tests / benchmarks only: reproducible drift, a seeded
+    odometry_noise_deg: float = 0.0  # bias + jitter on every tracking guess (0 = off; see
+    # sgtool/slam/odometry_noise.py)
 
 
 @dataclass
@@ -483,6 +486,11 @@ def validate(cfg: SlamConfig) -> None:
         ),
         (0.0 <= cfg.tracking.backtrack < 1.0, "tracking.backtrack must be in [0, 1)"),
         (cfg.tracking.converge_patience >= 0, "tracking.converge_patience must be >= 0"),
+        (cfg.tracking.odometry_noise_m >= 0, "tracking.odometry_noise_m must be >= 0 (0 = off)"),
+        (
+            cfg.tracking.odometry_noise_deg >= 0,
+            "tracking.odometry_noise_deg must be >= 0 (0 = off)",
+        ),
         (
             0.0 <= cfg.tracking.min_inlier_share <= 1.0,
             "tracking.min_inlier_share must be in [0, 1]",

@@ -57,6 +57,7 @@ from sgtool.semantics.prototypes import feature_targets
 from sgtool.slam.frames import SlamFrame, check_opened, prepare_frame
 from sgtool.slam.keyframes import Keyframe, select_window
 from sgtool.slam.mapper import Mapper
+from sgtool.slam.odometry_noise import odometry_noise
 from sgtool.slam.state import FrameStats, SlamState
 from sgtool.slam.timing import PhaseTimer
 from sgtool.slam.tracker import Tracker
@@ -230,6 +231,10 @@ class SlamPipeline:
                 with self.timer("odometry"):
                     odo, fitness = self._odometry_guesses(frame, guess)
                 guesses += [(name, torch.from_numpy(c2w)) for name, c2w in odo]
+            tc = self.cfg.tracking
+            noise = odometry_noise(self.cfg.seed, i, tc.odometry_noise_m, tc.odometry_noise_deg)
+            if noise is not None:  # tests / benchmarks only: reproducible drift
+                guesses = [(name, g @ torch.from_numpy(noise)) for name, g in guesses]
             if len(guesses) == 1:
                 res = self.tracker.track(
                     self.gmap, frame.rgb, frame.depth, guesses[0][1], reference_loss=ref
