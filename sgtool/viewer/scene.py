@@ -20,6 +20,7 @@ EST_COLOR = (230, 120, 20)
 GT_COLOR = (40, 160, 60)
 KEYFRAME_COLOR = (220, 30, 30)
 CURRENT_COLOR = (20, 90, 230)
+LOOP_COLOR = (200, 40, 200)  # pose-graph loop edges
 
 
 @dataclass
@@ -46,6 +47,7 @@ class MapScene:
         class_colors: [C + 1, 3] uint8, row c = class c, last row = unlabelled grey.
         trajectories: estimated first, then ground truth when present.
         objects: object boxes from ``objects.json`` (may be empty).
+        loop_edges: [E, 2, 3] float32 pose-graph loop edges (camera centre pairs, metres).
         aspect, fov_y: frustum shape (width / height, vertical field of view in radians).
     """
 
@@ -58,6 +60,7 @@ class MapScene:
     class_colors: np.ndarray = field(default_factory=lambda: np.zeros((1, 3), np.uint8))
     trajectories: list[Trajectory] = field(default_factory=list)
     objects: list[ObjectBox] = field(default_factory=list)
+    loop_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 3), np.float32))
     aspect: float = 4.0 / 3.0
     fov_y: float = 1.0
 
@@ -220,9 +223,11 @@ def camera_shape(camera) -> tuple[float, float]:
 def scene_from_run(run, objects_path: Path | None = None) -> MapScene:
     """The scene of a loaded :class:`~sgtool.run_folder.Run`: its map, class colours, the
     estimated trajectory (with keyframes), ``trajectory_gt.txt`` in the map's frame when
-    present, and the boxes of ``objects_path`` (default: RUN/objects.json when present)."""
+    present, the boxes of ``objects_path`` (default: RUN/objects.json when present) and the
+    loop edges of RUN/posegraph.json when present."""
     from sgtool.run_folder import read_tum_trajectory
     from sgtool.viewer.objects import find_objects, load_objects
+    from sgtool.viewer.posegraph import POSEGRAPH, load_loop_edges
 
     gmap = run.map
     trajs = [Trajectory("estimated", run.c2w, list(run.keyframes), EST_COLOR)]
@@ -233,7 +238,11 @@ def scene_from_run(run, objects_path: Path | None = None) -> MapScene:
     objects_path = objects_path or find_objects(run.path)
     objects = load_objects(objects_path) if objects_path is not None else []
     aspect, fov_y = camera_shape(run.camera)
-    return scene_from_arrays(
+    graph_path = Path(run.path) / POSEGRAPH
+    loops = (
+        load_loop_edges(graph_path, run.c2w, list(run.keyframes)) if graph_path.is_file() else None
+    )
+    scene = scene_from_arrays(
         gmap.means.detach().cpu().numpy(),
         gmap.radii.detach().cpu().numpy(),
         gmap.rgb.detach().cpu().numpy(),
@@ -246,3 +255,6 @@ def scene_from_run(run, objects_path: Path | None = None) -> MapScene:
         aspect,
         fov_y,
     )
+    if loops is not None:
+        scene.loop_edges = loops.segments
+    return scene

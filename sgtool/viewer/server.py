@@ -6,12 +6,13 @@ Scene tree (viser node names)::
     /traj/<name>/path         the camera path as line segments
     /traj/<name>/f<i>         frame i as a camera frustum (keyframes in red); click to fly there
     /traj/current             the latest SLAM pose (live mode)
+    /loops/edges              pose-graph loop edges (RUN/posegraph.json) as line segments
     /objects/<id>             object boxes (wireframe, class colour) with a label
 
 GUI: colour mode (rgb / semantic class colours), a checkbox per class present in the map, and
-layer checkboxes (estimated / ground-truth trajectory, objects). Every GUI callback is a method
-(:meth:`MapViewer.set_color_mode`, :meth:`set_class_visible`, ...) so scripts and tests can
-drive the viewer exactly as a click does.
+layer checkboxes (estimated / ground-truth trajectory, loop edges, objects). Every GUI callback
+is a method (:meth:`MapViewer.set_color_mode`, :meth:`set_class_visible`, ...) so scripts and
+tests can drive the viewer exactly as a click does.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from sgtool.viewer.scene import (
     COLOR_MODES,
     CURRENT_COLOR,
     KEYFRAME_COLOR,
+    LOOP_COLOR,
     MapScene,
     Trajectory,
     c2w_to_wxyz_position,
@@ -40,6 +42,8 @@ log = logging.getLogger(__name__)
 
 COLOR_LABELS = {"rgb": "colour", "semantic": "semantic classes"}
 DEFAULT_MAX_FRUSTUMS = 60
+#: the layer (and checkbox) of the pose graph's loop edges
+LOOP_LAYER = "loop edges"
 #: box colour of objects whose class is unknown
 OBJECT_COLOR = (255, 200, 0)
 
@@ -147,6 +151,7 @@ class MapViewer:
         self._layer_boxes: dict[str, object] = {}
         self._frustum_names: set[str] = set()
         self._object_names: set[str] = set()
+        self._loop_node = None  # the /loops/edges line segments, when drawn
         self._framed = False
         gui = self.server.gui
         # no share button: it would open a tunnel through viser's public relay
@@ -188,6 +193,7 @@ class MapViewer:
             self._draw_splats()
             for traj in scene.trajectories:
                 self._draw_trajectory(traj)
+            self._draw_loop_edges()
             self._draw_objects()
             if not self._framed:
                 self._frame_view(scene)
@@ -198,6 +204,8 @@ class MapViewer:
         lines = [f"{len(scene):,} Gaussians"]
         for t in scene.trajectories:
             lines.append(f"{t.name}: {len(t.c2w)} frames, {len(t.keyframes)} keyframes")
+        if len(scene.loop_edges):
+            lines.append(f"{len(scene.loop_edges)} loop edges")
         if scene.objects:
             lines.append(f"{len(scene.objects)} objects")
         return "  \n".join(lines)
@@ -229,14 +237,16 @@ class MapViewer:
                 )
             box.on_update(lambda ev, c=cid: self.set_class_visible(c, bool(ev.target.value)))
             self._class_boxes[cid] = box
-        names = [t.name for t in scene.trajectories] + (["objects"] if scene.objects else [])
+        names = [t.name for t in scene.trajectories]
+        names += [LOOP_LAYER] if len(scene.loop_edges) else []
+        names += ["objects"] if scene.objects else []
         for name in names:
             if name in self._layer_boxes:
                 continue
             self.layer_visible.setdefault(name, True)
             with self._layers_folder:
                 box = self.server.gui.add_checkbox(
-                    f"{name} trajectory" if name != "objects" else "objects",
+                    name if name in ("objects", LOOP_LAYER) else f"{name} trajectory",
                     self.layer_visible[name],
                 )
             box.on_update(lambda ev, n=name: self.set_layer_visible(n, bool(ev.target.value)))
@@ -379,6 +389,21 @@ class MapViewer:
             else:
                 self._current.wxyz = wxyz
                 self._current.position = pos
+
+    def _draw_loop_edges(self) -> None:
+        """The scene's loop edges under /loops (removed when a redraw has none)."""
+        assert self.scene is not None
+        segs = np.asarray(self.scene.loop_edges, np.float32).reshape(-1, 2, 3)
+        if not len(segs):
+            if self._loop_node is not None:
+                self.server.scene.remove_by_name("/loops/edges")
+                self._loop_node = None
+            return
+        self._layer_node(LOOP_LAYER, "/loops")
+        self._loop_node = self.server.scene.add_line_segments(
+            "/loops/edges", segs, np.asarray(LOOP_COLOR, np.uint8), thickness=3.0,
+            thickness_units="screen",
+        )  # fmt: skip
 
     def _draw_objects(self) -> None:
         assert self.scene is not None
