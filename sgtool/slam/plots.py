@@ -66,3 +66,66 @@ def write_plots(out_dir: Path, pipeline, metrics: dict[str, Any]) -> list[Path]:
         written.append(out_dir / "render_metrics.png")
         plt.close(fig)
     return written
+
+
+def plot_loop_correction(
+    path: Path,
+    gt_c2w: np.ndarray,
+    before_c2w: np.ndarray,
+    after_c2w: np.ndarray,
+    loop_pairs: np.ndarray | None = None,
+    title: str = "loop closure, top view",
+) -> dict[str, float]:
+    """A trajectory before and after loop correction against the ground truth, top view.
+
+    Both estimates are rigidly aligned onto the ground truth on all frames (as ATE is); the
+    ground truth is a grey line, the estimate before correction a dashed red line, after it a
+    blue line, and each loop edge (``loop_pairs`` [E, 2] frame indices) a thin green segment
+    between the corrected poses it joins. The legend gives each estimate's ATE RMSE.
+
+    Args:
+        path: the PNG to write.
+        gt_c2w, before_c2w, after_c2w: [T, 4, 4] c2w of the same T frames (metres).
+        loop_pairs: [E, 2] int frame indices (rows of the trajectories), or None.
+
+    Returns:
+        {"ate_before_cm", "ate_after_cm"}: ATE RMSE of each estimate (cm).
+    """
+    from sgtool.metrics.figures import top_view_axes
+    from sgtool.metrics.trajectory import align_trajectory
+
+    gt_c2w, before_c2w, after_c2w = (np.asarray(a, np.float64) for a in (gt_c2w, before_c2w,
+                                                                          after_c2w))  # fmt: skip
+    if not (gt_c2w.shape == before_c2w.shape == after_c2w.shape) or gt_c2w.ndim != 3:
+        raise ValueError(
+            f"gt {list(gt_c2w.shape)}, before {list(before_c2w.shape)} and after "
+            f"{list(after_c2w.shape)} must all be [T, 4, 4] for the same T frames"
+        )
+    gt = gt_c2w[:, :3, 3]
+    before = align_trajectory(before_c2w, gt_c2w)[0][:, :3, 3]
+    after = align_trajectory(after_c2w, gt_c2w)[0][:, :3, 3]
+    ate = {
+        "ate_before_cm": float(100 * np.sqrt(np.mean(np.sum((before - gt) ** 2, 1)))),
+        "ate_after_cm": float(100 * np.sqrt(np.mean(np.sum((after - gt) ** 2, 1)))),
+    }
+    plt = pyplot()
+    a, b = top_view_axes(gt)
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.plot(gt[:, a], gt[:, b], "-", color="0.6", lw=3, label="ground truth")
+    ax.plot(before[:, a], before[:, b], "--", color="C3", lw=1.2,
+            label=f"before correction (ATE {ate['ate_before_cm']:.2f} cm)")  # fmt: skip
+    ax.plot(after[:, a], after[:, b], "-", color="C0", lw=1.2,
+            label=f"after correction (ATE {ate['ate_after_cm']:.2f} cm)")  # fmt: skip
+    pairs = np.zeros((0, 2), int) if loop_pairs is None else np.asarray(loop_pairs, int)
+    for k, (i, j) in enumerate(pairs.reshape(-1, 2)):
+        ax.plot([after[i, a], after[j, a]], [after[i, b], after[j, b]], "-", color="C2", lw=0.8,
+                label="loop edges" if k == 0 else None)  # fmt: skip
+    names = "xyz"
+    ax.set_xlabel(f"{names[a]} (m)")
+    ax.set_ylabel(f"{names[b]} (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    save_png(fig, path)
+    plt.close(fig)
+    return ate
