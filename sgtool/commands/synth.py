@@ -64,8 +64,8 @@ def synth(
     kidnap: Annotated[
         str | None,
         typer.Option(
-            help="START:END: replace frames START..END-1 (see --kidnap-mode); traj.txt keeps "
-            "the true poses there.",
+            help="Replace frames START..END-1, given as START:END (see --kidnap-mode); "
+            "traj.txt keeps the true poses there.",
         ),
     ] = None,
     kidnap_mode: Annotated[
