@@ -110,13 +110,16 @@ REFERENCE_RESUME = [  # the odometry reference is frame 0 for frames 1-3: the re
     "tracking.start=odometry",
     "tracking.iterations=0",
 ]
+# the seeded test drift (tracking.odometry_noise_*) is a function of (seed, frame): resumable
+NOISE_RESUME = [*REFERENCE_RESUME, "tracking.odometry_noise_m=0.002",
+                "tracking.odometry_noise_deg=0.2"]  # fmt: skip
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "extra",
-    [[], BA_RESUME, ROBUST_RESUME, ODOMETRY_RESUME, REFERENCE_RESUME],
-    ids=["no-ba", "ba", "robust-tracking", "odometry-first", "odometry-reference"],
+    [[], BA_RESUME, ROBUST_RESUME, ODOMETRY_RESUME, REFERENCE_RESUME, NOISE_RESUME],
+    ids=["no-ba", "ba", "robust-tracking", "odometry-first", "odometry-reference", "noise"],
 )
 def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread, extra):
     # with BA the checkpoint at frame 3 also holds the kept non-keyframe frame 1, which the
