@@ -205,7 +205,8 @@ class MapViewer:
         for t in scene.trajectories:
             lines.append(f"{t.name}: {len(t.c2w)} frames, {len(t.keyframes)} keyframes")
         if len(scene.loop_edges):
-            lines.append(f"{len(scene.loop_edges)} loop edges")
+            n = len(scene.loop_edges)
+            lines.append(f"{n} loop edge{'' if n == 1 else 's'}")
         if scene.objects:
             lines.append(f"{len(scene.objects)} objects")
         return "  \n".join(lines)

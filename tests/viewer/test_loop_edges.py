@@ -96,7 +96,7 @@ def test_the_server_draws_loop_edges_as_a_layer(corner):
         assert v._loop_node is not None
         np.testing.assert_allclose(np.asarray(v._loop_node.points), scene.loop_edges, atol=1e-6)
         assert LOOP_LAYER in v._layer_boxes and v._layer_boxes[LOOP_LAYER].label == "loop edges"
-        assert "1 loop edges" in v._info.content
+        assert "1 loop edge" in v._info.content and "edges" not in v._info.content
         v.set_layer_visible(LOOP_LAYER, False)
         assert v._layer_nodes[LOOP_LAYER].visible is False
         scene.loop_edges = np.zeros((0, 2, 3), np.float32)  # a redraw without loops removes them
