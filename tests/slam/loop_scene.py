@@ -52,11 +52,23 @@ def _keyframe_entries():
     return out
 
 
-def keyframe_database(**kwargs):
-    """A fresh database holding copies of the path's keyframes (ids 0, 10, ..., 190)."""
+def build_keyframe_database():
+    """A new database, the path's keyframes (ids 0, 10, ..., 190) added one by one."""
     from sgtool.slam.loop.database import KeyframeDatabase, KeyframeEntry
 
-    db = KeyframeDatabase(scene()[1], **kwargs)
+    db = KeyframeDatabase(scene()[1])
     for e in _keyframe_entries():
         db.add(KeyframeEntry.from_dict(e.to_dict()))
     return db
+
+
+@lru_cache(maxsize=1)
+def _keyframe_state() -> dict:
+    return build_keyframe_database().state_dict()
+
+
+def keyframe_database():
+    """A fresh copy of :func:`build_keyframe_database`'s result (via its state dict)."""
+    from sgtool.slam.loop.database import KeyframeDatabase
+
+    return KeyframeDatabase.from_state_dict(_keyframe_state(), scene()[1])

@@ -32,27 +32,50 @@ def _assert_same_entry(a: KeyframeEntry, b: KeyframeEntry) -> None:
             assert v == db_[k], k
 
 
-def test_k_majority_recovers_clusters():
-    rng = np.random.default_rng(0)
-    centres = rng.integers(0, 256, size=(8, 32), dtype=np.uint8)
+def _clustered(rng, n_clusters: int, per: int, flips: int) -> tuple[np.ndarray, np.ndarray]:
+    centres = rng.integers(0, 256, size=(n_clusters, 32), dtype=np.uint8)
     bits = np.unpackbits(centres, axis=1)
     desc = []
-    for c in range(8):
-        for _ in range(40):
+    for c in range(n_clusters):
+        for _ in range(per):
             b = bits[c].copy()
-            flip = rng.choice(256, size=6, replace=False)  # 6 of 256 bits differ
-            b[flip] ^= 1
+            b[rng.choice(256, size=flips, replace=False)] ^= 1
             desc.append(np.packbits(b))
-    desc = np.array(desc)
-    voc = BinaryVocabulary.learn(desc, 8, seed=0)
+    return centres, np.array(desc)
+
+
+def test_k_majority_recovers_clusters():
+    rng = np.random.default_rng(0)
+    centres, desc = _clustered(rng, 8, 40, 6)  # 6 of 256 bits differ from the centre
+    voc = BinaryVocabulary.learn(desc, branching=8, depth=1, seed=0)
+    assert len(voc) == 8
     words = voc.quantize(desc).reshape(8, 40)
     # every cluster maps to one word, and the clusters to distinct words
     assert all(len(set(row)) == 1 for row in words.tolist())
     assert len(set(words[:, 0].tolist())) == 8
-    # majority voting recovers the centres exactly (6 random flips out of 40 members)
+    # majority voting recovers the centres exactly
     assert np.array_equal(np.sort(voc.words, axis=0), np.sort(centres, axis=0))
-    again = BinaryVocabulary.learn(desc[::-1].copy(), 8, seed=0)
+    again = BinaryVocabulary.learn(desc[::-1].copy(), branching=8, depth=1, seed=0)
     assert np.array_equal(again.words, voc.words)  # independent of descriptor order
+
+
+def test_vocabulary_tree_quantises_like_its_leaves():
+    rng = np.random.default_rng(1)
+    _, desc = _clustered(rng, 40, 20, 20)
+    voc = BinaryVocabulary.learn(desc, branching=4, depth=3, seed=2)
+    assert 30 <= len(voc) <= 64
+    words = voc.quantize(desc)
+    # a word holds one cluster (20 flips keep clusters ~128 bits apart): purity
+    cluster = np.repeat(np.arange(40), 20)
+    pure = sum(np.bincount(cluster[words == w]).max() for w in np.unique(words))
+    assert pure / len(desc) >= 0.95
+    # the tree's word is the nearest leaf for most descriptors
+    from sgtool.slam.loop.vocabulary import nearest_words, unpack_bits
+
+    flat = nearest_words(unpack_bits(desc), unpack_bits(voc.words))
+    assert np.mean(flat == words) >= 0.9
+    copy = BinaryVocabulary(**voc.arrays())
+    assert np.array_equal(copy.quantize(desc), words)
 
 
 def test_describe_contents_and_memory():
@@ -92,12 +115,13 @@ def test_describe_is_deterministic_and_checks_shapes():
 
 
 def test_state_dict_round_trip_is_exact():
-    db = loop_scene.keyframe_database()
+    db = loop_scene.build_keyframe_database()
     copy = KeyframeDatabase.from_state_dict(db.state_dict(), db.camera)
     assert copy.ids() == db.ids() and copy.params() == db.params()
     for i in db.ids():
         _assert_same_entry(db[i], copy[i])
-    assert np.array_equal(copy.vocabulary.words, db.vocabulary.words)
+    for key, arr in db.vocabulary.arrays().items():
+        assert np.array_equal(copy.vocabulary.arrays()[key], arr), key
     q = db[70]
     assert np.array_equal(db.appearance_scores(q)[1], copy.appearance_scores(q)[1])
     # both continue identically, across a vocabulary relearn (at 32 keyframes)
@@ -110,7 +134,9 @@ def test_state_dict_round_trip_is_exact():
         copy.add(KeyframeEntry.from_dict(e.to_dict()))
     assert db.vocab_version == copy.vocab_version == 5  # learnt at 1, 2, 4, 8, 16, 32
     a, b = db.state_dict(), copy.state_dict()
-    assert np.array_equal(a["vocabulary"], b["vocabulary"])
+    assert a["vocabulary"].keys() == b["vocabulary"].keys()
+    for key, arr in a["vocabulary"].items():
+        assert np.array_equal(arr, b["vocabulary"][key]), key
     for ea, eb in zip(a["entries"], b["entries"], strict=True):
         _assert_same_entry(KeyframeEntry.from_dict(ea), KeyframeEntry.from_dict(eb))
     assert np.array_equal(db.appearance_scores(q)[1], copy.appearance_scores(q)[1])

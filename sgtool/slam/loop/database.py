@@ -97,7 +97,8 @@ class KeyframeDatabase:
             resolution may be described by passing its own ``camera``.
         max_points: at most this many points per keyframe cloud (a regular pixel grid).
         num_features: ORB features per frame.
-        num_words: vocabulary size K (fewer while there are fewer than 20 K descriptors).
+        vocab_branching, vocab_depth: the vocabulary tree (up to branching ** depth words;
+            fewer levels while there are few descriptors, about 10 descriptors per word).
         vocab_max_descriptors: descriptors sampled (seeded) to learn the vocabulary.
         vocab_freeze_at: the vocabulary is relearnt at 1, 2, 4, ... keyframes up to this many,
             then kept (relearning re-quantises every keyframe: cost grows with the database).
@@ -114,7 +115,8 @@ class KeyframeDatabase:
         *,
         max_points: int = 3000,
         num_features: int = 500,
-        num_words: int = 1000,
+        vocab_branching: int = 10,
+        vocab_depth: int = 3,
         vocab_max_descriptors: int = 20000,
         vocab_freeze_at: int = 256,
         vocab_iterations: int = 10,
@@ -122,12 +124,15 @@ class KeyframeDatabase:
         orb_fast_threshold: int = 10,
         seed: int = 0,
     ) -> None:
-        if max_points < 1 or num_features < 1 or num_words < 1:
-            raise ValueError("max_points, num_features and num_words must be positive")
+        if min(max_points, num_features, vocab_branching - 1, vocab_depth) < 1:
+            raise ValueError(
+                "max_points, num_features and vocab_depth must be positive, vocab_branching >= 2"
+            )
         self.camera = camera
         self.max_points = int(max_points)
         self.num_features = int(num_features)
-        self.num_words = int(num_words)
+        self.vocab_branching = int(vocab_branching)
+        self.vocab_depth = int(vocab_depth)
         self.vocab_max_descriptors = int(vocab_max_descriptors)
         self.vocab_freeze_at = int(vocab_freeze_at)
         self.vocab_iterations = int(vocab_iterations)
@@ -149,7 +154,8 @@ class KeyframeDatabase:
         return {
             "max_points": self.max_points,
             "num_features": self.num_features,
-            "num_words": self.num_words,
+            "vocab_branching": self.vocab_branching,
+            "vocab_depth": self.vocab_depth,
             "vocab_max_descriptors": self.vocab_max_descriptors,
             "vocab_freeze_at": self.vocab_freeze_at,
             "vocab_iterations": self.vocab_iterations,
@@ -271,7 +277,7 @@ class KeyframeDatabase:
         """Bytes held: entries, vocabulary and the word-count index."""
         total = sum(e.nbytes() for e in self._entries.values())
         if self.vocabulary is not None:
-            total += self.vocabulary.words.nbytes + self.vocabulary._word_bits.nbytes
+            total += self.vocabulary.nbytes
         return total + self._counts.nbytes + self._doc_freq.nbytes
 
     # bag of words ------------------------------------------------------------------------
@@ -338,9 +344,10 @@ class KeyframeDatabase:
         if len(desc) > self.vocab_max_descriptors:
             rng = np.random.default_rng(self.seed + 1)
             desc = desc[np.sort(rng.choice(len(desc), self.vocab_max_descriptors, replace=False))]
-        k = max(1, min(self.num_words, math.ceil(len(desc) / 20)))
+        b = self.vocab_branching
+        depth = max(1, min(self.vocab_depth, round(math.log(max(len(desc) / 10, 1)) / math.log(b))))
         self.vocabulary = BinaryVocabulary.learn(
-            desc, k, iterations=self.vocab_iterations, seed=self.seed
+            desc, branching=b, depth=depth, iterations=self.vocab_iterations, seed=self.seed
         )
         self.vocab_version += 1
         log.debug(
@@ -371,7 +378,7 @@ class KeyframeDatabase:
             "version": STATE_VERSION,
             "params": self.params(),
             "entries": [self._entries[i].to_dict() for i in self._order],
-            "vocabulary": None if self.vocabulary is None else self.vocabulary.words.copy(),
+            "vocabulary": None if self.vocabulary is None else self.vocabulary.arrays(),
             "vocab_version": self.vocab_version,
             "next_learn": self._next_learn,
         }
@@ -385,7 +392,7 @@ class KeyframeDatabase:
             )
         db = cls(camera, **d["params"])
         if d["vocabulary"] is not None:
-            db.vocabulary = BinaryVocabulary(np.array(d["vocabulary"], dtype=np.uint8))
+            db.vocabulary = BinaryVocabulary(**d["vocabulary"])
         db.vocab_version = int(d["vocab_version"])
         db._next_learn = int(d["next_learn"])
         for ed in d["entries"]:

@@ -40,6 +40,8 @@ class Registration:
         reason: "accepted" or the first check that failed, with its numbers.
         matches: feature matches RANSAC started from.
         final_feature_inliers: feature matches within the RANSAC threshold at the final pose.
+        extra: diagnostics (``icp_shift_m``, ``icp_shift_deg``: how far ICP moved the
+            feature pose), empty when rejected before ICP.
     """
 
     source: int
@@ -358,7 +360,9 @@ def register(
     """
     eye = np.eye(4)
 
-    def result(T, fitness=0.0, rmse=0.0, info=None, inl=0, n_match=0, final=0, reason=""):
+    def result(
+        T, fitness=0.0, rmse=0.0, info=None, inl=0, n_match=0, final=0, extra=None, reason=""
+    ):
         return Registration(
             source=int(source.kf_id),
             target=int(target.kf_id),
@@ -371,6 +375,7 @@ def register(
             reason=reason,
             matches=int(n_match),
             final_feature_inliers=int(final),
+            extra={} if extra is None else extra,
         )
 
     pairs = match_features(source, target, ratio=ratio, max_hamming=max_hamming)
@@ -420,8 +425,16 @@ def register(
     )
     info = information_matrix(source, target, T, search, tree=tree)
     final = int((_residuals(T, p, q) <= ransac_threshold_m).sum())
-    common = dict(fitness=fitness, rmse=rmse, info=info, inl=n_inl, n_match=n_match, final=final)
     shift_m, shift_deg = _pose_delta(T_feat, T)
+    common = dict(
+        fitness=fitness,
+        rmse=rmse,
+        info=info,
+        inl=n_inl,
+        n_match=n_match,
+        final=final,
+        extra={"icp_shift_m": shift_m, "icp_shift_deg": shift_deg},
+    )
     if shift_m > max_icp_shift_m or shift_deg > max_icp_shift_deg:
         return result(
             T,

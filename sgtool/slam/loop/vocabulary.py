@@ -1,20 +1,22 @@
-"""A flat bag of binary words learnt online from a run's own ORB descriptors (no learnt weights).
+"""A bag of binary words learnt online from a run's own ORB descriptors (no learnt weights).
 
-Words are 256-bit centroids found by k-majority clustering (k-means for binary vectors under
-the Hamming distance: assign each descriptor to its nearest word, then set every bit of a word
-to the majority bit of its members). Everything here is exact integer arithmetic (Hamming
-distances through a float32 product of 0/1 bit matrices, exact below 2**24) with first-index
-tie breaking, so results do not depend on the BLAS, the thread count or the SIMD width.
+The vocabulary is a tree (as DBoW2's): the descriptors are split into ``branching`` clusters
+by k-majority clustering (k-means for binary vectors under the Hamming distance: assign each
+descriptor to its nearest centre, then set every bit of a centre to its members' majority
+bit; k-means++ seeding), each cluster again, ``depth`` levels deep; the leaves are the words.
+A descriptor's word is found by descending from the root to the nearest child at each level
+(``branching x depth`` distances instead of one per word). Everything is exact integer
+arithmetic (Hamming distances through a float32 product of 0/1 bit matrices, exact below
+2**24) with first-index tie breaking, so results do not depend on the BLAS, the thread count
+or the SIMD width.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 DESCRIPTOR_BYTES = 32  # ORB: 256 bits
-_CHUNK = 4096  # descriptors per distance block (4096 x K float32)
+_CHUNK = 4096  # descriptors per distance block
 
 
 def unpack_bits(descriptors: np.ndarray) -> np.ndarray:
@@ -24,29 +26,36 @@ def unpack_bits(descriptors: np.ndarray) -> np.ndarray:
     )
 
 
+def hamming(bits: np.ndarray, centre_bits: np.ndarray) -> np.ndarray:
+    """[D, 256] x [K, 256] 0/1 float32 -> [D, K] float32 Hamming distances (exact)."""
+    return (
+        bits.sum(axis=1, keepdims=True)
+        + centre_bits.sum(axis=1)[None, :]
+        - 2.0 * (bits @ centre_bits.T)
+    )
+
+
 def nearest_words(bits: np.ndarray, word_bits: np.ndarray) -> np.ndarray:
-    """Index of the nearest word (Hamming) of every descriptor; ties go to the lower index.
+    """Index of the nearest centre (Hamming) of every descriptor; ties go to the lower index.
 
     Args:
         bits: [D, 256] float32 0/1 (:func:`unpack_bits`).
         word_bits: [K, 256] float32 0/1.
 
     Returns:
-        [D] int64 word indices.
+        [D] int64 centre indices.
     """
     out = np.empty(len(bits), dtype=np.int64)
-    word_ones = word_bits.sum(axis=1)  # [K]
     for start in range(0, len(bits), _CHUNK):
-        b = bits[start : start + _CHUNK]
-        # hamming = |a| + |w| - 2 a.w ; integers < 2**24, so float32 is exact
-        dist = b.sum(axis=1, keepdims=True) + word_ones[None, :] - 2.0 * (b @ word_bits.T)
-        out[start : start + len(b)] = np.argmin(dist, axis=1)
+        out[start : start + _CHUNK] = np.argmin(
+            hamming(bits[start : start + _CHUNK], word_bits), axis=1
+        )
     return out
 
 
-def _kmeanspp_init(bits: np.ndarray, k: int, seed: int) -> np.ndarray:
-    """k-means++ seeding under the Hamming distance: [D, 256] 0/1 -> [<= k, 256] words."""
-    rng = np.random.default_rng(seed)
+def _kmeanspp_init(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding under the Hamming distance: [D, 256] 0/1 -> [<= k, 256] centres
+    (each next centre drawn with probability ~ squared distance to the nearest so far)."""
     ones = bits.sum(axis=1)
     chosen = [int(rng.integers(len(bits)))]
     nearest = ones + ones[chosen[0]] - 2.0 * (bits @ bits[chosen[0]])
@@ -54,81 +63,165 @@ def _kmeanspp_init(bits: np.ndarray, k: int, seed: int) -> np.ndarray:
         w = nearest.astype(np.float64) ** 2
         total = w.sum()
         if total <= 0:
-            break  # every descriptor is already a word
+            break  # every descriptor is already a centre
         j = int(rng.choice(len(bits), p=w / total))
         chosen.append(j)
         nearest = np.minimum(nearest, ones + ones[j] - 2.0 * (bits @ bits[j]))
     return bits[chosen].copy()
 
 
-@dataclass
-class BinaryVocabulary:
-    """K binary words.
+def k_majority(
+    bits: np.ndarray, k: int, *, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """k-majority clustering of [D, 256] 0/1 bits into <= k centres.
 
-    Attributes:
-        words: [K, 32] uint8 word centroids (packed bits, ORB layout).
+    Returns:
+        centres [K', 256] float32 0/1 and the assignment [D] int64.
+    """
+    centres = _kmeanspp_init(bits, k, rng)
+    k = len(centres)
+    assign = nearest_words(bits, centres)
+    for _ in range(iterations):
+        counts = np.bincount(assign, minlength=k).astype(np.float32)  # [K]
+        order = np.argsort(assign, kind="stable")
+        present = np.flatnonzero(counts)
+        starts = np.concatenate([[0], np.cumsum(counts[present])[:-1]]).astype(np.int64)
+        ones = np.zeros((k, bits.shape[1]), dtype=np.float32)
+        ones[present] = np.add.reduceat(bits[order], starts, axis=0)  # exact integer sums
+        # majority bit; a tie keeps the centre's bit; an empty centre stays put
+        majority = np.where(
+            2 * ones > counts[:, None],
+            1.0,
+            np.where(2 * ones < counts[:, None], 0.0, centres),
+        ).astype(np.float32)
+        centres = np.where((counts > 0)[:, None], majority, centres).astype(np.float32)
+        new = nearest_words(bits, centres)
+        if np.array_equal(new, assign):
+            break
+        assign = new
+    return centres, assign
+
+
+class BinaryVocabulary:
+    """A vocabulary tree of binary words.
+
+    Args:
+        centres: [Nn, 32] uint8 node centres (node 0, the root, has a meaningless centre).
+        children: [Nn, B] int32 child node ids, -1 where none (leaves have none).
+        node_word: [Nn] int32 word id of each leaf node, -1 for inner nodes.
     """
 
-    words: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.words = np.ascontiguousarray(self.words, dtype=np.uint8)
-        if self.words.ndim != 2 or self.words.shape[1] != DESCRIPTOR_BYTES or not len(self.words):
-            raise ValueError(f"words must be [K, 32] uint8 with K > 0, got {self.words.shape}")
-        self._word_bits = unpack_bits(self.words)
+    def __init__(self, centres: np.ndarray, children: np.ndarray, node_word: np.ndarray):
+        self.centres = np.ascontiguousarray(centres, dtype=np.uint8)
+        self.children = np.ascontiguousarray(children, dtype=np.int32)
+        self.node_word = np.ascontiguousarray(node_word, dtype=np.int32)
+        if self.centres.ndim != 2 or self.centres.shape[1] != DESCRIPTOR_BYTES:
+            raise ValueError(f"centres must be [N, 32] uint8, got {self.centres.shape}")
+        if len(self.children) != len(self.centres) or len(self.node_word) != len(self.centres):
+            raise ValueError("centres, children and node_word must have one row per node")
+        self._bits = unpack_bits(self.centres)
+        self._num_words = int(self.node_word.max()) + 1 if len(self.node_word) else 0
+        if self._num_words < 1:
+            raise ValueError("a vocabulary needs at least one word")
 
     def __len__(self) -> int:
-        return len(self.words)
+        return self._num_words
+
+    @property
+    def words(self) -> np.ndarray:
+        """[K, 32] uint8 centres of the words (leaves), in word order."""
+        leaves = np.flatnonzero(self.node_word >= 0)
+        return self.centres[leaves[np.argsort(self.node_word[leaves])]]
+
+    @property
+    def nbytes(self) -> int:
+        return (
+            self.centres.nbytes + self.children.nbytes + self.node_word.nbytes + self._bits.nbytes
+        )
+
+    def arrays(self) -> dict:
+        """Plain numpy arrays (copies) for checkpoints; ``BinaryVocabulary(**arrays)``."""
+        return {
+            "centres": self.centres.copy(),
+            "children": self.children.copy(),
+            "node_word": self.node_word.copy(),
+        }
 
     def quantize(self, descriptors: np.ndarray) -> np.ndarray:
         """Word id of every descriptor: [M, 32] uint8 -> [M] int32."""
         if not len(descriptors):
             return np.zeros(0, dtype=np.int32)
-        return nearest_words(unpack_bits(descriptors), self._word_bits).astype(np.int32)
+        out = np.empty(len(descriptors), dtype=np.int32)
+        for start in range(0, len(descriptors), _CHUNK):
+            bits = unpack_bits(descriptors[start : start + _CHUNK])
+            node = np.zeros(len(bits), dtype=np.int64)
+            while True:
+                kids = self.children[node]  # [m, B]
+                inner = kids[:, 0] >= 0
+                if not inner.any():
+                    break
+                idx = np.flatnonzero(inner)
+                k = kids[idx]  # [m', B]
+                kb = self._bits[np.where(k >= 0, k, 0)]  # [m', B, 256]
+                d = (
+                    bits[idx].sum(axis=1)[:, None]
+                    + kb.sum(axis=2)
+                    - 2.0 * np.einsum("mb,mkb->mk", bits[idx], kb)
+                )
+                d = np.where(k >= 0, d, np.inf)
+                node[idx] = k[np.arange(len(idx)), np.argmin(d, axis=1)]
+            out[start : start + len(bits)] = self.node_word[node]
+        return out
 
     @classmethod
     def learn(
-        cls, descriptors: np.ndarray, num_words: int, *, iterations: int = 10, seed: int = 0
+        cls,
+        descriptors: np.ndarray,
+        *,
+        branching: int = 10,
+        depth: int = 3,
+        iterations: int = 10,
+        seed: int = 0,
     ) -> BinaryVocabulary:
-        """k-majority clustering of ``descriptors`` into at most ``num_words`` words.
+        """Learn a tree of at most ``branching ** depth`` words from ``descriptors``.
 
         Args:
             descriptors: [D, 32] uint8, D > 0.
-            num_words: K; fewer when there are fewer distinct descriptors.
-            iterations: at most this many assign/update rounds (stops when nothing moves).
-            seed: seeds the choice of the initial words (k-means++ seeding over the distinct
-            descriptors: each next word drawn with probability ~ squared Hamming distance to
-            the nearest word so far).
+            branching: children per node.
+            depth: levels below the root.
+            iterations: k-majority rounds per node (stops early when nothing moves).
+            seed: seeds the k-means++ seeding of every node.
 
         Returns:
-            the vocabulary; deterministic for the same inputs.
+            the vocabulary; the same for the same descriptors in any order and the same seed.
         """
         desc = np.ascontiguousarray(descriptors, dtype=np.uint8)
         if desc.ndim != 2 or desc.shape[1] != DESCRIPTOR_BYTES or not len(desc):
             raise ValueError(f"descriptors must be [D, 32] uint8 with D > 0, got {desc.shape}")
-        distinct = np.unique(desc, axis=0)  # sorted rows: independent of input order
-        word_bits = _kmeanspp_init(unpack_bits(distinct), num_words, seed)
-        k = len(word_bits)
+        desc = desc[np.lexsort(desc.T[::-1])]  # sorted rows: independent of input order
         bits = unpack_bits(desc)
-        assign = None
-        for _ in range(iterations):
-            new = nearest_words(bits, word_bits)
-            if assign is not None and np.array_equal(new, assign):
-                break
-            assign = new
-            counts = np.bincount(assign, minlength=k).astype(np.float32)  # [K]
-            order = np.argsort(assign, kind="stable")
-            present = np.flatnonzero(counts)
-            starts = np.concatenate([[0], np.cumsum(counts[present])[:-1]]).astype(np.int64)
-            ones = np.zeros((k, bits.shape[1]), dtype=np.float32)
-            ones[present] = np.add.reduceat(bits[order], starts, axis=0)  # exact integer sums
-            filled = counts > 0
-            # majority bit; a tie keeps the word's current bit; an empty word stays put
-            majority = np.where(
-                2 * ones > counts[:, None],
-                1.0,
-                np.where(2 * ones < counts[:, None], 0.0, word_bits),
-            )
-            word_bits = np.where(filled[:, None], majority, word_bits).astype(np.float32)
-        words = np.packbits(word_bits.astype(np.uint8), axis=1)
-        return cls(words)
+        rng = np.random.default_rng(seed)
+        centres = [np.zeros(256, np.float32)]
+        children = [[-1] * branching]
+        node_word = [-1]
+        queue = [(0, np.arange(len(bits)), 0)]  # breadth first: (node, members, level)
+        while queue:
+            node, members, level = queue.pop(0)
+            distinct = np.unique(desc[members], axis=0)
+            if level == depth or len(distinct) < 2:
+                node_word[node] = 0  # a leaf; numbered below
+                continue
+            c, assign = k_majority(bits[members], branching, iterations=iterations, rng=rng)
+            for b in range(len(c)):
+                child = len(centres)
+                centres.append(c[b])
+                children.append([-1] * branching)
+                node_word.append(-1)
+                children[node][b] = child
+                queue.append((child, members[assign == b], level + 1))
+        node_word = np.array(node_word, dtype=np.int32)
+        leaves = np.flatnonzero(node_word >= 0)
+        node_word[:] = -1
+        node_word[leaves] = np.arange(len(leaves), dtype=np.int32)
+        packed = np.packbits(np.array(centres).astype(np.uint8), axis=1)
+        return cls(packed, np.array(children, dtype=np.int32), node_word)
