@@ -88,6 +88,35 @@ def _example(q, target, r, ov, em, ed) -> dict:
     }
 
 
+def depth_time_poses(seq, frames) -> list[np.ndarray]:
+    """True poses at each frame's depth timestamp (TUM: depth.txt, groundtruth.txt, rotation
+    slerped, translation linear): the time the 3D points were measured."""
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from sgtool.data.tum import read_groundtruth
+
+    root = Path(seq.path)
+    ts, poses = read_groundtruth(root / "groundtruth.txt")
+    order = np.argsort(ts)
+    ts, poses = ts[order], poses[order]
+    slerp = Slerp(ts, Rotation.from_matrix(poses[:, :3, :3]))
+    stamp = {}
+    for line in (root / "depth.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            t, name = line.split()[:2]
+            stamp[Path(name).name] = float(t)
+    out = []
+    for f in frames:
+        t = np.clip(stamp[seq.entries[f.index].depth.name], ts[0], ts[-1])
+        c2w = np.eye(4)
+        c2w[:3, :3] = slerp([t]).as_matrix()[0]
+        c2w[:3, 3] = [np.interp(t, ts, poses[:, k, 3]) for k in range(3)]
+        out.append(c2w)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sequence")
@@ -103,6 +132,12 @@ def main() -> None:
     ap.add_argument("--all-pairs", action="store_true")
     ap.add_argument("--register", default="{}", help="JSON keyword arguments of register()")
     ap.add_argument("--db", default="{}", help="JSON keyword arguments of KeyframeDatabase()")
+    ap.add_argument(
+        "--gt-at",
+        choices=("rgb", "depth"),
+        default="rgb",
+        help="TUM: judge against the true pose at the colour (default) or depth timestamp",
+    )
     ap.add_argument("--dump", default="", help="write every all-pairs registration here (jsonl)")
     args = ap.parse_args()
     reg_kw = json.loads(args.register)
@@ -113,6 +148,11 @@ def main() -> None:
     n = len(seq) if not args.max_frames else min(len(seq), args.max_frames)
     frames = [seq[i] for i in range(0, n, args.every)]
     frames = [f for f in frames if f.c2w is not None]
+    tum = os.path.isfile(os.path.join(args.sequence, "depth.txt"))
+    depth_gt = depth_time_poses(seq, frames) if tum else None
+    if args.gt_at == "depth" and depth_gt is not None:
+        for f, c2w in zip(frames, depth_gt, strict=True):
+            f.c2w = c2w
     db = KeyframeDatabase(camera, **db_kw)
     t0 = time.perf_counter()
     entries = [db.describe(f.index, f.rgb, f.depth_m, f.c2w) for f in frames]
@@ -178,6 +218,7 @@ def main() -> None:
         "sequence": os.path.basename(os.path.normpath(args.sequence)),
         "camera": f"{camera.width}x{camera.height}",
         "every": args.every,
+        "gt_at": args.gt_at,
         "keyframes": k,
         "recent_excluded": args.recent,
         "bytes_per_keyframe": round(db.nbytes() / max(1, len(db))),
@@ -231,6 +272,9 @@ def main() -> None:
                     )
                     rec = _example(entries[i], entries[j], r, ov, em, ed)
                     rec.update(accepted=r.accepted, reason=r.reason, **r.extra)
+                    if depth_gt is not None:
+                        e2 = pose_error(r.T_target_source, np.linalg.inv(depth_gt[j]) @ depth_gt[i])
+                        rec.update(error_depth_time_cm=e2[0] * 100, error_depth_time_deg=e2[1])
                     dump.write(json.dumps(rec) + "\n")
                 if r.accepted:
                     em, ed = pose_error(
@@ -239,6 +283,10 @@ def main() -> None:
                     bad = em > FALSE_M or ed > FALSE_DEG
                     st[f"{kind}_{'false' if bad else 'correct'}_accepts"] += 1
                     st["false_accepts" if bad else "correct_accepts"] += 1
+                    if depth_gt is not None:
+                        e2 = pose_error(r.T_target_source, np.linalg.inv(depth_gt[j]) @ depth_gt[i])
+                        if e2[0] > FALSE_M or e2[1] > FALSE_DEG:
+                            st["false_accepts_vs_depth_time_truth"] += 1
                     errs.append((em, ed))
                     if bad and len(pair_false) < 10:
                         pair_false.append(_example(entries[i], entries[j], r, ov, em, ed))

@@ -6,7 +6,8 @@ normals and colours (camera frame), ORB keypoints with their depth, and the ORB 
 words in a bag of binary words (:mod:`sgtool.slam.loop.vocabulary`) learnt online from the
 run's own descriptors: learnt from the first keyframe, relearnt whenever the database doubles
 (1, 2, 4, ... keyframes) up to ``vocab_freeze_at`` keyframes, then frozen. Appearance scores are
-tf-idf weighted, L1-normalised bag-of-words vectors compared with the L1 score of DBoW2,
+tf-idf weighted (idf of the keyframes the vocabulary was learnt from), L1-normalised
+bag-of-words vectors compared with the L1 score of DBoW2,
 ``s(a, b) = 1 - |a - b|_1 / 2 = sum_w min(a_w, b_w)`` (1 = same words, 0 = none shared).
 
 Memory per keyframe with the defaults (3000 points, 500 ORB features): about 140 kB, see
@@ -144,8 +145,9 @@ class KeyframeDatabase:
         self.vocabulary: BinaryVocabulary | None = None
         self.vocab_version = -1
         self._next_learn = 1  # learn the vocabulary when the database reaches this size
-        self._counts = np.zeros((0, 0), dtype=np.uint16)  # [capacity, K] word counts
-        self._doc_freq = np.zeros(0, dtype=np.int64)  # [K] keyframes holding each word
+        self.idf = np.zeros(0, dtype=np.float64)  # [K], fixed when the vocabulary is learnt
+        # [K, capacity] L1-normalised tf-idf, word-major: a query reads only its words' rows
+        self._weights = np.zeros((0, 0), dtype=np.float32)
         self._orb = None
 
     # parameters --------------------------------------------------------------------------
@@ -263,7 +265,7 @@ class KeyframeDatabase:
                 self.vocabulary.quantize(entry.descriptors) if self.vocabulary else entry.words
             )
             entry.vocab_version = self.vocab_version
-            self._append_counts(entry)
+            self._append_row(entry)
 
     def update_poses(self, c2w_by_id: dict[int, np.ndarray]) -> None:
         """Set the believed pose of keyframes (after a pose-graph solve); ids must exist."""
@@ -278,7 +280,7 @@ class KeyframeDatabase:
         total = sum(e.nbytes() for e in self._entries.values())
         if self.vocabulary is not None:
             total += self.vocabulary.nbytes
-        return total + self._counts.nbytes + self._doc_freq.nbytes
+        return total + self._weights.nbytes + self.idf.nbytes
 
     # bag of words ------------------------------------------------------------------------
     def words_of(self, entry: KeyframeEntry) -> np.ndarray:
@@ -299,41 +301,34 @@ class KeyframeDatabase:
         ids = np.asarray(self._order, dtype=np.int64)
         if n == 0 or self.vocabulary is None:
             return ids, np.zeros(n, dtype=np.float64)
-        k = len(self.vocabulary)
-        qwords = self.words_of(query)
-        qcount = np.bincount(qwords, minlength=k).astype(np.float64)
-        present = np.flatnonzero(qcount)
-        # smoothed idf: a word every keyframe holds weighs 0
-        idf = np.log((1.0 + n) / (1.0 + self._doc_freq.astype(np.float64)))
-        qv = qcount[present] * idf[present]
-        qnorm = qv.sum()
-        if qnorm <= 0:
+        qv = self._bow(self.words_of(query))
+        present = np.flatnonzero(qv)
+        if not len(present):
             return ids, np.zeros(n, dtype=np.float64)
-        qv /= qnorm
-        counts = self._counts[:n]
-        row_norm = counts.astype(np.float64) @ idf  # [N]
-        sub = counts[:, present].astype(np.float64) * idf[present][None, :]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sub = np.where(row_norm[:, None] > 0, sub / row_norm[:, None], 0.0)
-        scores = np.minimum(sub, qv[None, :]).sum(axis=1)
+        sub = self._weights[present, :n]  # [P, N]
+        scores = np.minimum(sub, qv[present][:, None]).sum(axis=0, dtype=np.float64)
         return ids, scores
+
+    def _bow(self, words: np.ndarray) -> np.ndarray:
+        """[K] float32 L1-normalised tf-idf vector of a word list (zeros when empty)."""
+        v = np.bincount(words, minlength=len(self.idf)).astype(np.float64) * self.idf
+        total = v.sum()
+        return (v / total if total > 0 else v).astype(np.float32)
 
     def _quantize(self, entry: KeyframeEntry) -> None:
         if self.vocabulary is not None and entry.vocab_version != self.vocab_version:
             entry.words = self.vocabulary.quantize(entry.descriptors)
             entry.vocab_version = self.vocab_version
 
-    def _append_counts(self, entry: KeyframeEntry) -> None:
-        k = len(self.vocabulary) if self.vocabulary is not None else 0
+    def _append_row(self, entry: KeyframeEntry) -> None:
+        k = len(self.idf)
         row = len(self) - 1
-        if self._counts.shape[0] <= row or self._counts.shape[1] != k:
-            grown = np.zeros((max(16, 2 * self._counts.shape[0], row + 1), k), dtype=np.uint16)
-            if self._counts.shape[1] == k:
-                grown[: self._counts.shape[0]] = self._counts
-            self._counts = grown
-        c = np.bincount(entry.words, minlength=k)
-        self._counts[row] = np.minimum(c, np.iinfo(np.uint16).max).astype(np.uint16)
-        self._doc_freq += c > 0
+        if self._weights.shape[1] <= row or self._weights.shape[0] != k:
+            grown = np.zeros((k, max(16, 2 * self._weights.shape[1], row + 1)), dtype=np.float32)
+            if self._weights.shape[0] == k:
+                grown[:, : self._weights.shape[1]] = self._weights
+            self._weights = grown
+        self._weights[:, row] = self._bow(entry.words) if k else 0.0
 
     def _learn_vocabulary(self) -> bool:
         """Relearn the words from (a seeded sample of) every keyframe's descriptors and
@@ -360,16 +355,25 @@ class KeyframeDatabase:
         self._rebuild_index()
         return True
 
-    def _rebuild_index(self) -> None:
+    def _rebuild_index(self, idf: np.ndarray | None = None) -> None:
+        """Requantise every keyframe; idf from them (``idf`` None) or as given (a checkpoint);
+        then every keyframe's weights."""
         k = len(self.vocabulary) if self.vocabulary is not None else 0
-        self._counts = np.zeros((max(16, len(self)), k), dtype=np.uint16)
-        self._doc_freq = np.zeros(k, dtype=np.int64)
+        for entry in self._entries.values():
+            self._quantize(entry)
+        if idf is None:
+            # smoothed idf of the keyframes the words were learnt from: a word every keyframe
+            # holds weighs 0; kept until the next relearn (DBoW2 keeps its training idf)
+            df = np.zeros(k, dtype=np.int64)
+            for entry in self._entries.values():
+                df[np.unique(entry.words)] += 1
+            idf = np.log((1.0 + len(self)) / (1.0 + df))
+        self.idf = np.asarray(idf, dtype=np.float64)
+        self._weights = np.zeros((k, max(16, len(self))), dtype=np.float32)
         order, self._order = self._order, []
         for kf_id in order:
             self._order.append(kf_id)
-            entry = self._entries[kf_id]
-            self._quantize(entry)
-            self._append_counts(entry)
+            self._append_row(self._entries[kf_id])
 
     # checkpoints -------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -381,6 +385,7 @@ class KeyframeDatabase:
             "vocabulary": None if self.vocabulary is None else self.vocabulary.arrays(),
             "vocab_version": self.vocab_version,
             "next_learn": self._next_learn,
+            "idf": self.idf.copy(),
         }
 
     @classmethod
@@ -399,5 +404,5 @@ class KeyframeDatabase:
             entry = KeyframeEntry.from_dict(ed)
             db._entries[entry.kf_id] = entry
             db._order.append(entry.kf_id)
-        db._rebuild_index()
+        db._rebuild_index(idf=np.array(d["idf"], dtype=np.float64))
         return db

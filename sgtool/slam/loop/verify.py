@@ -40,8 +40,9 @@ class Registration:
         reason: "accepted" or the first check that failed, with its numbers.
         matches: feature matches RANSAC started from.
         final_feature_inliers: feature matches within the RANSAC threshold at the final pose.
-        extra: diagnostics (``icp_shift_m``, ``icp_shift_deg``: how far ICP moved the
-            feature pose), empty when rejected before ICP.
+        extra: diagnostics, empty when rejected before ICP: ``icp_shift_m``,
+            ``icp_shift_deg`` (how far ICP moved the feature pose), ``feature_rms_m`` and
+            ``feature_rms_icp_m`` (RMS distance of the RANSAC inliers at either pose).
     """
 
     source: int
@@ -424,7 +425,11 @@ def register(
         source, target, T, search_m=search, inlier_m=plane_inlier_m, tree=tree
     )
     info = information_matrix(source, target, T, search, tree=tree)
-    final = int((_residuals(T, p, q) <= ransac_threshold_m).sum())
+    res_icp = _residuals(T, p, q)
+    final = int((res_icp <= ransac_threshold_m).sum())
+    # how well each pose explains the RANSAC inliers (RGB keypoints vs depth-only ICP)
+    rms_feat = float(np.sqrt(np.mean(_residuals(T_feat, p[inliers], q[inliers]) ** 2)))
+    rms_icp = float(np.sqrt(np.mean(res_icp[inliers] ** 2)))
     shift_m, shift_deg = _pose_delta(T_feat, T)
     common = dict(
         fitness=fitness,
@@ -433,7 +438,12 @@ def register(
         inl=n_inl,
         n_match=n_match,
         final=final,
-        extra={"icp_shift_m": shift_m, "icp_shift_deg": shift_deg},
+        extra={
+            "icp_shift_m": shift_m,
+            "icp_shift_deg": shift_deg,
+            "feature_rms_m": rms_feat,
+            "feature_rms_icp_m": rms_icp,
+        },
     )
     if shift_m > max_icp_shift_m or shift_deg > max_icp_shift_deg:
         return result(

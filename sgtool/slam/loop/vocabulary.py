@@ -6,9 +6,9 @@ descriptor to its nearest centre, then set every bit of a centre to its members'
 bit; k-means++ seeding), each cluster again, ``depth`` levels deep; the leaves are the words.
 A descriptor's word is found by descending from the root to the nearest child at each level
 (``branching x depth`` distances instead of one per word). Everything is exact integer
-arithmetic (Hamming distances through a float32 product of 0/1 bit matrices, exact below
-2**24) with first-index tie breaking, so results do not depend on the BLAS, the thread count
-or the SIMD width.
+arithmetic (Hamming distances as a float32 product of 0/1 bit matrices while learning, exact
+below 2**24; XOR + popcount when quantising) with first-index tie breaking, so results do
+not depend on the BLAS, the thread count or the SIMD width.
 """
 
 from __future__ import annotations
@@ -83,11 +83,9 @@ def k_majority(
     assign = nearest_words(bits, centres)
     for _ in range(iterations):
         counts = np.bincount(assign, minlength=k).astype(np.float32)  # [K]
-        order = np.argsort(assign, kind="stable")
-        present = np.flatnonzero(counts)
-        starts = np.concatenate([[0], np.cumsum(counts[present])[:-1]]).astype(np.int64)
-        ones = np.zeros((k, bits.shape[1]), dtype=np.float32)
-        ones[present] = np.add.reduceat(bits[order], starts, axis=0)  # exact integer sums
+        onehot = np.zeros((k, len(bits)), dtype=np.float32)
+        onehot[assign, np.arange(len(bits))] = 1.0
+        ones = onehot @ bits  # [K, 256] bit counts per centre: integers, exact in float32
         # majority bit; a tie keeps the centre's bit; an empty centre stays put
         majority = np.where(
             2 * ones > counts[:, None],
@@ -119,7 +117,7 @@ class BinaryVocabulary:
             raise ValueError(f"centres must be [N, 32] uint8, got {self.centres.shape}")
         if len(self.children) != len(self.centres) or len(self.node_word) != len(self.centres):
             raise ValueError("centres, children and node_word must have one row per node")
-        self._bits = unpack_bits(self.centres)
+        self._c64 = self.centres.view(np.uint64)  # [Nn, 4]
         self._num_words = int(self.node_word.max()) + 1 if len(self.node_word) else 0
         if self._num_words < 1:
             raise ValueError("a vocabulary needs at least one word")
@@ -135,9 +133,7 @@ class BinaryVocabulary:
 
     @property
     def nbytes(self) -> int:
-        return (
-            self.centres.nbytes + self.children.nbytes + self.node_word.nbytes + self._bits.nbytes
-        )
+        return self.centres.nbytes + self.children.nbytes + self.node_word.nbytes
 
     def arrays(self) -> dict:
         """Plain numpy arrays (copies) for checkpoints; ``BinaryVocabulary(**arrays)``."""
@@ -148,30 +144,22 @@ class BinaryVocabulary:
         }
 
     def quantize(self, descriptors: np.ndarray) -> np.ndarray:
-        """Word id of every descriptor: [M, 32] uint8 -> [M] int32."""
+        """Word id of every descriptor: [M, 32] uint8 -> [M] int32 (descent from the root to
+        the nearest child, Hamming distances by XOR + popcount on 64-bit words)."""
         if not len(descriptors):
             return np.zeros(0, dtype=np.int32)
-        out = np.empty(len(descriptors), dtype=np.int32)
-        for start in range(0, len(descriptors), _CHUNK):
-            bits = unpack_bits(descriptors[start : start + _CHUNK])
-            node = np.zeros(len(bits), dtype=np.int64)
-            while True:
-                kids = self.children[node]  # [m, B]
-                inner = kids[:, 0] >= 0
-                if not inner.any():
-                    break
-                idx = np.flatnonzero(inner)
-                k = kids[idx]  # [m', B]
-                kb = self._bits[np.where(k >= 0, k, 0)]  # [m', B, 256]
-                d = (
-                    bits[idx].sum(axis=1)[:, None]
-                    + kb.sum(axis=2)
-                    - 2.0 * np.einsum("mb,mkb->mk", bits[idx], kb)
-                )
-                d = np.where(k >= 0, d, np.inf)
-                node[idx] = k[np.arange(len(idx)), np.argmin(d, axis=1)]
-            out[start : start + len(bits)] = self.node_word[node]
-        return out
+        d64 = np.ascontiguousarray(descriptors, dtype=np.uint8).view(np.uint64)  # [M, 4]
+        node = np.zeros(len(d64), dtype=np.int64)
+        while True:
+            kids = self.children[node]  # [M, B]
+            idx = np.flatnonzero(kids[:, 0] >= 0)
+            if not len(idx):
+                break
+            k = kids[idx]
+            dist = np.bitwise_count(self._c64[np.maximum(k, 0)] ^ d64[idx, None, :]).sum(axis=2)
+            dist = np.where(k >= 0, dist, 1 << 20)
+            node[idx] = k[np.arange(len(idx)), np.argmin(dist, axis=1)]
+        return self.node_word[node].astype(np.int32)
 
     @classmethod
     def learn(
@@ -207,8 +195,7 @@ class BinaryVocabulary:
         queue = [(0, np.arange(len(bits)), 0)]  # breadth first: (node, members, level)
         while queue:
             node, members, level = queue.pop(0)
-            distinct = np.unique(desc[members], axis=0)
-            if level == depth or len(distinct) < 2:
+            if level == depth or not (desc[members] != desc[members[:1]]).any():
                 node_word[node] = 0  # a leaf; numbered below
                 continue
             c, assign = k_majority(bits[members], branching, iterations=iterations, rng=rng)
