@@ -115,14 +115,14 @@ class KeyframeDatabase:
         camera: Camera,
         *,
         max_points: int = 3000,
-        num_features: int = 500,
+        num_features: int = 1000,
         vocab_branching: int = 10,
         vocab_depth: int = 3,
         vocab_max_descriptors: int = 20000,
         vocab_freeze_at: int = 256,
         vocab_iterations: int = 10,
         orb_min_width: int = 320,
-        orb_fast_threshold: int = 10,
+        orb_fast_threshold: int = 5,
         seed: int = 0,
     ) -> None:
         if min(max_points, num_features, vocab_branching - 1, vocab_depth) < 1:

@@ -28,9 +28,9 @@ def orb_with_depth(
     depth: np.ndarray,
     camera: Camera,
     *,
-    num_features: int = 500,
+    num_features: int = 1000,
     min_width: int = 320,
-    fast_threshold: int = 10,
+    fast_threshold: int = 5,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ORB keypoints, their camera-frame 3D positions and descriptors.
 

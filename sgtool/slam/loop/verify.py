@@ -317,7 +317,7 @@ def register(
     target: KeyframeEntry,
     *,
     init: np.ndarray | None = None,
-    min_inliers: int = 20,
+    min_inliers: int = 15,
     min_fitness: float = 0.3,
     max_rmse_m: float = 0.02,
     min_inlier_ratio: float = 0.0,
@@ -328,7 +328,8 @@ def register(
     icp_distances_m: tuple[float, ...] = (0.08, 0.04, 0.02),
     icp_iterations: int = 30,
     max_icp_shift_m: float = 0.1,
-    max_icp_shift_deg: float = 10.0,
+    max_icp_shift_deg: float = 3.0,
+    max_feature_rms_growth_m: float = 0.005,
     spacing_factor: float = 1.5,
     plane_inlier_m: float = 0.03,
     seed: int = 0,
@@ -350,6 +351,11 @@ def register(
             measured at the last.
         icp_iterations: ICP iterations per stage.
         max_icp_shift_m, max_icp_shift_deg: ICP may move the feature pose at most this much.
+        max_feature_rms_growth_m: the ICP pose must explain the RANSAC inliers within this
+            much (RMS, metres) of how well the RANSAC pose does. Colour keypoints and depth
+            that disagree (fast motion: rolling shutter, colour and depth taken apart) give
+            poses that fit the depth well and the features badly: on tum_fr1_rpy these were
+            5-7 degrees from the truth.
         spacing_factor: ICP and fitness gates are at least this many times the target cloud's
             median point spacing.
         plane_inlier_m: a source point is a fitness inlier when it lies within this distance
@@ -451,6 +457,13 @@ def register(
             **common,
             reason=f"ICP moved {shift_m * 100:.1f} cm / {shift_deg:.1f} deg from the feature pose "
             f"(> {max_icp_shift_m * 100:.0f} cm / {max_icp_shift_deg:.0f} deg)",
+        )
+    if rms_icp > rms_feat + max_feature_rms_growth_m:
+        return result(
+            T,
+            **common,
+            reason=f"ICP pose fits the feature inliers to {rms_icp * 100:.1f} cm RMS, the "
+            f"feature pose to {rms_feat * 100:.1f} cm (> +{max_feature_rms_growth_m * 100:.1f} cm)",
         )
     if final < min_inliers:
         return result(
