@@ -59,6 +59,7 @@ def true_overlap(a, b, depth_b: np.ndarray, camera) -> float:
 
 def reason_kind(reason: str) -> str:
     for key in (
+        "ICP pose fits",
         "feature matches",
         "feature inliers at the ICP",
         "feature inliers",

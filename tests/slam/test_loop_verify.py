@@ -99,3 +99,19 @@ def test_information_matrix_matches_open3d():
     ours = information_matrix(db[50], db[60], reg.T_target_source, 0.05)
     assert ref[3, 3] > 100  # hundreds of correspondences
     np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
+
+
+def test_register_rejects_colour_and_depth_that_disagree():
+    """Depth taken apart from the colour (fast motion): the clouds align, the features do not."""
+    _, _, poses = loop_scene.scene()
+    src_c2w = loop_scene.moved(poses[60], (0.06, 0.0, -0.04), 5.0)
+    rgb, depth = loop_scene.render(src_c2w)
+    db = loop_scene.keyframe_database()
+    good = register(db.describe(902, rgb, depth, None), db[60])
+    assert good.accepted, good.reason
+    shifted = np.zeros_like(depth)
+    shifted[:, 2:] = depth[:, :-2]  # the depth image 2 pixels (~1.2 degrees) off the colour
+    bad = register(db.describe(903, rgb, shifted, None), db[60])
+    assert not bad.accepted and bad.feature_inliers >= 100  # plenty of features: not the cause
+    assert bad.reason.startswith("ICP pose fits the feature inliers to"), bad.reason
+    assert bad.extra["feature_rms_icp_m"] > bad.extra["feature_rms_m"] + 0.005
