@@ -85,9 +85,7 @@ def match_features(
     best = np.argmin(dist, axis=1)
     rows = np.arange(len(s_ok))
     d1 = dist[rows, best]
-    masked = dist.copy()
-    masked[rows, best] = np.inf
-    d2 = masked.min(axis=1)
+    d2 = np.partition(dist, 1, axis=1)[:, 1]  # second smallest (= d1 on a tie)
     back = np.argmin(dist, axis=0)
     keep = (back[best] == rows) & (d1 <= max_hamming) & (d1 < ratio * d2)
     return np.stack([s_ok[keep], t_ok[best[keep]]], axis=1).astype(np.int64)
@@ -119,6 +117,18 @@ def _residuals(T: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.linalg.norm(moved - q, axis=-1)
 
 
+def _distinct_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """[count, 3] int64 uniformly drawn triples of distinct indices in [0, n), n >= 3."""
+    a = rng.integers(0, n, count)
+    b = rng.integers(0, n - 1, count)
+    b += b >= a
+    c = rng.integers(0, n - 2, count)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c += c >= lo
+    c += c >= hi
+    return np.stack([a, b, c], axis=1)
+
+
 def ransac_rigid(
     p: np.ndarray,
     q: np.ndarray,
@@ -142,7 +152,7 @@ def ransac_rigid(
     """
     rng = np.random.default_rng(seed)
     n = len(p)
-    samples = np.stack([rng.choice(n, size=3, replace=False) for _ in range(iterations)])
+    samples = _distinct_triples(rng, n, iterations)
     ps, qs = p[samples], q[samples]  # [I, 3, 3]
     # reject samples whose pairwise distances disagree (cannot be one rigid motion)
     dp = np.linalg.norm(ps[:, [0, 1, 2]] - ps[:, [1, 2, 0]], axis=-1)
@@ -211,7 +221,7 @@ def point_to_plane_icp(
         source, target: entries with points (and target normals), camera frames.
         T: [4, 4] initial ``T_target_source``.
         max_distance_m: correspondences farther than this are ignored.
-        iterations: at most this many steps (stops when the step is < 1e-7).
+        iterations: at most this many steps (stops when the step is < 1e-6).
         tree: a ``scipy.spatial.cKDTree`` of the target points, or None.
 
     Returns:
@@ -240,7 +250,7 @@ def point_to_plane_icp(
         except np.linalg.LinAlgError:
             break
         T = _se3_exp(x) @ T
-        if np.linalg.norm(x) < 1e-7:
+        if np.linalg.norm(x) < 1e-6:
             break
     return T
 
