@@ -339,7 +339,7 @@ def register(
     icp_iterations: int = 30,
     max_icp_shift_m: float = 0.1,
     max_icp_shift_deg: float = 3.0,
-    max_feature_rms_growth_m: float = 0.005,
+    max_feature_rms_growth_m: float = 0.004,
     spacing_factor: float = 1.5,
     plane_inlier_m: float = 0.03,
     seed: int = 0,
