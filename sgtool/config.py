@@ -57,7 +57,8 @@ TrackingStart = Literal["lowest_loss", "odometry"]
 OdometryMethod = Literal["hybrid", "point_to_plane", "intensity"]
 SemanticsSource = Literal["gt", "none", "net"]
 BASelection = Literal["covisible", "recent"]
-BATerm = Literal["sem", "rgb", "depth"]
+BATerm = Literal["sem", "rgb", "depth", "geo"]
+BAOptimise = Literal["poses", "map", "both"]
 
 #: dotted keys that were removed -> why; a recipe or ``--set`` naming one is an error
 REMOVED_KEYS = {
@@ -228,7 +229,9 @@ class BAConfig:
     selection: BASelection = "covisible"  # covisible: newest + those seeing it most
     # | recent: last k
     iterations: int = 15  # Adam steps per call
-    terms: list[BATerm] = field(default_factory=lambda: ["sem", "rgb", "depth"])  # warp terms used
+    terms: list[BATerm] = field(default_factory=lambda: ["sem", "rgb", "depth", "geo"])  # sem,
+    # rgb, depth: the paper's render warp terms; geo: observed depth point-to-plane between views
+    optimise: BAOptimise = "both"  # what BA moves: poses | map | both (the paper: both)
     sem_weight: float = 0.004  # L_BA = sem_weight L_sem + rgb_weight L_rgb + depth_weight L_depth
     rgb_weight: float = 0.5
     depth_weight: float = 1.0
@@ -245,8 +248,21 @@ class BAConfig:
     recent_frames: int = 4  # also refine up to this many non-keyframe frames tracked since
     # the previous call, evenly spaced (0 = keyframes only)
     final: bool = True  # one more call after the last frame (covers the sequence's tail)
-    min_gain: float = 0.1  # keep a call's result only if it lowers the objective by this
-    # fraction of its start value (0 = any decrease)
+    min_gain: float = 0.1  # keep the render stage's result only if it lowers its objective by
+    # this fraction of its start value (0 = any decrease)
+    # the geometric term (observed depth maps, point-to-plane, Huber; "geo" in terms)
+    geo_weight: float = 1.0  # x the mean Huber point-to-plane loss in the render stage's objective
+    geo_iterations: int = 10  # Gauss-Newton steps of the geometric stage (poses; 0 = none)
+    geo_samples: int = 1200  # pixels per view on a regular grid (as many again held out)
+    geo_huber_m: float = 0.01  # Huber threshold of the point-to-plane residual, metres
+    geo_edge_rel: float = 0.05  # depth's second difference above this share of it = an edge
+    geo_normal_deg: float = 3.0  # a pixel's 3x3 normals further from their mean: no normal
+    # (a crease; noisy depth, e.g. Kinect, needs ~20)
+    geo_max_normal_deg: float = 30.0  # source and target normals further apart = no match
+    # the guard: held-out pixels (not in any objective), every co-visible pair of the window
+    guard: bool = True  # accept a pose change only if the held-out consistency improves
+    guard_inlier_m: float = 0.01  # held-out |point-to-plane residual| below = inlier
+    guard_min_gain: float = 0.01  # needed relative drop of the held-out truncated residual
 
 
 @dataclass
@@ -507,6 +523,16 @@ def validate(cfg: SlamConfig) -> None:
         (cfg.ba.every >= 1, "ba.every must be >= 1"),
         (cfg.ba.recent_frames >= 0, "ba.recent_frames must be >= 0 (0 = keyframes only)"),
         (0 <= cfg.ba.min_gain < 1, "ba.min_gain must be in [0, 1)"),
+        (
+            cfg.ba.optimise in typing.get_args(BAOptimise),
+            f"ba.optimise = {cfg.ba.optimise!r}; use {_choices(BAOptimise)}",
+        ),
+        (cfg.ba.geo_iterations >= 0, "ba.geo_iterations must be >= 0"),
+        (cfg.ba.geo_samples >= 1, "ba.geo_samples must be >= 1"),
+        (cfg.ba.geo_huber_m > 0, "ba.geo_huber_m must be > 0 (metres)"),
+        (0 < cfg.ba.geo_normal_deg < 90, "ba.geo_normal_deg must be in (0, 90) degrees"),
+        (cfg.ba.guard_inlier_m > 0, "ba.guard_inlier_m must be > 0 (metres)"),
+        (0 <= cfg.ba.guard_min_gain < 1, "ba.guard_min_gain must be in [0, 1)"),
         (
             not bad_terms,
             f"ba.terms has unknown entries {bad_terms}; use any of {', '.join(terms)}",

@@ -58,13 +58,23 @@ from sgtool.geometry.se3 import (
 from sgtool.geometry.warp import backproject, warp_to
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import Renderer
+from sgtool.slam.ba_geometry import (
+    DepthView,
+    GeoSettings,
+    consistency,
+    depth_view,
+    gauss_newton,
+    huber_loss,
+    residuals,
+)
 from sgtool.slam.losses import cross_entropy_loss, l1_loss
 
-__all__ = ["bundle_adjust", "covisibility", "select_keyframes", "select_pairs"]
+__all__ = ["bundle_adjust", "covisibility", "outcome", "select_keyframes", "select_pairs"]
 
 log = logging.getLogger(__name__)
 
-TERMS = typing.get_args(BATerm)  # warp terms (ba.terms; checked by config.validate)
+TERMS = typing.get_args(BATerm)  # ba.terms (checked by config.validate)
+RENDER_TERMS = ("sem", "rgb", "depth")  # the paper's warp terms (need renders)
 
 
 class KeyframeLike(Protocol):
@@ -187,14 +197,29 @@ def bundle_adjust(
     *,
     classifier: torch.nn.Module | None = None,
     frames: list[KeyframeLike] | None = None,
+    select: bool = True,
 ) -> dict[str, Any]:
-    """Jointly refine a window of keyframe poses (and ``frames``) and the map (in place).
+    """Refine a window of keyframe poses (and ``frames``) and / or the map (in place).
+
+    Two stages, then the guard:
+
+    1. geometric (``"geo"`` in ``ba.terms`` and ``ba.optimise`` moves poses): Gauss-Newton on
+       the observed-depth point-to-plane residuals of the fit pixels over every co-visible pair
+       (:func:`sgtool.slam.ba_geometry.gauss_newton`), poses only, no render;
+    2. render (``ba.iterations`` > 0 and a render term in ``ba.terms`` or ``ba.optimise`` moves
+       the map): Adam on the paper's warp terms + observation anchor (+ ``ba.geo_weight`` x
+       the geometric term), from stage 1's poses; kept only if it lowers its objective by
+       ``ba.min_gain``;
+    3. guard (``ba.guard``, when a pose moved): the held-out pixels' consistency
+       (:func:`sgtool.slam.ba_geometry.consistency`) must improve: truncated residual down by
+       ``ba.guard_min_gain`` and inlier share not lower, else everything is reverted.
 
     Args:
         gmap: the map; its parameters are updated in place (same tensor objects).
         keyframes: all keyframes so far, oldest first; ``ba.window`` of them are used
-            (:func:`select_keyframes`). Their ``c2w`` [4, 4] tensors are overwritten in place
-            with the refined poses.
+            (:func:`select_keyframes`), or, with ``select=False``, exactly these (the first
+            holds the gauge), e.g. the keyframes a loop correction moved. Their ``c2w`` [4, 4]
+            tensors are overwritten in place with the refined poses.
         camera: SLAM-resolution intrinsics (keyframe images are camera.height x camera.width).
         ba: the ``[ba]`` settings (checked by :func:`sgtool.config.validate`).
         mapping: the ``[mapping]`` settings: observation-loss weights and the map's learning
@@ -206,47 +231,135 @@ def bundle_adjust(
             whose poses join the optimisation, free, with their own observation loss and
             warp pairs; their ``c2w`` tensors are overwritten in place too. The gauge stays
             the oldest keyframe of the window.
+        select: pick the window from ``keyframes`` (True) or use them as given (False).
 
     Returns:
-        stats dict: ``seconds``, ``iterations``, ``loss_before``, ``loss_after`` (full
-        objective at the start and at the best iterate), ``ba_loss_before/after`` (warp
-        part), ``pairs`` (directed pairs used), ``keyframes`` (frame indices of the window:
+        stats dict: ``seconds``, ``iterations`` (Adam steps), ``geo_steps`` (Gauss-Newton
+        steps), ``loss_before``, ``loss_after`` (render objective at the start and at the best
+        iterate), ``ba_loss_before/after`` (its warp part), ``geo_loss_before/after`` (mean
+        Huber loss of the fit residuals, metres), ``guard_before`` / ``guard_after``
+        (held-out ``inlier_share``, ``residual_mm``, ``landed``), ``pairs`` (directed pairs
+        of the render stage), ``geo_pairs``, ``keyframes`` (frame indices of the window:
         keyframes, then ``frames``), ``max_pose_change_cm`` / ``max_pose_change_deg``,
-        ``reverted`` (no iterate beat the start by ``ba.min_gain``, nothing changed) and
-        ``skipped`` (a reason string, or "" when BA ran).
+        ``reverted`` (nothing changed although BA ran), ``reason`` (why accepted or
+        reverted) and ``skipped`` (a reason string, or "" when BA ran).
     """
     t0 = time.perf_counter()
     device = renderer.device
-    window = select_keyframes(keyframes, camera, ba, device)
+    window = select_keyframes(keyframes, camera, ba, device) if select else list(keyframes)
     if window and frames:
         window = window + list(frames)  # keyframes first: window[0] holds the gauge
     stats = _new_stats(window)
-    pairs, reason = _pairs_or_skip(gmap, window, camera, ba, device)
+    pairs, all_pairs, reason = _pairs_or_skip(gmap, window, camera, ba, device)
     if reason:
         return _finish(stats, t0, reason)
-    stats["pairs"] = len(pairs)
-    problem = _Problem.build(gmap, window, pairs, camera, ba, mapping, renderer, classifier)
+    stats["pairs"], stats["geo_pairs"] = len(pairs), len(all_pairs)
+    settings = GeoSettings(
+        ba.occlusion_threshold_m, ba.geo_max_normal_deg, ba.geo_huber_m, renderer.near
+    )
+    K = torch.as_tensor(camera.K, dtype=torch.float64)  # noqa: N806
+    views = [
+        depth_view(kf.depth.cpu(), K, ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg)
+        for kf in window
+    ]
+    start = [kf.c2w.detach().cpu().to(torch.float64) for kf in window]
+    poses = start
+    moves_poses = ba.optimise in ("poses", "both")
+    if "geo" in ba.terms and moves_poses and ba.geo_iterations > 0:
+        poses, info = gauss_newton(views, start, all_pairs, camera, settings, ba.geo_iterations)
+        stats["geo_steps"] = info["steps"]
+        stats["geo_loss_before"], stats["geo_loss_after"] = info["loss_before"], info["loss_after"]
+    new_map = None
+    if ba.iterations > 0 and (set(ba.terms) & set(RENDER_TERMS) or ba.optimise != "poses"):
+        poses, new_map = _render_stage(
+            gmap, window, pairs, views, poses, camera, ba, mapping, renderer, classifier, stats
+        )  # fmt: skip
+    moved = [k for k in range(1, len(window)) if not torch.equal(poses[k], start[k])]
+    if moved and ba.guard:
+        before = consistency(views, start, all_pairs, camera, settings, ba.guard_inlier_m)
+        after = consistency(views, poses, all_pairs, camera, settings, ba.guard_inlier_m)
+        stats["guard_before"], stats["guard_after"] = before, after
+        ok, why = _guard_verdict(before, after, ba.guard_min_gain)
+        stats["reason"] = why
+        if not ok:
+            stats["reverted"] = True
+            log.info("bundle adjustment reverted by the guard: %s", why)
+            return _finish(stats, t0)
+    elif not moved and new_map is None:
+        stats["reverted"] = True
+        stats["reason"] = stats["reason"] or "nothing moved"
+        return _finish(stats, t0)
+    else:
+        stats["reason"] = stats["reason"] or (
+            "map only (no pose moved; guard not applicable)" if not moved else "guard off"
+        )
+    _write_back(window, start, poses, moved, new_map, gmap, stats)
+    log.info(
+        "bundle adjustment: %d views, %d pairs, max pose change %.3f cm (%s)",
+        len(window), len(all_pairs), stats["max_pose_change_cm"], stats["reason"],
+    )  # fmt: skip
+    return _finish(stats, t0)
+
+
+def outcome(stats: dict[str, Any]) -> str:
+    """One line for frames.jsonl (``FrameStats.ba``): "accepted: ...", "reverted: ..." or
+    "skipped: ..." with the reason (held-out residual and inlier share before -> after)."""
+    if stats.get("skipped"):
+        return f"skipped: {stats['skipped']}"
+    reason = stats.get("reason", "")
+    if stats.get("reverted"):
+        return f"reverted: {reason}"
+    return reason if reason.startswith("accepted") else f"accepted: {reason}"
+
+
+def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, str]:
+    """(accept?, why): the held-out truncated residual must fall by ``min_gain`` (relative) and
+    the held-out inlier share must not fall."""
+    text = (
+        f"held-out residual {before['residual_mm']:.4f} -> {after['residual_mm']:.4f} mm, "
+        f"inliers {before['inlier_share']:.4f} -> {after['inlier_share']:.4f}"
+    )
+    if not math.isfinite(after["residual_mm"]) or not math.isfinite(before["residual_mm"]):
+        return False, "guard: no held-out pixel lands in a partner view"
+    if not after["residual_mm"] < (1.0 - min_gain) * before["residual_mm"]:
+        return False, f"guard: {text} (needs -{100 * min_gain:g} %)"
+    if after["inlier_share"] < before["inlier_share"]:
+        return False, f"guard: {text} (fewer inliers)"
+    return True, f"accepted: {text}"
+
+
+def _render_stage(gmap, window, pairs, views, poses, camera, ba, mapping, renderer, classifier,
+                  stats):  # fmt: skip
+    """Stage 2 of :func:`bundle_adjust`: Adam on the render objective from ``poses`` (float64
+    list). Returns (poses, new map parameters or None); unchanged when the objective does not
+    drop by ``ba.min_gain`` or the pair list is empty."""
+    if not pairs:
+        return poses, None
+    problem = _Problem.build(
+        gmap, window, pairs, views, poses, camera, ba, mapping, renderer, classifier
+    )
     with _frozen(classifier):
         loss_before, best = _optimise(problem, stats)
     stats["loss_before"], stats["ba_loss_before"] = loss_before
     if best is None:
-        stats["reverted"] = True
-        return _finish(stats, t0)
+        stats["reason"] = "render stage: no finite iterate"
+        return poses, None
     stats["loss_after"], stats["ba_loss_after"] = best[0], best[1]
     # no iterate improved on the start, or too little to trust the pose moves: change nothing
     if not best[0] < (1.0 - ba.min_gain) * loss_before[0] or not best[0] < loss_before[0]:
-        stats["reverted"] = True
-        log.info(
-            "bundle adjustment reverted: loss %.4f -> best %.4f, less than ba.min_gain = %g",
-            loss_before[0], best[0], ba.min_gain,
-        )  # fmt: skip
-        return _finish(stats, t0)
-    _write_back(problem, best[2], gmap, stats)
-    log.info(
-        "bundle adjustment: %d keyframes, %d pairs, loss %.4f -> %.4f, max pose change %.2f cm",
-        len(window), len(pairs), loss_before[0], best[0], stats["max_pose_change_cm"],
-    )  # fmt: skip
-    return _finish(stats, t0)
+        stats["reason"] = (
+            f"render stage kept out: loss {loss_before[0]:.4f} -> best {best[0]:.4f}, less than "
+            f"ba.min_gain = {ba.min_gain:g}"
+        )
+        log.info("bundle adjustment: %s", stats["reason"])
+        return poses, None
+    best_q, best_t, best_map = best[2]
+    out = list(poses)
+    with torch.no_grad():
+        for k in problem.movable:
+            new = problem.c2w0[k] @ _delta_pose(best_q[k], best_t[k])
+            out[k] = new.detach().cpu().to(torch.float64)
+    return out, best_map
 
 
 # the steps of bundle_adjust -------------------------------------------------------------------
@@ -259,11 +372,18 @@ def _new_stats(window: list[KeyframeLike]) -> dict[str, Any]:
         "loss_after": float("nan"),
         "ba_loss_before": float("nan"),
         "ba_loss_after": float("nan"),
+        "geo_steps": 0,
+        "geo_loss_before": float("nan"),
+        "geo_loss_after": float("nan"),
+        "guard_before": {},
+        "guard_after": {},
         "pairs": 0,
+        "geo_pairs": 0,
         "keyframes": [int(kf.frame_index) for kf in window],
         "max_pose_change_cm": 0.0,
         "max_pose_change_deg": 0.0,
         "reverted": False,
+        "reason": "",
         "skipped": "",
     }
 
@@ -278,17 +398,18 @@ def _finish(stats: dict[str, Any], t0: float, reason: str = "") -> dict[str, Any
 
 def _pairs_or_skip(
     gmap: GaussianMap, window: list[KeyframeLike], camera: Camera, ba: BAConfig, device
-) -> tuple[list[tuple[int, int]], str]:
-    """(co-visible directed pairs of the window, "") or ([], why BA cannot run)."""
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]], str]:
+    """(the render stage's directed pairs (at most ``ba.max_pairs``), every co-visible directed
+    pair (geometric stage and guard), "") or ([], [], why BA cannot run)."""
     if len(window) < 2:
-        return [], "fewer than two keyframes in the window"
+        return [], [], "fewer than two keyframes in the window"
     if len(gmap) == 0:
-        return [], "the map is empty"
+        return [], [], "the map is empty"
     overlap = covisibility(window, camera, ba.overlap_samples, device)
-    pairs = select_pairs(overlap, ba.min_overlap, ba.max_pairs)
-    if not pairs:
-        return [], f"no keyframe pair in the window overlaps by >= {ba.min_overlap}"
-    return pairs, ""
+    everyone = select_pairs(overlap, ba.min_overlap, 0)
+    if not everyone:
+        return [], [], f"no keyframe pair in the window overlaps by >= {ba.min_overlap}"
+    return everyone[: ba.max_pairs] if ba.max_pairs > 0 else everyone, everyone, ""
 
 
 @contextlib.contextmanager
@@ -320,7 +441,9 @@ class _Problem:
     quats: list[Tensor]  # M [4] rotation corrections (requires grad)
     trans: list[Tensor]  # M [3] translation corrections, metres (requires grad)
     map_params: dict[str, Tensor]  # copies of gmap.params, written back at the end
-    movable: list[int]  # views whose pose is optimised (all but the gauge)
+    movable: list[int]  # views whose pose is optimised (all but the gauge; none: map only)
+    views: list[DepthView]  # observed geometry for the geometric term
+    geo: GeoSettings
     opt: torch.optim.Adam
     base_lrs: list[float]
     camera: Camera
@@ -331,7 +454,9 @@ class _Problem:
     classifier: torch.nn.Module | None
 
     @classmethod
-    def build(cls, gmap, window, pairs, camera, ba, mapping, renderer, classifier) -> _Problem:
+    def build(
+        cls, gmap, window, pairs, views, poses, camera, ba, mapping, renderer, classifier
+    ) -> _Problem:
         device = renderer.device
         # keyframes rendered each iteration: those in a pair, plus all when L_obs anchors
         # the map
@@ -339,7 +464,7 @@ class _Problem:
         used = sorted({k for p in pairs for k in p} | everyone)
         K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)  # noqa: N806
         obs = [_observation(kf, device) for kf in window]
-        c2w0 = [kf.c2w.detach().to(device=device, dtype=torch.float32).clone() for kf in window]
+        c2w0 = [p.detach().to(device=device, dtype=torch.float32).clone() for p in poses]
         fixed = 0  # the oldest keyframe of the window anchors the gauge
         quats = [torch.tensor([1.0, 0, 0, 0], device=device, requires_grad=True) for _ in window]
         trans = [torch.zeros(3, device=device, requires_grad=True) for _ in window]
@@ -347,18 +472,22 @@ class _Problem:
         map_params = {k: v.detach().to(device).clone() for k, v in gmap.params.items()}
         lrs = mapping.param_lrs()
         groups = []
-        if ba.map_lr_scale > 0:
+        if _moves_map(ba):
             for k, v in map_params.items():
                 v.requires_grad_(True)
                 groups.append({"params": [v], "lr": lrs[k] * ba.map_lr_scale})
-        movable = [k for k in range(len(window)) if k != fixed]
-        groups.append({"params": [quats[k] for k in movable], "lr": ba.lr_quat})
-        groups.append({"params": [trans[k] for k in movable], "lr": ba.lr_trans})
+        movable = []
+        if ba.optimise in ("poses", "both"):
+            movable = [k for k in range(len(window)) if k != fixed]
+            groups.append({"params": [quats[k] for k in movable], "lr": ba.lr_quat})
+            groups.append({"params": [trans[k] for k in movable], "lr": ba.lr_trans})
         opt = torch.optim.Adam(groups)
         base_lrs = [g["lr"] for g in opt.param_groups]
+        geo = GeoSettings(ba.occlusion_threshold_m, ba.geo_max_normal_deg, ba.geo_huber_m,
+                          renderer.near)  # fmt: skip
         return cls(
-            window, pairs, used, obs, c2w0, quats, trans, map_params, movable, opt, base_lrs,
-            camera, K, ba, mapping, renderer, classifier,
+            window, pairs, used, obs, c2w0, quats, trans, map_params, movable, views, geo, opt,
+            base_lrs, camera, K, ba, mapping, renderer, classifier,
         )  # fmt: skip
 
     def objective(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -377,15 +506,23 @@ class _Problem:
                 for k in used
             )
             total = total + ba.obs_weight * obs_loss / len(used)
+        if "geo" in ba.terms and ba.geo_weight > 0 and self.movable:
+            total = total + ba.geo_weight * self._geo_loss(c2ws, w2cs)
         coverage = torch.stack(
             [((obs[k].depth > 0) & (outs[k].silhouette > ba.sil_threshold)).sum() for k in used]
         )
         return total, warp_loss, coverage.detach().float()
 
+    def _geo_loss(self, c2ws: dict[int, Tensor], w2cs: dict[int, Tensor]) -> Tensor:
+        """Mean Huber point-to-plane loss of the fit pixels over the pairs (metres)."""
+        poses = [c2ws.get(k, self.c2w0[k]).cpu() for k in range(len(self.window))]
+        res = residuals(self.views, poses, self.pairs, self.camera, self.geo)
+        return huber_loss(res.r, self.geo.huber_m).to(self.K.device)
+
     def snapshot(self) -> tuple[list[Tensor], list[Tensor], dict[str, Tensor] | None]:
         """Copies of the corrections (and of the map, when BA moves it)."""
         maps = None
-        if self.ba.map_lr_scale > 0:
+        if _moves_map(self.ba):
             maps = {k: v.detach().clone() for k, v in self.map_params.items()}
         return (
             [q.detach().clone() for q in self.quats],
@@ -436,23 +573,25 @@ def _optimise(
     return loss_before, best
 
 
+def _moves_map(ba: BAConfig) -> bool:
+    return ba.optimise in ("map", "both") and ba.map_lr_scale > 0
+
+
 @torch.no_grad()
-def _write_back(problem: _Problem, best_snapshot, gmap: GaussianMap, stats: dict) -> None:
-    """Apply the best iterate: the moved views' ``c2w`` and the map parameters, in place;
-    records the largest pose change in ``stats``."""
-    best_q, best_t, best_map = best_snapshot
-    for k in problem.movable:
-        c2w0 = problem.c2w0[k]
-        new = c2w0 @ _delta_pose(best_q[k], best_t[k])
-        kf = problem.window[k]
+def _write_back(window, start, poses, moved, new_map, gmap: GaussianMap, stats: dict) -> None:
+    """Apply the result: the moved views' ``c2w`` and the map parameters, in place; records
+    the largest pose change in ``stats``."""
+    for k in moved:
+        new, c2w0 = poses[k], start[k]
+        kf = window[k]
         dt = (new[:3, 3] - c2w0[:3, 3]).norm()
         stats["max_pose_change_cm"] = max(stats["max_pose_change_cm"], float(dt) * 100)
         stats["max_pose_change_deg"] = max(
             stats["max_pose_change_deg"], rotation_angle_deg(new, c2w0)
         )
         kf.c2w.copy_(new.to(device=kf.c2w.device, dtype=kf.c2w.dtype))
-    if best_map is not None:
-        for k, v in best_map.items():
+    if new_map is not None:
+        for k, v in new_map.items():
             gmap.params[k].copy_(v.to(gmap.params[k].device))
 
 

@@ -301,7 +301,7 @@ class SlamPipeline:
         due = i % bc.every == 0 or (bc.final and i == len(self) - 1)
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
             with self.timer("ba"):
-                self._bundle_adjust()
+                st.ba = self._bundle_adjust()
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
         st.seconds = time.perf_counter() - t0
@@ -483,7 +483,7 @@ class SlamPipeline:
                 removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
         return added, removed
 
-    def _bundle_adjust(self) -> None:
+    def _bundle_adjust(self) -> str:
         """Call ``bundle_adjust`` (with ``ba``, ``mapping`` and the renderer) and keep the
         trajectory consistent.
 
@@ -493,20 +493,21 @@ class SlamPipeline:
         ``D_b @ pose_j`` interpolated with weight (j - a) / (b - a) (slerp of the rotation,
         linear in the camera centre), so a correction fades in and out between anchors instead
         of jumping at each keyframe. Frames after the last anchor move with its correction,
-        so the next constant-velocity guess uses the corrected motion.
+        so the next constant-velocity guess uses the corrected motion. Returns the call's
+        outcome for frames.jsonl (``FrameStats.ba``: accepted / reverted / skipped and why).
         """
         try:
-            from sgtool.slam.bundle_adjustment import bundle_adjust
+            from sgtool.slam.bundle_adjustment import bundle_adjust, outcome
         except ImportError as exc:
             log.warning("bundle adjustment is enabled but unavailable (%s); skipped", exc)
-            return
+            return f"skipped: unavailable ({exc})"
         frames = spread(self.ba_frames, self.cfg.ba.recent_frames)
         for f in frames:  # their pose is the trajectory's (BA calls may have moved it)
             f.set_c2w(torch.from_numpy(self.poses[f.frame_index]))
         anchors = self.keyframes + frames
         old = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         t0 = time.perf_counter()
-        bundle_adjust(
+        stats = bundle_adjust(
             self.gmap, self.keyframes, self.camera, self.cfg.ba, self.cfg.mapping, self.renderer,
             classifier=self.classifier, frames=frames or None,
         )  # fmt: skip
@@ -516,6 +517,7 @@ class SlamPipeline:
         new = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         self.ba_frames = []
         self.poses = propagate_corrections(self.poses, old, new)
+        return outcome(stats)
 
     def run(
         self,

@@ -43,6 +43,8 @@ class FrameStats:
     optimised: int = 0  # Gaussians the frame's mapping call optimised (its views' visible
     # subset; -1 = the whole map, gsplat; 0 = not mapped)
     num_gaussians: int = 0
+    ba: str = ""  # bundle adjustment after this frame: "accepted: ..." / "reverted: ..." /
+    # "skipped: ..." with the reason ("" = no call)
     warnings: list[str] = field(default_factory=list)
 
 
