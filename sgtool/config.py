@@ -252,7 +252,8 @@ class BAConfig:
     # this fraction of its start value (0 = any decrease)
     # the geometric term (observed depth maps, point-to-plane, Huber; "geo" in terms)
     geo_weight: float = 1.0  # x the mean Huber point-to-plane loss in the render stage's objective
-    geo_iterations: int = 10  # Gauss-Newton steps of the geometric stage (poses; 0 = none)
+    geo_iterations: int = 6  # Gauss-Newton steps of the geometric stage (poses; 0 = none)
+    geo_max_pairs: int = 48  # directed pairs of the geometric stage and the guard (0 = all)
     geo_samples: int = 1200  # pixels per view on a regular grid (as many again held out)
     geo_huber_m: float = 0.01  # Huber threshold of the point-to-plane residual, metres
     geo_edge_rel: float = 0.05  # depth's second difference above this share of it = an edge
@@ -263,6 +264,9 @@ class BAConfig:
     guard: bool = True  # accept a pose change only if the held-out consistency improves
     guard_inlier_m: float = 0.01  # held-out |point-to-plane residual| below = inlier
     guard_min_gain: float = 0.01  # needed relative drop of the held-out truncated residual
+    guard_map: bool = True  # and the map rendered at the new poses must explain the moved
+    # views as well as at the old ones (depth inlier share, colour L1)
+    guard_rgb_rel: float = 0.01  # allowed relative rise of that colour L1
 
 
 @dataclass
@@ -528,6 +532,7 @@ def validate(cfg: SlamConfig) -> None:
             f"ba.optimise = {cfg.ba.optimise!r}; use {_choices(BAOptimise)}",
         ),
         (cfg.ba.geo_iterations >= 0, "ba.geo_iterations must be >= 0"),
+        (cfg.ba.geo_max_pairs >= 0, "ba.geo_max_pairs must be >= 0 (0 = all)"),
         (cfg.ba.geo_samples >= 1, "ba.geo_samples must be >= 1"),
         (cfg.ba.geo_huber_m > 0, "ba.geo_huber_m must be > 0 (metres)"),
         (0 < cfg.ba.geo_normal_deg < 90, "ba.geo_normal_deg must be in (0, 90) degrees"),

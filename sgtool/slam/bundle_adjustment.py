@@ -278,8 +278,13 @@ def bundle_adjust(
     if moved and ba.guard:
         before = consistency(views, start, all_pairs, camera, settings, ba.guard_inlier_m)
         after = consistency(views, poses, all_pairs, camera, settings, ba.guard_inlier_m)
-        stats["guard_before"], stats["guard_after"] = before, after
         ok, why = _guard_verdict(before, after, ba.guard_min_gain)
+        if ok and ba.guard_map:
+            params = new_map if new_map is not None else gmap.params
+            before.update(_map_agreement(gmap.params, window, start, moved, camera, renderer, ba))
+            after.update(_map_agreement(params, window, poses, moved, camera, renderer, ba))
+            ok, why = _map_verdict(before, after, ba.guard_rgb_rel, why)
+        stats["guard_before"], stats["guard_after"] = before, after
         stats["reason"] = why
         if not ok:
             stats["reverted"] = True
@@ -326,6 +331,45 @@ def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, st
     if after["inlier_share"] < before["inlier_share"]:
         return False, f"guard: {text} (fewer inliers)"
     return True, f"accepted: {text}"
+
+
+@torch.no_grad()
+def _map_agreement(params, window, poses, moved, camera, renderer, ba: BAConfig) -> dict:
+    """How well the map, rendered at ``poses``, explains the moved views' observations:
+    ``map_depth_inliers`` (share of valid-depth pixels whose rendered depth / silhouette is
+    within ``ba.guard_inlier_m``, silhouette > 0.5) and ``map_rgb_l1`` (mean colour L1 there)."""
+    inputs = GaussianMap({k: v.detach() for k, v in params.items()}).render_inputs()
+    inl, total, l1, covered = 0.0, 0.0, 0.0, 0.0
+    for k in moved:
+        w2c = c2w_to_w2c(poses[k].to(device=renderer.device, dtype=torch.float32))
+        out = renderer.render(*inputs, camera, w2c)
+        kf = _observation(window[k], renderer.device)
+        valid = kf.depth > 0
+        seen = valid & (out.silhouette > 0.5)
+        depth = out.depth / out.silhouette.clamp_min(1e-3)
+        inl += float((seen & ((depth - kf.depth).abs() < ba.guard_inlier_m)).sum())
+        total += float(valid.sum())
+        l1 += float((out.rgb - kf.rgb).abs().mean(-1)[seen].sum())
+        covered += float(seen.sum())
+    return {
+        "map_depth_inliers": inl / total if total else math.nan,
+        "map_rgb_l1": l1 / covered if covered else math.nan,
+    }
+
+
+def _map_verdict(before: dict, after: dict, rgb_rel: float, why: str) -> tuple[bool, str]:
+    """(accept?, why): the map must explain the moved views as well as before: depth inlier
+    share not lower (by more than 0.001), colour L1 not higher by more than ``rgb_rel``."""
+    text = (
+        f"map depth inliers {before['map_depth_inliers']:.4f} -> "
+        f"{after['map_depth_inliers']:.4f}, rgb L1 {before['map_rgb_l1']:.4f} -> "
+        f"{after['map_rgb_l1']:.4f}"
+    )
+    if not after["map_depth_inliers"] >= before["map_depth_inliers"] - 1e-3:
+        return False, f"guard: {text} (the map explains the views less well)"
+    if not after["map_rgb_l1"] <= (1.0 + rgb_rel) * before["map_rgb_l1"]:
+        return False, f"guard: {text} (the map explains the views less well)"
+    return True, f"{why}; {text}"
 
 
 def _render_stage(gmap, window, pairs, views, poses, camera, ba, mapping, renderer, classifier,
@@ -399,17 +443,18 @@ def _finish(stats: dict[str, Any], t0: float, reason: str = "") -> dict[str, Any
 def _pairs_or_skip(
     gmap: GaussianMap, window: list[KeyframeLike], camera: Camera, ba: BAConfig, device
 ) -> tuple[list[tuple[int, int]], list[tuple[int, int]], str]:
-    """(the render stage's directed pairs (at most ``ba.max_pairs``), every co-visible directed
-    pair (geometric stage and guard), "") or ([], [], why BA cannot run)."""
+    """(the render stage's directed pairs (at most ``ba.max_pairs``), the geometric stage's and
+    the guard's (at most ``ba.geo_max_pairs``), "") or ([], [], why BA cannot run); the most
+    co-visible first."""
     if len(window) < 2:
         return [], [], "fewer than two keyframes in the window"
     if len(gmap) == 0:
         return [], [], "the map is empty"
     overlap = covisibility(window, camera, ba.overlap_samples, device)
-    everyone = select_pairs(overlap, ba.min_overlap, 0)
-    if not everyone:
+    geo = select_pairs(overlap, ba.min_overlap, ba.geo_max_pairs)
+    if not geo:
         return [], [], f"no keyframe pair in the window overlaps by >= {ba.min_overlap}"
-    return everyone[: ba.max_pairs] if ba.max_pairs > 0 else everyone, everyone, ""
+    return select_pairs(overlap, ba.min_overlap, ba.max_pairs), geo, ""
 
 
 @contextlib.contextmanager

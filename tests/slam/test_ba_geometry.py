@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import pytest
 import torch
 from torch import Tensor
 
@@ -119,20 +120,20 @@ def test_geometric_minimum_is_at_the_true_poses():
     assert at_truth["inlier_share"] > 0.99 > at_start["inlier_share"]
 
 
-def _ba(views, shift: float = 0.0, **ba):
+def _ba(views, shift: float = 0.0, step: int = 2, radius_px: float = 1.2, **ba):
     cfg = BAConfig(enabled=True, window=8, **ba)
     renderer = Renderer.from_config(RenderConfig(backend="dense"), "cpu")
-    gmap = _map_of(views[0], shift)
+    gmap = _map_of(views[0], shift, step, radius_px)
     return bundle_adjust(gmap, views, CAM, cfg, MappingConfig(), renderer, select=False), gmap
 
 
-def _map_of(view: _View, shift: float) -> GaussianMap:
-    """Gaussians on view 0's back-projected depth (every 3rd pixel), moved ``shift`` metres
-    along the world z axis."""
-    d = view.depth[::3, ::3]
-    pts = backproject(view.depth, K.float())[::3, ::3][d > 0]
+def _map_of(view: _View, shift: float, step: int, radius_px: float) -> GaussianMap:
+    """Gaussians on view 0's back-projected depth (every ``step``-th pixel, ``radius_px``
+    pixels wide), moved ``shift`` metres along the world z axis."""
+    d = view.depth[::step, ::step]
+    pts = backproject(view.depth, K.float())[::step, ::step][d > 0]
     pts = pts @ view.c2w[:3, :3].T + view.c2w[:3, 3] + torch.tensor([0.0, 0.0, shift])
-    radii = 3.5 * pts[:, 2] / CAM.fx
+    radii = radius_px * pts[:, 2] / CAM.fx
     n = len(pts)
     return GaussianMap.from_points(pts, radii, torch.zeros(n, 3), torch.zeros(n, 4), 0.99)
 
@@ -151,6 +152,7 @@ def test_accepted_ba_moves_a_perturbed_pose_to_the_truth():
     assert _error_mm(views[2].c2w, GT[2]) < 0.2
 
 
+@pytest.mark.slow  # two render-stage BA calls on the dense renderer: ~10 s idle, a minute busy
 def test_guard_reverts_a_ba_that_worsens_held_out_consistency():
     # the render stage alone (no geometric term, any decrease accepted) pulls the poses
     # toward a map that is 5 cm off the observations: the depth maps stop agreeing
@@ -162,8 +164,9 @@ def test_guard_reverts_a_ba_that_worsens_held_out_consistency():
         for v, p in zip(views, poses, strict=True):
             v.c2w = p.clone()
         return _ba(
-            views, shift=0.05, terms=["depth"], optimise="poses", guard=guard, min_gain=0.0,
-            iterations=4, lr_trans=0.01, lr_quat=0.01, geo_samples=600, sil_threshold=0.5,
+            views, shift=0.05, step=3, radius_px=3.5, terms=["depth"], optimise="poses",
+            guard=guard, min_gain=0.0, iterations=4, lr_trans=0.01, lr_quat=0.01,
+            geo_samples=600, sil_threshold=0.5,
         )  # fmt: skip
 
     stats, _ = run(guard=False)
