@@ -108,8 +108,11 @@ def _pose_error(a: Tensor, b: Tensor) -> tuple[float, float]:
 
 
 def _cfg(**ba) -> SlamConfig:
+    """The paper's render-stage BA alone (no geometric term, no guard: its min_gain rule only);
+    the geometric term and the guard are tested in test_ba_geometry.py."""
     cfg = SlamConfig()
     cfg.render.backend = "dense"
+    ba = {"terms": ["sem", "rgb", "depth"], "guard": False} | ba
     cfg.ba = BAConfig(enabled=True, window=3, **ba)
     return cfg
 
@@ -283,5 +286,6 @@ def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
         return ate(p.estimated_c2w(), np.stack(p.gt_poses))["rmse_cm"]
 
     without = ate_cm([])
-    with_ba = ate_cm(["ba.enabled=true", "ba.every=8"])
+    # the paper's render-stage BA (the geometric term finds no normals on 1 cm noise at 64x48)
+    with_ba = ate_cm(["ba.enabled=true", "ba.every=8", "ba.terms=sem,rgb,depth", "ba.guard=false"])
     assert with_ba < 0.85 * without, (without, with_ba)  # measured 2.06 -> 1.58 cm
