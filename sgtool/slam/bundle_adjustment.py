@@ -69,7 +69,7 @@ from sgtool.slam.ba_geometry import (
 )
 from sgtool.slam.losses import cross_entropy_loss, l1_loss
 
-__all__ = ["bundle_adjust", "covisibility", "outcome", "select_keyframes", "select_pairs"]
+__all__ = ["bundle_adjust", "covisibility", "select_keyframes", "select_pairs"]
 
 log = logging.getLogger(__name__)
 
@@ -304,17 +304,6 @@ def bundle_adjust(
         len(window), len(all_pairs), stats["max_pose_change_cm"], stats["reason"],
     )  # fmt: skip
     return _finish(stats, t0)
-
-
-def outcome(stats: dict[str, Any]) -> str:
-    """One line for frames.jsonl (``FrameStats.ba``): "accepted: ...", "reverted: ..." or
-    "skipped: ..." with the reason (held-out residual and inlier share before -> after)."""
-    if stats.get("skipped"):
-        return f"skipped: {stats['skipped']}"
-    reason = stats.get("reason", "")
-    if stats.get("reverted"):
-        return f"reverted: {reason}"
-    return reason if reason.startswith("accepted") else f"accepted: {reason}"
 
 
 def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, str]:

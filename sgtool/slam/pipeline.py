@@ -497,7 +497,7 @@ class SlamPipeline:
         outcome for frames.jsonl (``FrameStats.ba``: accepted / reverted / skipped and why).
         """
         try:
-            from sgtool.slam.bundle_adjustment import bundle_adjust, outcome
+            from sgtool.slam.bundle_adjustment import bundle_adjust
         except ImportError as exc:
             log.warning("bundle adjustment is enabled but unavailable (%s); skipped", exc)
             return f"skipped: unavailable ({exc})"
@@ -517,7 +517,7 @@ class SlamPipeline:
         new = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         self.ba_frames = []
         self.poses = propagate_corrections(self.poses, old, new)
-        return outcome(stats)
+        return _ba_outcome(stats)
 
     def run(
         self,
@@ -680,3 +680,14 @@ def _state_attribute(name: str) -> property:
 
 for _f in fields(SlamState):  # pipe.poses, pipe.gmap, ... read and write pipe.state
     setattr(SlamPipeline, _f.name, _state_attribute(_f.name))
+
+
+def _ba_outcome(stats: dict[str, Any]) -> str:
+    """``FrameStats.ba`` of a BA call: "accepted: ...", "reverted: ..." or "skipped: ..." with
+    the reason ``bundle_adjust`` gives (held-out residual and inlier share before -> after)."""
+    if stats.get("skipped"):
+        return f"skipped: {stats['skipped']}"
+    reason = str(stats.get("reason", ""))
+    if stats.get("reverted"):
+        return f"reverted: {reason}"
+    return reason if reason.startswith("accepted") else f"accepted: {reason}".rstrip(": ")

@@ -16,7 +16,7 @@ from sgtool.geometry.warp import backproject
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import Renderer
 from sgtool.slam.ba_geometry import GeoSettings, consistency, depth_view, gauss_newton
-from sgtool.slam.bundle_adjustment import bundle_adjust, outcome
+from sgtool.slam.bundle_adjustment import bundle_adjust
 
 CAM = Camera(80, 60, 60.0, 60.0, 39.5, 29.5)
 K = torch.as_tensor(CAM.K, dtype=torch.float64)
@@ -145,7 +145,7 @@ def test_accepted_ba_moves_a_perturbed_pose_to_the_truth():
     gauge = views[0].c2w.clone()
     stats, _ = _ba(views, terms=["geo"], optimise="poses", geo_samples=600)
     assert not stats["reverted"] and stats["geo_steps"] > 0, stats
-    assert outcome(stats).startswith("accepted: held-out residual")
+    assert stats["reason"].startswith("accepted: held-out residual")
     assert stats["guard_after"]["residual_mm"] < stats["guard_before"]["residual_mm"]
     assert torch.equal(views[0].c2w, gauge)
     assert before > 15 and _error_mm(views[1].c2w, GT[1]) < 0.2
