@@ -250,6 +250,38 @@ class BAConfig:
 
 
 @dataclass
+class LoopConfig:
+    """Loop closure and relocalisation (sgtool/slam/loop/, docs/slam.md "Loop closure")."""
+
+    enabled: bool = False  # keyframe database, loop candidates, pose graph, map correction
+    exclude_recent: int = 10  # the newest keyframes are never loop candidates of a keyframe
+    top_k: int = 3  # candidates per source (appearance, pose) and keyframe
+    min_score: float = 0.05  # appearance retrieval: lowest bag-of-words similarity kept
+    pose_max_distance_m: float = 0.5  # pose candidates: camera centres closer than this
+    pose_max_angle_deg: float = 30.0  # ... viewing directions closer than this
+    min_covisibility: float = 0.3  # ... sharing at least this share of projected points
+    max_points: int = 3000  # points (with normals and colours) kept per keyframe
+    num_features: int = 500  # ORB keypoints per keyframe
+    min_inliers: int = 20  # verification: 3D-3D RANSAC inliers of the feature matches
+    min_fitness: float = 0.3  # ... Open3D ICP fitness (share of points matched)
+    max_rmse_m: float = 0.03  # ... ICP inlier RMSE
+    max_correspondence_distance: float = 0.05  # pose graph: line-process scale, metres
+    edge_prune_threshold: float = 0.25  # loops whose line-process weight ends below are pruned
+    preference_loop_closure: float = 1.0  # weight of loop edges against odometry edges
+    min_correction_m: float = 0.005  # a solve moving no keyframe by this much corrects
+    # nothing (its loops stay in the graph)
+    correction_keyframes: int = 4  # moved keyframes refined by mapping after a correction
+    correction_iterations: int = 10  # mapping iterations per refined keyframe
+    merge_distance_factor: float = 1.0  # duplicates: centres closer than this x their radii
+    # (born >= exclude_recent keyframes apart, one moved by the correction); 0 = keep all
+    relocalise: bool = True  # after relocalise_after failed tracks in a row: find the pose
+    # by appearance against the keyframe database and resume from it
+    relocalise_after: int = 1  # K: failed tracks in a row before relocalisation is tried
+    max_database_mb: float = 0.0  # refuse a run whose database would exceed this (0 = the
+    # memory available when the run starts)
+
+
+@dataclass
 class CheckpointConfig:
     every: int = 10  # write RUN/checkpoint.pt every k frames (and at the end); 0 = end only
 
@@ -268,6 +300,7 @@ class SlamConfig:
     semantics: SemanticsConfig = field(default_factory=SemanticsConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     ba: BAConfig = field(default_factory=BAConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -515,6 +548,16 @@ def validate(cfg: SlamConfig) -> None:
             cfg.ba.selection in typing.get_args(BASelection),
             f"ba.selection = {cfg.ba.selection!r}; use {_choices(BASelection)}",
         ),
+        (cfg.loop.exclude_recent >= 1, "loop.exclude_recent must be >= 1"),
+        (cfg.loop.top_k >= 1, "loop.top_k must be >= 1"),
+        (cfg.loop.max_points >= 100, "loop.max_points must be >= 100"),
+        (cfg.loop.num_features >= 50, "loop.num_features must be >= 50"),
+        (cfg.loop.relocalise_after >= 1, "loop.relocalise_after must be >= 1"),
+        (0 < cfg.loop.edge_prune_threshold < 1, "loop.edge_prune_threshold must be in (0, 1)"),
+        (cfg.loop.max_correspondence_distance > 0, "loop.max_correspondence_distance must be > 0"),
+        (cfg.loop.correction_iterations >= 0, "loop.correction_iterations must be >= 0"),
+        (cfg.loop.merge_distance_factor >= 0, "loop.merge_distance_factor must be >= 0"),
+        (cfg.loop.max_database_mb >= 0, "loop.max_database_mb must be >= 0 (0 = available)"),
         (cfg.device in ("auto", "cpu") or cfg.device.startswith("cuda"), "device: auto|cpu|cuda"),
     ]
     for ok, msg in checks:

@@ -20,7 +20,8 @@ The checkpoint is a dict (torch.save) with these keys:
     config         resolved config as a plain dict
     sequence       {"path": str, "format": str, "start", "stride", "downscale", "crop"}
     extra          the SLAM loop's own state (:class:`SlamRecord`: per-frame stats, held-out
-                   frames, recorded ground truth, keyframe poses, ...)
+                   frames, recorded ground truth, keyframe poses, the loop closer's keyframe
+                   database and pose graph, ...)
 
 :class:`Checkpoint` and :class:`SlamRecord` are the typed view of that dict
 (``Checkpoint.from_dict(d).to_dict()`` gives ``d``'s layout back); checkpoints of earlier
@@ -77,6 +78,8 @@ class SlamRecord:
     rng: dict[str, Any] = field(default_factory=dict)  # how randomness was seeded
     keyframe_c2w: list[torch.Tensor] | None = None  # K [4, 4] float32 (None: use c2w)
     ba_frames: list[int] = field(default_factory=list)  # frames kept for the next BA call
+    loop: dict[str, Any] | None = None  # LoopCloser.state_dict(): keyframe database, pose
+    # graph, tested candidates (None without loop closure)
 
     def skipped_frames(self) -> set[int]:
         """Frames without valid depth (never tracked nor mapped)."""

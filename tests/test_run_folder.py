@@ -100,7 +100,7 @@ def test_typed_checkpoint_round_trip_and_old_extra():
         "elapsed_s": 3.0, "timing_s": {"io": 0.5}, "initialised": True, "backend": "native",
         "semantics": "gt",
         "prototypes": torch.eye(3), "rng": {"seed": 4}, "keyframe_c2w": [torch.eye(4)],
-        "ba_frames": [1],
+        "ba_frames": [1], "loop": {"graph": {"ids": [0]}},
     }  # fmt: skip
     d = {
         "version": "0.1.0", "map": {"means": torch.zeros(1, 3)}, "c2w": c2w,
@@ -117,9 +117,10 @@ def test_typed_checkpoint_round_trip_and_old_extra():
     assert back["extra"]["gt_c2w"][1] is None
     np.testing.assert_array_equal(back["extra"]["gt_c2w"][2], c2w[2])
     # a checkpoint from before keyframe_c2w / ba_frames existed still loads (defaults) ...
-    old = {k: v for k, v in extra.items() if k not in ("keyframe_c2w", "ba_frames")}
+    old = {k: v for k, v in extra.items() if k not in ("keyframe_c2w", "ba_frames", "loop")}
     rec = SlamRecord.from_dict(old, require=RESUME_KEYS)
     assert rec.keyframe_c2w is None and rec.ba_frames == [] and rec.holdout == [2]
+    assert rec.loop is None and ck.extra.loop == {"graph": {"ids": [0]}}
     # ... but one without the loop's state cannot be resumed
     with pytest.raises(KeyError, match="track_losses"):
         SlamRecord.from_dict({k: v for k, v in old.items() if k != "track_losses"}, RESUME_KEYS)

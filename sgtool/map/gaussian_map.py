@@ -7,6 +7,12 @@ Stored (optimised) parameters, N Gaussians, F embedding channels:
     opacity_logits  [N]    opacity = sigmoid(opacity_logits)
     embeddings      [N, F] semantic embedding (F = 16 by default)
 
+Bookkeeping (not optimised):
+    anchors         [N] int64: the processed frame each Gaussian was born at (loop closure
+                    moves it rigidly with that frame's pose correction); -1 = not yet
+                    assigned (:meth:`GaussianMap.anchor_new` sets them); a map saved before
+                    anchors existed loads anchored to frame 0
+
 The derived radii and opacities are element-wise and independent of where an element sits in
 its tensor (``exp``, and :func:`sigmoid`, not ``torch.sigmoid``, whose scalar tail loop rounds
 differently from its vector loop), so a subset of the map renders bitwise like the full map.
@@ -20,6 +26,8 @@ import torch
 from torch import Tensor
 
 PARAM_NAMES = ("means", "log_radii", "rgb", "opacity_logits", "embeddings")
+#: anchor of a Gaussian whose birth frame is not yet known (see :meth:`GaussianMap.anchor_new`)
+UNANCHORED = -1
 
 
 class _Sigmoid(torch.autograd.Function):
@@ -52,7 +60,7 @@ class GaussianMap:
     :meth:`append` / :meth:`keep` and the caller updates its optimiser state.
     """
 
-    def __init__(self, params: dict[str, Tensor]):
+    def __init__(self, params: dict[str, Tensor], anchors: Tensor | None = None):
         missing = [k for k in PARAM_NAMES if k not in params]
         if missing:
             raise ValueError(f"GaussianMap is missing parameters {missing}")
@@ -63,6 +71,12 @@ class GaussianMap:
                     f"GaussianMap parameter {k} has {params[k].shape[0]} rows, not {n}"
                 )
         self.params = {k: params[k] for k in PARAM_NAMES}
+        dev = params["means"].device
+        if anchors is None:
+            anchors = torch.full((n,), UNANCHORED, dtype=torch.int64, device=dev)
+        elif anchors.shape != (n,):
+            raise ValueError(f"GaussianMap anchors have shape {tuple(anchors.shape)}, not ({n},)")
+        self.anchors = anchors.to(device=dev, dtype=torch.int64)
 
     # construction -------------------------------------------------------------------------
     @classmethod
@@ -143,26 +157,50 @@ class GaussianMap:
             k: torch.cat([self.params[k].detach(), other.params[k].detach().to(self.device)])
             for k in PARAM_NAMES
         }
+        self.anchors = torch.cat([self.anchors, other.anchors.to(self.device)])
 
     def keep(self, mask: Tensor) -> None:
         """Keep only Gaussians where ``mask`` [N] bool is True."""
         self.params = {k: self.params[k].detach()[mask] for k in PARAM_NAMES}
+        self.anchors = self.anchors[mask.to(self.anchors.device)]
+
+    def anchor_new(self, frame_index: int) -> int:
+        """Anchor the Gaussians not yet anchored (:data:`UNANCHORED`) to ``frame_index``
+        (the frame that added them); returns how many."""
+        new = self.anchors == UNANCHORED
+        count = int(new.sum())
+        if count:
+            self.anchors = torch.where(
+                new, torch.full_like(self.anchors, frame_index), self.anchors
+            )
+        return count
 
     def to(self, device: str | torch.device) -> GaussianMap:
-        return GaussianMap({k: v.to(device) for k, v in self.params.items()})
+        return GaussianMap({k: v.to(device) for k, v in self.params.items()}, self.anchors)
 
     def detached(self) -> GaussianMap:
-        return GaussianMap({k: v.detach().clone() for k, v in self.params.items()})
+        return GaussianMap(
+            {k: v.detach().clone() for k, v in self.params.items()}, self.anchors.clone()
+        )
 
     # persistence ---------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Tensor]:
-        return {k: v.detach().cpu() for k, v in self.params.items()}
+        """The parameters (CPU, detached) plus ``anchors`` [N] int64."""
+        out = {k: v.detach().cpu() for k, v in self.params.items()}
+        out["anchors"] = self.anchors.cpu()
+        return out
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Tensor]) -> GaussianMap:
-        return cls(
-            {k: state[k].float() if state[k].is_floating_point() else state[k] for k in PARAM_NAMES}
-        )
+        """From :meth:`state_dict`; a state without ``anchors`` (saved before they existed)
+        loads anchored to frame 0."""
+        params = {
+            k: state[k].float() if state[k].is_floating_point() else state[k] for k in PARAM_NAMES
+        }
+        anchors = state.get("anchors")
+        if anchors is None:
+            anchors = torch.zeros(params["means"].shape[0], dtype=torch.int64)
+        return cls(params, torch.as_tensor(anchors, dtype=torch.int64))
 
     def save(self, path: str | Path) -> None:
         torch.save(self.state_dict(), path)

@@ -116,6 +116,22 @@ def render_metrics(pipeline) -> dict[str, Any]:
     return res
 
 
+#: metrics.json keys of loop closure (0 when ``loop.enabled`` is false)
+LOOP_KEYS = ("loops_tested", "loops_accepted", "loops_pruned", "relocalisations")
+
+
+def loop_metrics(pipeline) -> dict[str, Any]:
+    """Loop-closure counters (``loops_*``, ``relocalisations``) and the lost frames."""
+    p = pipeline
+    out: dict[str, Any] = dict.fromkeys(LOOP_KEYS, 0)
+    if getattr(p, "loop", None) is not None:
+        out.update(p.loop.counts())
+    out["frames_lost"] = sum(1 for s in p.stats if s.lost)
+    out["lost_frames"] = [s.index for s in p.stats if s.lost]
+    out["relocalised_frames"] = [s.index for s in p.stats if s.relocalised]
+    return out
+
+
 def run_metrics(pipeline) -> dict[str, Any]:
     """Everything metrics.json holds (keys starting with ``_`` are for plots only)."""
     p = pipeline
@@ -140,6 +156,7 @@ def run_metrics(pipeline) -> dict[str, Any]:
         "resolution": [p.camera.width, p.camera.height],
         "holdout": p.holdout[: sum(1 for i in p.holdout if i < n)],
     }
+    out.update(loop_metrics(p))
     if hasattr(p.semantics, "predict"):  # --semantics net: time in the 2D model (this process)
         out["seg_model_seconds"] = float(p.semantics.seconds)
         out["seg_embedding_scale"] = p.semantics.embedding_scale  # map embedding = model's / it

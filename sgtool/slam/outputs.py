@@ -37,14 +37,32 @@ def write_frames(run_dir: Path, pipeline) -> None:
     atomic_write_text(Path(run_dir) / "frames.jsonl", "\n".join(lines) + ("\n" if lines else ""))
 
 
+def write_loop_outputs(run_dir: Path, pipeline) -> None:
+    """With loop closure: ``posegraph.json`` (Open3D's pose-graph JSON: keyframe c2w nodes,
+    odometry edges, unpruned loop edges marked ``uncertain``) and ``loops.jsonl`` (one
+    line per tested candidate, see docs/outputs.md)."""
+    loop = getattr(pipeline, "loop", None)
+    if loop is None:
+        return
+    from sgtool.slam.loop.graph import write_pose_graph
+
+    run_dir = Path(run_dir)
+    poses = {k: pipeline.poses[k] for k in loop.graph.ids}
+    write_pose_graph(run_dir / "posegraph.json", loop.graph, poses)
+    lines = [json.dumps(json_safe(r)) for r in loop.rows]
+    atomic_write_text(run_dir / "loops.jsonl", "\n".join(lines) + ("\n" if lines else ""))
+
+
 def write_outputs(run_dir: Path, pipeline, metrics: dict[str, Any]) -> dict[str, Any]:
-    """config.toml, trajectory*.txt, metrics.json and plots/*.png; returns the public metrics."""
+    """config.toml, trajectory*.txt, metrics.json, frames.jsonl, with loop closure
+    posegraph.json and loops.jsonl, and plots/*.png; returns the public metrics."""
     run_dir = Path(run_dir)
     write_config(run_dir, pipeline)
     write_trajectories(run_dir, pipeline)
     public = json_safe({k: v for k, v in metrics.items() if not k.startswith("_")})
     write_json(run_dir / "metrics.json", public)
     write_frames(run_dir, pipeline)
+    write_loop_outputs(run_dir, pipeline)
     try:
         from sgtool.slam.plots import write_plots
 

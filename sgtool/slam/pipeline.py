@@ -128,6 +128,11 @@ class SlamPipeline:
             gmap=GaussianMap.empty(config.semantics.num_features, self.device),
             classifier=self.semantics.make_classifier(config.semantics.classifier_init_scale),
         )
+        if config.loop.enabled:  # loop closure and relocalisation (sgtool/slam/loop/)
+            from sgtool.slam.loop.closer import LoopCloser
+
+            kf = -(-n // config.keyframes.every)
+            self.state.loop = LoopCloser(config.loop, self.camera, self.timer, kf)
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
         self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
         # odometry images at tracking.odometry_downscale: a dataset on disk is reopened at that
@@ -194,7 +199,8 @@ class SlamPipeline:
         if i == 0 or not self.poses:
             return np.eye(4)
         prev = self.poses[i - 1]
-        if i < 2 or not self.cfg.tracking.constant_velocity:
+        relocalised = len(self.stats) >= i and self.stats[i - 1].relocalised
+        if i < 2 or not self.cfg.tracking.constant_velocity or relocalised:
             return prev.copy()
         rel = np.linalg.inv(self.poses[i - 2]) @ prev
         return prev @ rel
@@ -273,8 +279,10 @@ class SlamPipeline:
                     log.info(msg)
                 self.track_losses.append(res.loss)
             pose = res.c2w.cpu().numpy().astype(np.float64)
+            if st.track_failed and self.loop is not None:  # lost; perhaps relocalised
+                pose = self.loop.after_failed_track(self, frame, st, pose)
         if (
-            self.cfg.tracking.odometry in ("previous", "both") and not bad and not st.track_failed
+            self.cfg.tracking.odometry in ("previous", "both") and not bad and _good(st)
             and self._becomes_reference(self._odometry_reference(), i)
         ):  # fmt: skip
             self._odo_ref = (i, *self._odometry_images(frame))
@@ -291,6 +299,10 @@ class SlamPipeline:
                 with self.timer("keyframes"):
                     self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
+        if self.loop is not None and st.keyframe:
+            self.loop.on_keyframe(self, frame)
+        if self.loop is not None and i == len(self) - 1:
+            self.loop.finish(self)
         bc = self.cfg.ba
         if (
             bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe
@@ -302,6 +314,7 @@ class SlamPipeline:
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
             with self.timer("ba"):
                 self._bundle_adjust()
+        self.gmap.anchor_new(i)
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
         st.seconds = time.perf_counter() - t0
@@ -373,7 +386,7 @@ class SlamPipeline:
     def _last_good(self) -> int | None:
         """Index of the last frame tracked (or initialised) without failure, None if none."""
         for s in reversed(self.stats):
-            if not (s.skipped or s.track_failed):
+            if _good(s):
                 return s.index
         return None
 
@@ -384,7 +397,7 @@ class SlamPipeline:
         frame). Derived from ``stats`` alone, so a resumed run picks the same frames."""
         ref = None
         for s in self.stats:
-            if not (s.skipped or s.track_failed) and self._becomes_reference(ref, s.index):
+            if _good(s) and self._becomes_reference(ref, s.index):
                 ref = s.index
         return ref
 
@@ -645,6 +658,8 @@ class SlamPipeline:
             st.ba_frames = [
                 self._keyframe_of(self.load_frame(j), st.poses[j]) for j in rec.ba_frames
             ]
+            if st.loop is not None and rec.loop is not None:
+                st.loop.load_state_dict(rec.loop)
         except (KeyError, TypeError, ValueError) as exc:
             raise RunFolderError(
                 f"checkpoint cannot be resumed ({exc}); start a fresh run"
@@ -666,6 +681,11 @@ class SlamPipeline:
 
     def feature_target_of(self, labels: torch.Tensor) -> torch.Tensor:
         return feature_targets(labels, self.semantics.prototypes)
+
+
+def _good(s: FrameStats) -> bool:
+    """Frame tracked (or initialised, or relocalised) without failure: a pose to go on from."""
+    return not s.skipped and (not s.track_failed or s.relocalised)
 
 
 def _state_attribute(name: str) -> property:

@@ -21,7 +21,16 @@ log = logging.getLogger(__name__)
 #: what `sgtool slam` itself writes into a run folder (a folder holding only these is a run
 #: that stopped before its first checkpoint, and may be written into again)
 RUN_FILES = frozenset(
-    {"config.toml", "trajectory.txt", "trajectory_gt.txt", "metrics.json", "plots"}
+    {
+        "config.toml",
+        "trajectory.txt",
+        "trajectory_gt.txt",
+        "metrics.json",
+        "plots",
+        "frames.jsonl",
+        "posegraph.json",
+        "loops.jsonl",
+    }  # fmt: skip
 )
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,6 +44,10 @@ class FrameStats:
     optimised: int = 0  # Gaussians the frame's mapping call optimised (its views' visible
     # subset; -1 = the whole map, gsplat; 0 = not mapped)
     num_gaussians: int = 0
+    lost: bool = False  # loop closure: tracking failed and relocalisation did not (yet) find
+    # the pose; the frame is not mapped
+    relocalised: bool = False  # loop closure: the pose came from relocalisation against a
+    # keyframe (tracking had failed); not mapped, the next frame tracks from it
     warnings: list[str] = field(default_factory=list)
 
 
@@ -62,6 +67,8 @@ def _frozen(value):
         return kf
     if isinstance(value, torch.nn.Module):
         return copy.deepcopy(value)
+    if hasattr(value, "frozen"):  # the loop closer: copies what later steps change
+        return value.frozen()
     return value  # numbers, None and FrameStats (never changed once appended)
 
 
@@ -83,6 +90,7 @@ class SlamState:
     ba_seconds: float = 0.0  # time spent in bundle adjustment
     elapsed: float = 0.0  # seconds spent in step()
     next_frame: int = 0  # index of the next frame to process (== T)
+    loop: Any = None  # the LoopCloser (sgtool/slam/loop/closer.py) when loop.enabled
 
     def snapshot(self) -> SlamState:
         """A copy that later steps cannot change (images are shared, they are never edited)."""
@@ -125,6 +133,7 @@ class SlamState:
             rng={"scheme": "numpy default_rng([seed, frame_index])", "seed": seed},
             keyframe_c2w=[kf.c2w.detach().cpu() for kf in self.keyframes],
             ba_frames=[f.frame_index for f in self.ba_frames],
+            loop=None if self.loop is None else self.loop.state_dict(),
         )
 
     def restore_record(self, rec: SlamRecord, c2w: np.ndarray, timestamps: list[float]) -> None:

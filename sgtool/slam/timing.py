@@ -32,6 +32,11 @@ PHASES = (
     "prune",
     "keyframes",  # keyframe window selection and keyframe creation
     "ba",  # bundle adjustment (all of it)
+    "loop_detect",  # loop closure: keyframe descriptions, database, candidate retrieval
+    "loop_verify",  # loop closure: registration of candidates (RANSAC + ICP)
+    "loop_graph",  # loop closure: pose-graph solves
+    "loop_correct",  # loop closure: moving poses and Gaussians, merging, mapping after a loop
+    "relocalise",  # relocalisation of lost frames
     "io",  # reading / decoding frames, writing checkpoints
     "other",
 )

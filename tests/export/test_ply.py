@@ -94,6 +94,8 @@ def test_round_trip_is_lossless(written):
     path, gmap, labels = written
     back = read_gaussian_ply(path)
     for k, v in gmap.state_dict().items():
+        if k == "anchors":  # loop-closure bookkeeping, not a Gaussian property in the PLY
+            continue
         assert torch.equal(back.map.params[k], v), k
     np.testing.assert_array_equal(back.labels, labels)
     assert back.class_names == ["floor", "wall", "chair"]
