@@ -195,11 +195,16 @@ class SlamPipeline:
 
     # the loop ---------------------------------------------------------------------------
     def guess_pose(self, i: int) -> np.ndarray:
-        """Constant-velocity guess for frame i from the poses of frames i-1 and i-2."""
+        """Constant-velocity guess for frame i from the poses of frames i-1 and i-2 (with loop
+        closure: after a lost frame the last good pose, after a relocalised one its pose)."""
         if i == 0 or not self.poses:
             return np.eye(4)
         prev = self.poses[i - 1]
-        relocalised = len(self.stats) >= i and self.stats[i - 1].relocalised
+        last = self.stats[i - 1] if len(self.stats) >= i else None
+        if last is not None and last.lost:
+            j = self._last_good()
+            return (prev if j is None else self.poses[j]).copy()
+        relocalised = last is not None and last.relocalised
         if i < 2 or not self.cfg.tracking.constant_velocity or relocalised:
             return prev.copy()
         rel = np.linalg.inv(self.poses[i - 2]) @ prev
@@ -279,8 +284,8 @@ class SlamPipeline:
                     log.info(msg)
                 self.track_losses.append(res.loss)
             pose = res.c2w.cpu().numpy().astype(np.float64)
-            if st.track_failed and self.loop is not None:  # lost; perhaps relocalised
-                pose = self.loop.after_failed_track(self, frame, st, pose)
+        if self.loop is not None and (st.skipped or st.track_failed):  # lost; relocalised?
+            pose = self.loop.on_lost(self, frame, st, pose)
         if (
             self.cfg.tracking.odometry in ("previous", "both") and not bad and _good(st)
             and self._becomes_reference(self._odometry_reference(), i)

@@ -14,10 +14,12 @@ calls it at three points and never otherwise:
   ``loop.min_correction_m``, the map is corrected (:mod:`.correction`): the trajectory
   follows the keyframes, Gaussians move with their anchor frame, duplicates are removed and
   the moved keyframes get ``loop.correction_iterations`` mapping iterations each.
-- :meth:`LoopCloser.after_failed_track` when tracking failed: the frame is ``lost``; from
-  the ``loop.relocalise_after``-th failure in a row on, the frame is registered against the
-  keyframes its appearance retrieves; an accepted registration gives its pose
-  (``relocalised``) and the next frame tracks from it.
+- :meth:`LoopCloser.on_lost` when tracking failed or the frame had no valid depth: the
+  frame is ``lost`` (the pipeline then guesses the next frame at the last good pose); from
+  the ``loop.relocalise_after``-th lost frame in a row on, a frame with depth is registered
+  against the keyframes its appearance retrieves (and the keyframes nearest to the last good
+  pose); an accepted registration gives its pose (``relocalised``, not mapped) and the next
+  frame tracks from it.
 - :meth:`LoopCloser.finish` after the last frame: one more solve (and correction).
 
 A loop the graph prunes changes nothing; a run that accepts no loop keeps today's
@@ -187,10 +189,10 @@ class LoopCloser:
                 self.graph.add_loop(e)
             self._solve_and_correct(pipe, i)
 
-    def after_failed_track(self, pipe, frame, stats, pose: np.ndarray) -> np.ndarray:
-        """Tracking failed on ``frame``: mark it lost and, from the ``relocalise_after``-th
-        failure in a row on, try to relocalise it. Returns the pose to keep (the recovered
-        one, with ``stats.relocalised`` set, or ``pose``)."""
+    def on_lost(self, pipe, frame, stats, pose: np.ndarray) -> np.ndarray:
+        """Tracking failed on ``frame`` (or it had no valid depth): mark it lost and, from
+        the ``relocalise_after``-th lost frame in a row on, try to relocalise it. Returns the
+        pose to keep (the recovered one, with ``stats.relocalised`` set, or ``pose``)."""
         from sgtool.slam.loop.retrieval import appearance_candidates
 
         stats.lost = True
@@ -200,7 +202,7 @@ class LoopCloser:
             if not s.lost:
                 break
             streak += 1
-        if not cfg.relocalise or streak < cfg.relocalise_after or len(self.db) == 0:
+        if stats.skipped or not cfg.relocalise or streak < cfg.relocalise_after or not self.db:
             return pose
         i = int(frame.index)
         with self.timer("relocalise"):
