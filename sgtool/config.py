@@ -264,7 +264,7 @@ class LoopConfig:
     num_features: int = 500  # ORB keypoints per keyframe
     min_inliers: int = 20  # verification: 3D-3D RANSAC inliers of the feature matches
     min_fitness: float = 0.3  # ... Open3D ICP fitness (share of points matched)
-    max_rmse_m: float = 0.03  # ... ICP inlier RMSE
+    max_rmse_m: float = 0.02  # ... ICP inlier RMSE
     max_correspondence_distance: float = 0.05  # pose graph: line-process scale, metres
     edge_prune_threshold: float = 0.25  # loops whose line-process weight ends below are pruned
     preference_loop_closure: float = 1.0  # weight of loop edges against odometry edges

@@ -132,7 +132,7 @@ class SlamPipeline:
             from sgtool.slam.loop.closer import LoopCloser
 
             kf = -(-n // config.keyframes.every)
-            self.state.loop = LoopCloser(config.loop, self.camera, self.timer, kf)
+            self.state.loop = LoopCloser(config.loop, self.camera, self.timer, kf, config.seed)
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
         self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
         # odometry images at tracking.odometry_downscale: a dataset on disk is reopened at that

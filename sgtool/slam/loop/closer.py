@@ -94,15 +94,20 @@ class LoopCloser:
         timer: the pipeline's :class:`~sgtool.slam.timing.PhaseTimer` (phases ``loop_*``,
             ``relocalise``).
         expected_keyframes: keyframes the run will make (for the memory guard; 0 = skip it).
+        seed: the run's seed (the database's vocabulary learning).
     """
 
-    def __init__(self, cfg: LoopConfig, camera: Camera, timer, expected_keyframes: int = 0):
+    def __init__(
+        self, cfg: LoopConfig, camera: Camera, timer, expected_keyframes: int = 0, seed: int = 0
+    ):
         from sgtool.slam.loop.database import KeyframeDatabase
 
         self.cfg = cfg
         self.camera = camera
         self.timer = timer
-        self.db = KeyframeDatabase(camera, max_points=cfg.max_points, num_features=cfg.num_features)
+        self.db = KeyframeDatabase(
+            camera, max_points=cfg.max_points, num_features=cfg.num_features, seed=seed
+        )
         self.graph = KeyframeGraph()
         self.rows: list[dict[str, Any]] = []  # loops.jsonl, one per tested candidate
         self.solves = 0
