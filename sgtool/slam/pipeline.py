@@ -204,8 +204,9 @@ class SlamPipeline:
         if last is not None and last.lost:
             j = self._last_good()
             return (prev if j is None else self.poses[j]).copy()
-        relocalised = last is not None and last.relocalised
-        if i < 2 or not self.cfg.tracking.constant_velocity or relocalised:
+        if last is not None and last.relocalised:  # the motion of the last good pair before
+            return prev @ self._velocity_before(i - 1)  # the loss (identity if none)
+        if i < 2 or not self.cfg.tracking.constant_velocity:
             return prev.copy()
         rel = np.linalg.inv(self.poses[i - 2]) @ prev
         return prev @ rel
@@ -387,6 +388,15 @@ class SlamPipeline:
                     if res.ok and res.fitness >= tc.odometry_min_fitness:
                         out.append((name + "@last", self.poses[last] @ res.source_to_target))
         return out, fitness
+
+    def _velocity_before(self, i: int) -> np.ndarray:
+        """Relative motion ``c2w_{a-1}^-1 c2w_a`` of the last two consecutive good frames
+        before frame ``i`` (identity when there are none or constant velocity is off)."""
+        if self.cfg.tracking.constant_velocity:
+            for a in range(i - 1, 0, -1):
+                if _good(self.stats[a]) and _good(self.stats[a - 1]):
+                    return np.linalg.inv(self.poses[a - 1]) @ self.poses[a]
+        return np.eye(4)
 
     def _last_good(self) -> int | None:
         """Index of the last frame tracked (or initialised) without failure, None if none."""
