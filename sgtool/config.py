@@ -273,8 +273,8 @@ class LoopConfig:
     preference_loop_closure: float = 1.0  # weight of loop edges against odometry edges
     min_correction_m: float = 0.005  # a solve moving no keyframe by this much corrects
     # nothing (its loops stay in the graph)
-    correction_keyframes: int = 4  # moved keyframes refined by mapping after a correction
-    correction_iterations: int = 10  # mapping iterations per refined keyframe
+    correction_keyframes: int = 2  # moved keyframes refined by mapping after a correction
+    correction_iterations: int = 5  # mapping iterations per refined keyframe
     merge_distance_factor: float = 1.0  # duplicates: centres closer than this x their radii
     # (born >= exclude_recent keyframes apart, one moved by the correction); 0 = keep all
     relocalise: bool = True  # after relocalise_after failed tracks in a row: find the pose
