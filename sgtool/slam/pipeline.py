@@ -310,6 +310,7 @@ class SlamPipeline:
                 with self.timer("keyframes"):
                     self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
+        self.gmap.anchor_new(i)  # this frame's new Gaussians (before a loop moves them)
         if self.loop is not None and st.keyframe:
             self.loop.on_keyframe(self, frame)
         if self.loop is not None and i == len(self) - 1:
@@ -325,7 +326,6 @@ class SlamPipeline:
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
             with self.timer("ba"):
                 self._bundle_adjust()
-        self.gmap.anchor_new(i)
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
         st.seconds = time.perf_counter() - t0

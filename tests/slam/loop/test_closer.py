@@ -17,8 +17,9 @@ pytest.importorskip("open3d")
 pytest.importorskip("cv2")
 
 BASE = ["device=cpu", "data.downscale=1.0", "checkpoint.every=0", "eval.every=1000"]
-#: the loop-closure test drift (docs/slam.md): a heading / height bias on every guess
-DRIFT = ["tracking.odometry_noise_m=0.0005", "tracking.odometry_noise_deg=0.03"]
+#: drift injected on every tracking guess (a heading / height bias plus jitter), stronger than
+#: docs/slam.md's 600-frame setting (0.0005 / 0.03) since this run is 100 frames long
+DRIFT = ["tracking.odometry_noise_m=0.002", "tracking.odometry_noise_deg=0.15"]
 LAP_FRAMES = 60  # two laps of 60 frames at 160x120 (4 cm, ~3 deg per frame)
 RUN_FRAMES = 100  # the second lap's first 40 frames revisit the first lap
 
@@ -109,10 +110,21 @@ def test_two_laps_with_drift_loops_are_closed_and_the_map_moves(two_laps):
     for r in with_loop.loop.rows:
         if r["accepted"]:
             assert r["source"] >= LAP_FRAMES and abs(r["source"] - LAP_FRAMES - r["target"]) <= 15
-    a_loop, a_off = _ate_cm(with_loop), _ate_cm(without)
-    assert a_loop < 0.7 * a_off, (a_loop, a_off)
-    second = list(range(LAP_FRAMES, RUN_FRAMES))
-    assert _ate_cm(with_loop, second) < 0.7 * _ate_cm(without, second)
+    assert _ate_cm(with_loop) < 0.5 * _ate_cm(without), (_ate_cm(with_loop), _ate_cm(without))
+    # the revisits agree with the first lap: relative pose of every accepted loop pair
+    gt = np.stack(with_loop.gt_poses)
+
+    def pair_error_m(p):
+        est = p.estimated_c2w()
+        errs = []
+        for e in with_loop.loop.graph.active_loops:
+            rel = np.linalg.inv(est[e.target]) @ est[e.source]
+            rel_gt = np.linalg.inv(gt[e.target]) @ gt[e.source]
+            errs.append(np.linalg.norm(rel[:3, 3] - rel_gt[:3, 3]))
+        return float(np.mean(errs))
+
+    assert pair_error_m(with_loop) < 0.01  # measured 0.3 cm
+    assert pair_error_m(with_loop) < 0.3 * pair_error_m(without)
     # Gaussians moved rigidly with their anchor frame's correction
     (means0, anchors0), means1, deltas, moved = moves[0]
     assert moved > 1000
