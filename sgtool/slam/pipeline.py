@@ -129,6 +129,11 @@ class SlamPipeline:
             gmap=GaussianMap.empty(config.semantics.num_features, self.device),
             classifier=self.semantics.make_classifier(config.semantics.classifier_init_scale),
         )
+        if config.loop.enabled:  # loop closure and relocalisation (sgtool/slam/loop/)
+            from sgtool.slam.loop.closer import LoopCloser
+
+            kf = -(-n // config.keyframes.every)
+            self.state.loop = LoopCloser(config.loop, self.camera, self.timer, kf, config.seed)
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
         self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
         # odometry images at tracking.odometry_downscale: a dataset on disk is reopened at that
@@ -191,10 +196,17 @@ class SlamPipeline:
 
     # the loop ---------------------------------------------------------------------------
     def guess_pose(self, i: int) -> np.ndarray:
-        """Constant-velocity guess for frame i from the poses of frames i-1 and i-2."""
+        """Constant-velocity guess for frame i from the poses of frames i-1 and i-2 (with loop
+        closure: after a lost frame the last good pose, after a relocalised one its pose)."""
         if i == 0 or not self.poses:
             return np.eye(4)
         prev = self.poses[i - 1]
+        last = self.stats[i - 1] if len(self.stats) >= i else None
+        if last is not None and last.lost:
+            j = self._last_good()
+            return (prev if j is None else self.poses[j]).copy()
+        if last is not None and last.relocalised:  # the motion of the last good pair before
+            return prev @ self._velocity_before(i - 1)  # the loss (identity if none)
         if i < 2 or not self.cfg.tracking.constant_velocity:
             return prev.copy()
         rel = np.linalg.inv(self.poses[i - 2]) @ prev
@@ -278,8 +290,10 @@ class SlamPipeline:
                     log.info(msg)
                 self.track_losses.append(res.loss)
             pose = res.c2w.cpu().numpy().astype(np.float64)
+        if self.loop is not None and (st.skipped or st.track_failed):  # lost; relocalised?
+            pose = self.loop.on_lost(self, frame, st, pose)
         if (
-            self.cfg.tracking.odometry in ("previous", "both") and not bad and not st.track_failed
+            self.cfg.tracking.odometry in ("previous", "both") and not bad and _good(st)
             and self._becomes_reference(self._odometry_reference(), i)
         ):  # fmt: skip
             self._odo_ref = (i, *self._odometry_images(frame))
@@ -296,6 +310,11 @@ class SlamPipeline:
                 with self.timer("keyframes"):
                     self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
+        self.gmap.anchor_new(i)  # this frame's new Gaussians (before a loop moves them)
+        if self.loop is not None and st.keyframe:
+            self.loop.on_keyframe(self, frame)
+        if self.loop is not None and i == len(self) - 1:
+            self.loop.finish(self)
         bc = self.cfg.ba
         if (
             bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe
@@ -375,10 +394,19 @@ class SlamPipeline:
                         out.append((name + "@last", self.poses[last] @ res.source_to_target))
         return out, fitness
 
+    def _velocity_before(self, i: int) -> np.ndarray:
+        """Relative motion ``c2w_{a-1}^-1 c2w_a`` of the last two consecutive good frames
+        before frame ``i`` (identity when there are none or constant velocity is off)."""
+        if self.cfg.tracking.constant_velocity:
+            for a in range(i - 1, 0, -1):
+                if _good(self.stats[a]) and _good(self.stats[a - 1]):
+                    return np.linalg.inv(self.poses[a - 1]) @ self.poses[a]
+        return np.eye(4)
+
     def _last_good(self) -> int | None:
         """Index of the last frame tracked (or initialised) without failure, None if none."""
         for s in reversed(self.stats):
-            if not (s.skipped or s.track_failed):
+            if _good(s):
                 return s.index
         return None
 
@@ -389,7 +417,7 @@ class SlamPipeline:
         frame). Derived from ``stats`` alone, so a resumed run picks the same frames."""
         ref = None
         for s in self.stats:
-            if not (s.skipped or s.track_failed) and self._becomes_reference(ref, s.index):
+            if _good(s) and self._becomes_reference(ref, s.index):
                 ref = s.index
         return ref
 
@@ -652,6 +680,8 @@ class SlamPipeline:
             st.ba_frames = [
                 self._keyframe_of(self.load_frame(j), st.poses[j]) for j in rec.ba_frames
             ]
+            if st.loop is not None and rec.loop is not None:
+                st.loop.load_state_dict(rec.loop)
         except (KeyError, TypeError, ValueError) as exc:
             raise RunFolderError(
                 f"checkpoint cannot be resumed ({exc}); start a fresh run"
@@ -673,6 +703,11 @@ class SlamPipeline:
 
     def feature_target_of(self, labels: torch.Tensor) -> torch.Tensor:
         return feature_targets(labels, self.semantics.prototypes)
+
+
+def _good(s: FrameStats) -> bool:
+    """Frame tracked (or initialised, or relocalised) without failure: a pose to go on from."""
+    return not s.skipped and (not s.track_failed or s.relocalised)
 
 
 def _state_attribute(name: str) -> property:
