@@ -178,7 +178,8 @@ def test_real_azure_kinect_sample_maps(tmp_path, sgtool_cli):
     import json
 
     m = json.loads((run / "metrics.json").read_text())
-    assert m["frames"] == 1 and m["resolution"] == [320, 180]
+    # the chosen recipe (rgbd-hd) crops 2 px per side after the 0.25 downscale
+    assert m["frames"] == 1 and m["resolution"] == [316, 176]
     assert m["psnr_db"] > 25
 
 
