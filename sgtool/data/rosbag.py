@@ -12,7 +12,9 @@ What is read (docs/data.md, "Recordings"):
 * timestamps: the header stamps; colour and depth are paired within ``data.max_time_diff_ms``
   (colour frames without a partner are dropped and counted).
 * ground truth: a ``geometry_msgs/PoseStamped`` topic (the camera's camera-to-world pose, OpenCV
-  axes), when the bag holds exactly one.
+  axes), when the bag holds exactly one; else, when there is none, the ``/tf`` (+ ``/tf_static``)
+  chain from the colour frame up to its root, interpolated at the colour stamps
+  (:mod:`sgtool.data.ros_tf`). Never used as the SLAM pose.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 from sgtool.data.bag_source import BagSource, MessageRef, Stamped, is_bag
 from sgtool.data.recording import RecordedFrame, RecordingSequence
 from sgtool.data.ros_image import camera_from_info, decode_colour, decode_depth, image_kind
+from sgtool.data.ros_tf import has_tf, read_tf_poses
 from sgtool.data.streams import MAX_TIME_DIFF_MS, StreamRefs, associate, clean_depth, nearest
 from sgtool.data.tum import PRESETS, preset_from_path, quat_to_matrix
 from sgtool.errors import ConfigError, DataError
@@ -279,11 +282,15 @@ def open_rosbag(
             "are skipped"
         )
     poses, pose_source, pose_warn = read_poses(bag, t_frames, max_time_diff_ms)
+    has_pose_topic = any(typ == POSE_TYPE and bag.counts.get(t) for t, typ in bag.topics.items())
+    if not has_pose_topic and has_tf(bag.topics):
+        frame_id = getattr(getattr(bag.first(rgb_t), "header", None), "frame_id", "")
+        poses, pose_source, pose_warn = read_tf_poses(bag, frame_id, t_frames)
     for e, c2w in zip(entries, poses, strict=True):
         e.c2w = c2w
     warnings += pose_warn
     if pose_source is None:
-        warnings.append("no PoseStamped topic; the sequence has no ground-truth poses")
+        warnings.append("no PoseStamped topic or /tf tree; the sequence has no ground-truth poses")
     scale = depth_scale_of(bag, depth_t)
     seq = RosbagSequence(path, camera, entries, scale, bag=bag, **options)
     seq.rgb_topic, seq.depth_topic = rgb_t, depth_t

@@ -81,18 +81,18 @@ class RosMessages:
             return self.T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id=frame)
         return self.T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
 
-    def image(self, t: float, img: np.ndarray, encoding: str):
+    def image(self, t: float, img: np.ndarray, encoding: str, frame: str = "camera"):
         img = np.ascontiguousarray(img)
         h, w = img.shape[:2]
         data = img.view(np.uint8).reshape(-1)
         return self.T["sensor_msgs/msg/Image"](
-            header=self.header(t), height=h, width=w, encoding=encoding, is_bigendian=0,
+            header=self.header(t, frame), height=h, width=w, encoding=encoding, is_bigendian=0,
             step=data.size // h, data=data,
         )  # fmt: skip
 
-    def compressed(self, t: float, data: bytes, fmt: str):
+    def compressed(self, t: float, data: bytes, fmt: str, frame: str = "camera"):
         return self.T["sensor_msgs/msg/CompressedImage"](
-            header=self.header(t), format=fmt, data=np.frombuffer(data, np.uint8).copy()
+            header=self.header(t, frame), format=fmt, data=np.frombuffer(data, np.uint8).copy()
         )
 
     def camera_info(self, t: float, cam: Camera):
@@ -126,6 +126,24 @@ class RosMessages:
             translation=self.T[g + "Vector3"](x=m[0, 3], y=m[1, 3], z=m[2, 3]),
             rotation=self.T[g + "Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
         )
+
+    def tf_message(self, transforms: list[tuple[float, str, str, np.ndarray]]):
+        """A ``tf2_msgs/TFMessage`` of (stamp s, parent frame, child frame, [4, 4] parent <-
+        child) transforms."""
+        if "tf2_msgs/msg/TFMessage" not in self.T:  # ROS 1 Noetic's store lacks it
+            from rosbags.typesys import get_types_from_msg
+
+            text = "geometry_msgs/TransformStamped[] transforms"
+            self.ts.register(get_types_from_msg(text, "tf2_msgs/msg/TFMessage"))
+            self.T = self.ts.types
+        g = "geometry_msgs/msg/TransformStamped"
+        return self.T["tf2_msgs/msg/TFMessage"](
+            transforms=[
+                self.T[g](header=self.header(t, parent), child_frame_id=child,
+                          transform=self.transform(m))
+                for t, parent, child, m in transforms
+            ]
+        )  # fmt: skip
 
     def float32(self, v: float):
         return self.T["std_msgs/msg/Float32"](data=float(v))
@@ -171,6 +189,9 @@ def write_rosbag(
     skip_depth: tuple[int, ...] = (),
     extra_rgb_topics: tuple[str, ...] = (),
     unregistered_depth_topic: str | None = None,
+    rgb_frame: str = "camera",
+    tf: tuple[tuple[float, str, str, np.ndarray], ...] = (),
+    tf_static: tuple[tuple[str, str, np.ndarray], ...] = (),
 ) -> Path:
     """A bag (``storage`` "ros1", "sqlite3" or "mcap") with colour, depth, camera info and
     (when ``frames.c2w``) PoseStamped topics. ``depth_encoding``: 16UC1 (mm) or 32FC1 (m);
@@ -178,7 +199,10 @@ def write_rosbag(
     overrides its format string); ``depth_offset_s`` shifts the depth stamps; frames in
     ``skip_depth`` have no depth message; ``extra_rgb_topics`` get a copy of the colour (as a
     CompressedImage when the name ends in ``/compressed``); ``unregistered_depth_topic`` gets
-    a copy of the depth with a sibling camera_info of another camera (a driver's raw depth)."""
+    a copy of the depth with a sibling camera_info of another camera (a driver's raw depth).
+    ``rgb_frame``: the colour images' ``header.frame_id``; ``tf``: (stamp s, parent, child,
+    [4, 4] parent <- child) transforms, one ``/tf`` message each; ``tf_static``: (parent,
+    child, transform), one ``/tf_static`` message at the start."""
     ros = RosMessages(storage == "ros1")
     path = Path(path)
     if storage == "ros1":
@@ -216,13 +240,25 @@ def write_rosbag(
             conn["pose"] = w.add_connection(
                 poses_topic, "geometry_msgs/msg/PoseStamped", typestore=ros.ts
             )
+        if tf or tf_static:
+            tf_type = ros.tf_message([]).__msgtype__
+        if tf_static:
+            c = w.add_connection("/tf_static", tf_type, typestore=ros.ts)
+            t0 = min(frames.timestamps)
+            msg = ros.tf_message([(t0, p, ch, m) for p, ch, m in tf_static])
+            w.write(c, int(round(t0 * 1e9)) + 999_000_000, ros.serialize(msg))
+        if tf:
+            c = w.add_connection("/tf", tf_type, typestore=ros.ts)
+            for t, p, ch, m in sorted(tf, key=lambda x: x[0]):
+                msg = ros.tf_message([(t, p, ch, m)])
+                w.write(c, int(round(t * 1e9)) + 1_000_000_100, ros.serialize(msg))
         for i, t in enumerate(frames.timestamps):
             t_ns = int(round(t * 1e9)) + 1_000_000_000  # receive times: a second after start
             rgb, depth = frames.rgb[i], frames.depth_mm[i]
             if compressed:
                 ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
                 assert ok
-                rgb_msg = ros.compressed(t, png.tobytes(), "rgb8; png compressed bgr8")
+                rgb_msg = ros.compressed(t, png.tobytes(), "rgb8; png compressed bgr8", rgb_frame)
                 if depth_encoding == "32FC1":
                     payload = compressed_depth_32f(depth.astype(np.float32) / 1000.0)
                 else:
@@ -230,7 +266,7 @@ def write_rosbag(
                 fmt = depth_format or f"{depth_encoding}; compressedDepth png"
                 depth_msg = ros.compressed(t + depth_offset_s, payload, fmt)
             else:
-                rgb_msg = ros.image(t, rgb, "rgb8")
+                rgb_msg = ros.image(t, rgb, "rgb8", rgb_frame)
                 d = depth if depth_encoding != "32FC1" else depth.astype(np.float32) / 1000.0
                 depth_msg = ros.image(t + depth_offset_s, d, depth_encoding)
             w.write(conn["rgb"], t_ns, ros.serialize(rgb_msg))

@@ -375,3 +375,104 @@ def test_tum_bag_reads_as_the_tum_folder(tmp_path, tum_fr1_xyz):
         a, b = folder[i], bag[i]
         np.testing.assert_array_equal(b.rgb, a.rgb)
         np.testing.assert_array_equal(b.depth_m, a.depth_m)
+
+
+# ROS /tf ground truth -----------------------------------------------------------------------
+def _rot(axis, angle: float) -> np.ndarray:
+    """[3, 3] rotation of ``angle`` rad about ``axis``."""
+    return cv2.Rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle)[0]
+
+
+def _base_at(t: float) -> np.ndarray:
+    """world <- base_link at time t: a constant-rate turn about a fixed axis and a straight
+    line, so slerp + linear interpolation between any two samples is exact."""
+    m = np.eye(4)
+    m[:3, :3] = _rot([0.2, 0.3, 1.0], 0.4 + 1.5 * t)
+    m[:3, 3] = [0.5 + 0.8 * t, -0.2 + 0.3 * t, 1.0 - 0.1 * t]
+    return m
+
+
+BASE_TO_CAM = np.eye(4)
+BASE_TO_CAM[:3, :3] = _rot([1.0, -0.5, 0.2], 1.9)
+BASE_TO_CAM[:3, 3] = [0.1, 0.02, 0.3]
+CAM = "camera_rgb_optical_frame"
+
+
+def _tf_samples(raw, step: float = 0.07):
+    """world -> base_link samples every ``step`` s from 13 ms before the first frame to past
+    the last one (off the frame stamps, so frames are interpolated)."""
+    t0 = raw.timestamps[0] - 0.013
+    ts = t0 + step * np.arange(int(np.ceil((raw.timestamps[-1] - t0) / step)) + 1)
+    return tuple((float(t), "world", "base_link", _base_at(float(t))) for t in ts)
+
+
+def _rot_err(a: np.ndarray, b: np.ndarray) -> float:
+    c = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("storage", ["ros1", "mcap"])
+def test_rosbag_tf_chain_is_ground_truth(raw, tmp_path, storage, sgtool_cli):
+    tf = _tf_samples(raw)
+    assert all(min(abs(t - s[0]) for s in tf) > 1e-3 for t in raw.timestamps)  # interpolated
+    path = wr.write_rosbag(tmp_path / ("tf.bag" if storage == "ros1" else "tf"), raw,
+                           storage=storage, poses_topic=None, rgb_frame="/" + CAM, tf=tf,
+                           tf_static=(("base_link", CAM, BASE_TO_CAM),))  # fmt: skip
+    seq = open_sequence(path)
+    assert seq.has_poses and seq.pose_source == f"tf world -> {CAM}"
+    for i in range(len(seq)):
+        want = _base_at(raw.timestamps[i]) @ BASE_TO_CAM
+        got = seq[i].c2w
+        assert np.abs(got[:3, 3] - want[:3, 3]).max() < 1e-6
+        assert _rot_err(got, want) < 1e-6
+    # the chain is the moving link composed with the static one, not the moving one alone
+    assert np.abs(seq[0].c2w[:3, 3] - _base_at(raw.timestamps[0])[:3, 3]).max() > 0.05
+    code, out, _ = sgtool_cli("info", path)
+    assert code == 0 and f"gt poses    tf world -> {CAM}" in out
+
+
+def test_rosbag_tf_frames_past_the_last_sample_have_no_pose(raw, tmp_path):
+    # samples stop > 50 ms (the hold) before the last frame: some frames held, some without
+    tf = tuple(s for s in _tf_samples(raw) if s[0] < raw.timestamps[-1] - 0.06)
+    path = wr.write_rosbag(tmp_path / "short.bag", raw, poses_topic=None, rgb_frame=CAM,
+                           tf=tf, tf_static=(("base_link", CAM, BASE_TO_CAM),))  # fmt: skip
+    seq = open_sequence(path)
+    last_tf = tf[-1][0]
+    held = [i for i, t in enumerate(raw.timestamps) if 0 < t - last_tf <= 0.05]
+    assert held and any(t - last_tf > 0.05 for t in raw.timestamps)
+    for i, t in enumerate(raw.timestamps):
+        c2w = seq[i].c2w
+        if t - last_tf > 0.05:
+            assert c2w is None
+        else:
+            base = _base_at(last_tf) if i in held else _base_at(t)
+            np.testing.assert_allclose(c2w, base @ BASE_TO_CAM, atol=1e-6)
+    assert seq[len(seq) - 1].c2w is None
+    assert any("no world -> camera_rgb_optical_frame transform" in w for w in seq.warnings)
+
+
+def test_rosbag_tf_broken_chain_gives_no_ground_truth(raw, tmp_path, caplog):
+    # the camera hangs off camera_link, which nothing connects to base_link / world
+    path = wr.write_rosbag(tmp_path / "broken.bag", raw, poses_topic=None, rgb_frame=CAM,
+                           tf=_tf_samples(raw),
+                           tf_static=(("camera_link", CAM, BASE_TO_CAM),))  # fmt: skip
+    with caplog.at_level("WARNING", logger="sgtool.data.ros_tf"):
+        seq = open_sequence(path)
+    assert not seq.has_poses and seq.pose_source is None
+    assert all(seq[i].c2w is None for i in range(len(seq)))
+    assert any("camera_link" in w and "world" in w for w in seq.warnings)
+    assert "camera_link" in caplog.text
+    # no transform at all to the colour frame
+    path = wr.write_rosbag(tmp_path / "nocam.bag", raw, poses_topic=None, rgb_frame=CAM,
+                           tf=_tf_samples(raw))  # fmt: skip
+    seq = open_sequence(path)
+    assert not seq.has_poses
+    assert any(f"no transform to the colour camera's frame {CAM}" in w for w in seq.warnings)
+
+
+def test_rosbag_posestamped_wins_over_tf(raw, tmp_path):
+    path = wr.write_rosbag(tmp_path / "both.bag", raw, rgb_frame=CAM, tf=_tf_samples(raw),
+                           tf_static=(("base_link", CAM, BASE_TO_CAM),))  # fmt: skip
+    seq = open_sequence(path)
+    assert seq.pose_source == "topic /camera/pose"
+    _check_frames(seq, raw, pose_tol=1e-9)
