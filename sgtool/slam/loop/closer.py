@@ -389,18 +389,12 @@ def _nearest_keyframes(db, c2w: np.ndarray, k: int, exclude: set[int]) -> list[i
 def odometry_information(source, target, T_target_source: np.ndarray, max_distance: float):
     """[6, 6] information of the odometry edge between two database keyframes: Open3D's
     ``get_information_matrix_from_point_clouds`` on their camera-frame point clouds at the
-    trajectory's relative pose."""
-    import open3d as o3d
+    trajectory's relative pose, computed by :func:`~sgtool.slam.loop.verify.information_matrix`
+    (Open3D's own function sums in a thread-dependent order: the last bits differed between
+    two identical runs, and with them the pose-graph solve and every later pose)."""
+    from sgtool.slam.loop.verify import information_matrix
 
-    def cloud(e):
-        pc = o3d.geometry.PointCloud()
-        pc.points = o3d.utility.Vector3dVector(np.asarray(e.points, np.float64))
-        return pc
-
-    info = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
-        cloud(source), cloud(target), max_distance, np.asarray(T_target_source, np.float64)
-    )
-    info = np.asarray(info)
+    info = information_matrix(source, target, np.asarray(T_target_source, np.float64), max_distance)
     if not np.isfinite(info).all() or info[3:, 3:].trace() <= 0:  # no overlap: a weak prior
         return np.eye(6)
     return info
