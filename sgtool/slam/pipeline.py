@@ -46,6 +46,7 @@ import torch
 from sgtool import __version__
 from sgtool.config import SlamConfig
 from sgtool.data.types import Sequence
+from sgtool.device import resolve_device
 from sgtool.errors import DataError, RunFolderError, SgtoolError
 from sgtool.geometry.se3 import c2w_to_w2c
 from sgtool.map.gaussian_map import GaussianMap
@@ -69,12 +70,6 @@ log = logging.getLogger(__name__)
 
 #: a frame with less than this fraction of valid-depth pixels is skipped
 MIN_VALID_FRACTION = 0.01
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 class SlamPipeline:
