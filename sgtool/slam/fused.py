@@ -385,6 +385,12 @@ def semantic_loss(
     )
 
 
+def _undecorated(method):
+    """``method`` without torch's ``_disable_dynamo`` wrapper (functools.wraps keeps the
+    original as ``__wrapped__``); as given when torch no longer wraps it."""
+    return getattr(method, "__wrapped__", method)
+
+
 class FusedAdam(torch.optim.Optimizer):
     """Adam (Kingma & Ba, bias-corrected, as ``torch.optim.Adam`` with amsgrad, weight decay
     and maximize off) with one native call per :meth:`step` over every parameter that has a
@@ -403,6 +409,14 @@ class FusedAdam(torch.optim.Optimizer):
         if lr < 0 or eps < 0 or not (0 <= betas[0] < 1 and 0 <= betas[1] < 1):
             raise ValueError(f"FusedAdam: invalid lr {lr}, betas {betas} or eps {eps}")
         super().__init__(params, {"lr": lr, "betas": tuple(betas), "eps": eps})
+
+    # torch.optim.Optimizer wraps these in torch._disable_dynamo, whose first call in a process
+    # imports torch._dynamo (3-4 s of sympy & co., ~0.06 s/frame of a 60-frame run); FusedAdam
+    # is never compiled, so it takes the same bodies undecorated.
+    add_param_group = _undecorated(torch.optim.Optimizer.add_param_group)
+    zero_grad = _undecorated(torch.optim.Optimizer.zero_grad)
+    state_dict = _undecorated(torch.optim.Optimizer.state_dict)
+    load_state_dict = _undecorated(torch.optim.Optimizer.load_state_dict)
 
     @torch.no_grad()
     def step(self, closure=None):  # type: ignore[override]

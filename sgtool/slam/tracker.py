@@ -34,7 +34,7 @@ from sgtool.geometry.se3 import (
 )
 from sgtool.map.gaussian_map import GaussianMap
 from sgtool.render import Renderer
-from sgtool.slam.fused import tracking_loss  # native on CPU float32, else torch
+from sgtool.slam.fused import FusedAdam, tracking_loss  # native on CPU float32, else torch
 from sgtool.slam.timing import PhaseTimer
 
 
@@ -125,11 +125,10 @@ class Tracker:
         w2c0 = torch.linalg.inv(init_c2w.double()).to(rgb.dtype)
         q = matrix_to_quaternion(w2c0[:3, :3]).clone().requires_grad_(True)
         t = w2c0[:3, 3].clone().requires_grad_(True)
-        opt = torch.optim.Adam(
-            [{"params": [q], "lr": cfg.lr_quat}, {"params": [t], "lr": cfg.lr_trans}]
-        )
+        # FusedAdam, not torch.optim.Adam: torch's first optimiser in a process imports
+        # torch._dynamo (~3-4 s); the decay is ExponentialLR's (lr *= gamma after each step)
+        opt = FusedAdam([{"params": [q], "lr": cfg.lr_quat}, {"params": [t], "lr": cfg.lr_trans}])
         gamma = cfg.lr_decay ** (1.0 / max(cfg.iterations, 1))
-        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
         best = (math.inf, q.detach().clone(), t.detach().clone())
         initial = math.nan
         share = math.nan
@@ -179,7 +178,8 @@ class Tracker:
                     best_grad = (q.grad.detach().clone(), t.grad.detach().clone())
             with tm("track_optimizer"):
                 opt.step()
-                sched.step()
+                for group in opt.param_groups:
+                    group["lr"] *= gamma
         self.last_inlier_share = share
         best_loss, bq, bt = best
         w2c = pose_from_quaternion_translation(bq.double(), bt.double())
