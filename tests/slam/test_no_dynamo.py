@@ -1,6 +1,6 @@
 """A SLAM run never imports torch._dynamo: torch.optim.Optimizer's first add_param_group /
 zero_grad in a process imports it (3-4 s of sympy & co.), so the tracker and the mapper use
-FusedAdam, which takes those methods undecorated (docs/slam.md, "Performance")."""
+FusedAdam, which takes those methods undecorated (docs/native.md, "FusedAdam")."""
 
 from __future__ import annotations
 
