@@ -144,6 +144,7 @@ class MappingConfig:
 
     every: int = 1  # map on every k-th frame (the paper uses 8)
     iterations: int = 30  # Adam steps per mapping call
+    keyframe_iterations: int = -1  # steps on a frame that becomes a keyframe (-1 = iterations)
     first_iterations: int = 100  # steps on the first frame
     lr_means: float = 0.00002
     first_lr_means: float = 0.002  # on the first frame: lets the map absorb the compositing bias
@@ -158,6 +159,12 @@ class MappingConfig:
     ssim_lambda: float = 0.2  # rgb term = (1 - l) L1 + l (1 - SSIM)
     depth_weight: float = 1.0
     current_frame_share: float = 0.5  # probability that an iteration uses the current frame
+
+    def iterations_for(self, keyframe: bool) -> int:
+        """Adam steps of a (non-first) mapping call on a frame that becomes a keyframe or not."""
+        if keyframe and self.keyframe_iterations >= 0:
+            return self.keyframe_iterations
+        return self.iterations
 
     def param_lrs(self) -> dict[str, float]:
         """Learning rate per GaussianMap parameter (the one table mapping and BA use)."""
@@ -556,6 +563,10 @@ def validate(cfg: SlamConfig) -> None:
         ),
         (cfg.mapping.every >= 1, "mapping.every must be >= 1"),
         (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
+        (
+            cfg.mapping.keyframe_iterations >= -1,
+            "mapping.keyframe_iterations must be >= 0 (or -1 = mapping.iterations)",
+        ),
         (cfg.keyframes.every >= 1, "keyframes.every must be >= 1"),
         (cfg.keyframes.window >= 0, "keyframes.window must be >= 0"),
         (

@@ -92,10 +92,33 @@ def visible_in_any(
     """[N] bool: Gaussians that :func:`project_gaussians` keeps (in front of ``near`` and with
     a 3-sigma box overlapping the image) in at least one of the views ``w2cs``.
 
-    Bitwise the culling of the native, reference and dense renderers (the same operations in
-    the same order), so a Gaussian outside this mask adds nothing to any of these renders
-    and gets an exact zero gradient from them."""
-    keep = torch.zeros(means.shape[0], dtype=torch.bool, device=means.device)
-    for w2c in w2cs:
-        keep |= project_gaussians(means, radii, camera, w2c.to(means.dtype), near).visible
-    return keep
+    Bitwise the culling of the native, reference and dense renderers (the same element-wise
+    operations in the same order as :func:`project_gaussians`, evaluated for all V views at
+    once on [V, N] tensors), so a Gaussian outside this mask adds nothing to any of these
+    renders and gets an exact zero gradient from them."""
+    n = means.shape[0]
+    if not w2cs or n == 0:
+        return torch.zeros(n, dtype=torch.bool, device=means.device)
+    w = torch.stack([t.to(device=means.device, dtype=means.dtype) for t in w2cs])  # [V, 4, 4]
+    m0, m1, m2 = (means[:, k].contiguous() for k in range(3))
+
+    def row(k: int) -> Tensor:  # [V, N], camera_points' order of operations
+        c = w[:, k, :, None]
+        return ((c[:, 0] * m0 + c[:, 1] * m1) + c[:, 2] * m2) + c[:, 3]
+
+    z = row(2)
+    in_front = z >= near
+    z_safe = torch.where(in_front, z, torch.ones_like(z))
+    u = camera.fx * row(0) / z_safe + camera.cx
+    v = camera.fy * row(1) / z_safe + camera.cy
+    su = camera.fx * radii / z_safe
+    sv = camera.fy * radii / z_safe
+    ext = (2.0 * POWER_MAX) ** 0.5  # 3 sigma, as project_gaussians
+    visible = (
+        in_front
+        & (u + ext * su >= -0.5)
+        & (u - ext * su <= camera.width - 0.5)
+        & (v + ext * sv >= -0.5)
+        & (v - ext * sv <= camera.height - 0.5)
+    )
+    return visible.any(0) & (radii > 0)

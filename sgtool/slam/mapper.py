@@ -25,6 +25,8 @@ proportional to what the window sees, not to the map.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -41,10 +43,24 @@ from sgtool.slam.timing import PhaseTimer
 
 
 def mapping_loss(
-    out, view: Keyframe, cfg: MappingConfig, classifier: torch.nn.Module | None
+    out,
+    view: Keyframe,
+    cfg: MappingConfig,
+    classifier: torch.nn.Module | None,
+    valid: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Weighted mapping loss of one render ``out`` against ``view``; returns (loss, terms)."""
-    valid = view.depth > 0
+    """Weighted mapping loss of one render ``out`` against ``view``; returns (loss, terms).
+    ``valid`` [H, W] bool: the view's valid-depth pixels (``view.depth > 0`` when None)."""
+    loss, terms = _mapping_loss_tensors(out, view, cfg, classifier, valid)
+    return loss, _floats(terms)
+
+
+def _mapping_loss_tensors(
+    out, view: Keyframe, cfg: MappingConfig, classifier, valid: torch.Tensor | None
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """:func:`mapping_loss` with the terms left as 0-d tensors (read only when reported)."""
+    if valid is None:
+        valid = view.depth > 0
     terms = {
         "rgb": rgb_mapping_loss(out.rgb, view.rgb, valid, cfg.ssim_lambda),
         "depth": l1_loss(out.depth, view.depth, valid),
@@ -56,7 +72,11 @@ def mapping_loss(
             cfg.feature_weight, cfg.ce_weight,
         )  # fmt: skip
         loss = loss + sem
-    return loss, {k: float(v.detach()) for k, v in terms.items()}
+    return loss, terms
+
+
+def _floats(terms: dict[str, torch.Tensor]) -> dict[str, float]:
+    return {k: float(v.detach()) for k, v in terms.items()}
 
 
 def make_adam(groups: list[dict], device: torch.device) -> torch.optim.Optimizer:
@@ -118,7 +138,8 @@ class Mapper:
                 groups.append({"params": list(classifier.parameters()), "lr": cfg.lr_classifier})
             opt = make_adam(groups, gmap.device)
         views = [current] + list(window)
-        last: dict[str, float] = {}
+        valid: dict[int, torch.Tensor] = {}  # each view's valid-depth mask, made once a call
+        terms: dict[str, torch.Tensor] = {}
         for _ in range(iterations):
             if window and rng.random() >= cfg.current_frame_share:
                 j = 1 + int(rng.integers(len(window)))
@@ -130,8 +151,10 @@ class Mapper:
                     gmap, self.camera, w2cs[j], features=classifier is not None
                 )
             with tm("map_loss"):
-                loss, last = mapping_loss(out, view, cfg, classifier)
-                finite = bool(torch.isfinite(loss))
+                if j not in valid:
+                    valid[j] = view.depth > 0
+                loss, terms = _mapping_loss_tensors(out, view, cfg, classifier, valid[j])
+                finite = math.isfinite(loss.item())
             if not finite:
                 break
             with tm("map_backward"):
@@ -139,6 +162,7 @@ class Mapper:
                 loss.backward()
             with tm("map_optimizer"):
                 opt.step()
+        last = _floats(terms)  # the terms of the last iteration run (the reported ones)
         for k in list(gmap.params):
             gmap.params[k] = gmap.params[k].detach()
         if subset is not None:

@@ -298,7 +298,8 @@ class SlamPipeline:
 
         if not bad and not st.mapped and not st.held_out and not st.track_failed:
             if i % self.cfg.mapping.every == 0:
-                st.added, st.removed = self._map(frame, pose, rng, self.cfg.mapping.iterations)
+                iterations = self.cfg.mapping.iterations_for(i % self.cfg.keyframes.every == 0)
+                st.added, st.removed = self._map(frame, pose, rng, iterations)
                 st.optimised = self.mapper.last_subset_size
                 st.mapped = True
             if i % self.cfg.keyframes.every == 0:

@@ -113,14 +113,15 @@ REFERENCE_RESUME = [  # the odometry reference is frame 0 for frames 1-3: the re
 # the seeded test drift (tracking.odometry_noise_*) is a function of (seed, frame): resumable
 NOISE_RESUME = [*REFERENCE_RESUME, "tracking.odometry_noise_m=0.002",
                 "tracking.odometry_noise_deg=0.2"]  # fmt: skip
+# the mapping schedule (mapping.keyframe_iterations) is a function of the frame index
+SCHEDULE_RESUME = ["mapping.iterations=1", "mapping.keyframe_iterations=5"]
+RESUME_CASES = {"no-ba": [], "ba": BA_RESUME, "robust-tracking": ROBUST_RESUME,
+                "odometry-first": ODOMETRY_RESUME, "odometry-reference": REFERENCE_RESUME,
+                "noise": NOISE_RESUME, "keyframe-schedule": SCHEDULE_RESUME}  # fmt: skip
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "extra",
-    [[], BA_RESUME, ROBUST_RESUME, ODOMETRY_RESUME, REFERENCE_RESUME, NOISE_RESUME],
-    ids=["no-ba", "ba", "robust-tracking", "odometry-first", "odometry-reference", "noise"],
-)
+@pytest.mark.parametrize("extra", list(RESUME_CASES.values()), ids=list(RESUME_CASES))
 def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_thread, extra):
     # with BA the checkpoint at frame 3 also holds the kept non-keyframe frame 1, which the
     # BA call at frame 4 refines
@@ -152,6 +153,24 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch, one_
     for k in ref.gmap.params:
         assert torch.equal(q.gmap.params[k], ref.gmap.params[k])
     assert torch.equal(q.classifier.weight, ref.classifier.weight)
+
+
+@pytest.mark.parametrize("keyframe_iterations", [-1, 0, 7])
+def test_mapping_schedule_gives_keyframes_their_own_iterations(monkeypatch, keyframe_iterations):
+    # keyframes.every = 2 (TINY): frames 2 and 4 become keyframes; frame 0 is the first pass
+    p = _pipeline(n=5, extra=[f"mapping.keyframe_iterations={keyframe_iterations}"])
+    seen: list[int] = []
+    orig = p.mapper.optimize
+
+    def spy(gmap, classifier, current, window, iterations, *a, **k):
+        seen.append(iterations)
+        return orig(gmap, classifier, current, window, iterations, *a, **k)
+
+    monkeypatch.setattr(p.mapper, "optimize", spy)
+    p.run()
+    kf = 3 if keyframe_iterations < 0 else keyframe_iterations
+    assert seen == [8, 3, kf, 3, kf]
+    assert [s.keyframe for s in p.stats] == [True, False, True, False, True]
 
 
 @pytest.mark.slow

@@ -115,6 +115,26 @@ def test_visible_in_any_matches_the_native_culling():
         assert torch.equal(mine, out.visible)
 
 
+def test_visible_in_any_is_the_union_of_project_gaussians_over_the_views():
+    # the batched [V, N] culling against the per-view definition, bitwise, on Gaussians
+    # scattered around the image border, behind the near plane and with zero radius
+    from sgtool.render.projection import project_gaussians
+
+    seq = BoxSequence(n=8, width=24, height=18)
+    gen = torch.Generator().manual_seed(3)
+    means = torch.randn(4000, 3, generator=gen) * torch.tensor([2.0, 2.0, 1.5])
+    radii = 0.2 * torch.rand(4000, generator=gen)
+    radii[::97] = 0.0
+    w2cs = [torch.linalg.inv(_keyframe(seq, i, yaw_deg=40.0 * i).c2w) for i in (0, 3, 6)]
+    want = torch.zeros(4000, dtype=torch.bool)
+    for w2c in w2cs:
+        want |= project_gaussians(means, radii, seq.camera, w2c, 0.01).visible
+    got = visible_in_any(means, radii, seq.camera, w2cs, 0.01)
+    assert 0 < int(want.sum()) < 4000
+    assert torch.equal(got, want)
+    assert torch.equal(visible_in_any(means, radii, seq.camera, [], 0.01), torch.zeros_like(want))
+
+
 def test_map_subset_take_and_put_back():
     g = GaussianMap.from_points(
         torch.arange(15.0).reshape(5, 3), torch.ones(5), torch.zeros(5, 3), torch.zeros(5, 2)
