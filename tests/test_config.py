@@ -64,6 +64,11 @@ def test_bad_values_and_recipes(tmp_path):
         load_config(None, ["render.backend=fast"])
     with pytest.raises(ConfigError, match="tracking.no_velocity_passes must be >= 1"):
         load_config(None, ["tracking.no_velocity_passes=0"])
+    with pytest.raises(ConfigError, match=r"mapping.keyframe_iterations must be >= 0 \(or -1"):
+        load_config(None, ["mapping.keyframe_iterations=-2"])
+    mc = load_config(None, ["mapping.iterations=6", "mapping.keyframe_iterations=0"]).mapping
+    assert (mc.iterations_for(True), mc.iterations_for(False)) == (0, 6)
+    assert load_config(None, ["mapping.iterations=6"]).mapping.iterations_for(True) == 6
     bad = tmp_path / "bad.toml"
     bad.write_text("[mapping]\nitterations = 3\n")
     with pytest.raises(ConfigError, match=r"bad\.toml.*mapping\.itterations.*mapping\.iterations"):

@@ -102,23 +102,25 @@ def visible_in_any(
     w = torch.stack([t.to(device=means.device, dtype=means.dtype) for t in w2cs])  # [V, 4, 4]
     m0, m1, m2 = (means[:, k].contiguous() for k in range(3))
 
-    def row(k: int) -> Tensor:  # [V, N], camera_points' order of operations
+    def row(k: int) -> Tensor:  # [V, N]: camera_points' ((R0 m0 + R1 m1) + R2 m2) + t
         c = w[:, k, :, None]
-        return ((c[:, 0] * m0 + c[:, 1] * m1) + c[:, 2] * m2) + c[:, 3]
+        r = c[:, 0] * m0
+        r += c[:, 1] * m1
+        r += c[:, 2] * m2
+        r += c[:, 3]
+        return r
 
+    # project_gaussians' expressions, in place where a temporary is not needed again
     z = row(2)
-    in_front = z >= near
-    z_safe = torch.where(in_front, z, torch.ones_like(z))
-    u = camera.fx * row(0) / z_safe + camera.cx
-    v = camera.fy * row(1) / z_safe + camera.cy
-    su = camera.fx * radii / z_safe
-    sv = camera.fy * radii / z_safe
-    ext = (2.0 * POWER_MAX) ** 0.5  # 3 sigma, as project_gaussians
-    visible = (
-        in_front
-        & (u + ext * su >= -0.5)
-        & (u - ext * su <= camera.width - 0.5)
-        & (v + ext * sv >= -0.5)
-        & (v - ext * sv <= camera.height - 0.5)
-    )
+    visible = z >= near
+    z_safe = torch.where(visible, z, 1.0)
+    ext = (2.0 * POWER_MAX) ** 0.5  # 3 sigma
+    u = row(0).mul_(camera.fx).div_(z_safe).add_(camera.cx)  # fx x / z + cx
+    su = ((camera.fx * radii) / z_safe).mul_(ext)  # ext * (fx r / z)
+    visible &= (u + su) >= -0.5
+    visible &= u.sub_(su) <= camera.width - 0.5
+    v = row(1).mul_(camera.fy).div_(z_safe).add_(camera.cy)
+    sv = ((camera.fy * radii) / z_safe).mul_(ext)
+    visible &= (v + sv) >= -0.5
+    visible &= v.sub_(sv) <= camera.height - 0.5
     return visible.any(0) & (radii > 0)
