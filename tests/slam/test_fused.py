@@ -174,6 +174,32 @@ def test_rgb_mapping_loss_matches_torch(size, ssim_lambda):
             assert la > 0.01
 
 
+def test_rgb_mapping_loss_reuses_its_scratch_without_carrying_anything_over():
+    # the kernel keeps its buffers between calls (per thread): a call after calls at other
+    # sizes (a transposed shape with the same pixel count moves the zero padding), without a
+    # gradient, or with NaN predictions must give bitwise the result of the first call
+    def run(h, w, seed, grad=True, nan=False):
+        g = _gen(seed)
+        pred = torch.rand(h, w, 3, generator=g)
+        if nan:
+            pred[::3] = float("nan")
+        pred.requires_grad_(grad)
+        target = (pred.detach() + 0.1 * torch.randn(h, w, 3, generator=g)).clamp(0, 1)
+        mask = torch.rand(h, w, generator=g) > 0.3
+        loss = fused.rgb_mapping_loss(pred, target, mask, 0.2)
+        if not grad:
+            return loss.detach(), None
+        loss.backward()
+        return loss.detach(), pred.grad
+
+    first = run(24, 40, 5)
+    for h, w, grad, nan in ((40, 24, True, True), (24, 40, False, False), (12, 13, True, True)):
+        run(h, w, 6, grad, nan)
+        again = run(24, 40, 5)
+        assert torch.equal(again[0], first[0]) and torch.equal(again[1], first[1])
+    assert first[1].abs().sum() > 0
+
+
 def test_rgb_mapping_loss_without_ssim_is_l1():
     g = _gen(9)
     pred, target = torch.rand(5, 6, 3, generator=g), torch.rand(5, 6, 3, generator=g)

@@ -377,6 +377,24 @@ inline float madd(float a, float b, float c) { return std::fma(a, b, c); }
 inline float madd(float a, float b, float c) { return a * b + c; }
 #endif
 
+// Per-thread scratch of sg_ssim_l1_f32, kept from call to call (a fresh ~2 MB a call cost
+// page faults and a memset, ~15 % of the kernel at 156x116). Every call overwrites all of X,
+// Y and Hf that it reads, and all of P's interior; P's zero padding is never written, so P
+// is zeroed only when its shape changes. Results do not depend on what a buffer held.
+struct SsimScratch {
+  std::vector<float> X, Y, Hf, P;
+  int64_t p_h = -1, p_w = -1;  // the shape P's zero padding was laid out for
+  static std::vector<float>& at_least(std::vector<float>& v, size_t n) {
+    if (v.size() < n) v.resize(n);
+    return v;
+  }
+};
+
+SsimScratch& ssim_scratch() {
+  static thread_local SsimScratch scratch;
+  return scratch;
+}
+
 }  // namespace
 
 extern "C" {
@@ -458,13 +476,21 @@ int sg_ssim_l1_f32(int64_t H, int64_t W, const float* pred, const float* target,
     // K = d(loss) / d(ssim of one window) = -ssim_w / (3 Ho Wo)
     const double K = -ssim_w / double(3 * Ho * Wo);
 
+    SsimScratch& scratch = ssim_scratch();
     // planar x = where(mask, pred, target) and y = target, [3][H][W]
-    std::vector<float> X(size_t(3 * npix)), Y(size_t(3 * npix));
+    std::vector<float>& X = scratch.at_least(scratch.X, size_t(3 * npix));
+    std::vector<float>& Y = scratch.at_least(scratch.Y, size_t(3 * npix));
     // horizontally filtered x, y, xx, yy, xy: [5][3][H][Wo]
-    std::vector<float> Hf(size_t(5 * 3 * H * Wo));
+    std::vector<float>& Hf = scratch.at_least(scratch.Hf, size_t(5 * 3 * H * Wo));
     // gradient maps (dmu_x, dE_xx, dE_xy) zero-padded by HALF on every side: [3][3][Hp][Wp]
     const bool want_grad = grad != nullptr;
-    std::vector<float> P(want_grad ? size_t(3 * 3 * Hp * Wp) : 0, 0.0f);
+    std::vector<float>& P = scratch.P;
+    if (want_grad && (scratch.p_h != Hp || scratch.p_w != Wp)) {
+      scratch.p_h = scratch.p_w = -1;  // (if assign throws, the next call zeroes again)
+      P.assign(size_t(3 * 3 * Hp * Wp), 0.0f);
+      scratch.p_h = Hp;
+      scratch.p_w = Wp;
+    }
 
     const int64_t row_chunks = n_chunks(H, ROWS);
     std::vector<double> l1_part(size_t(row_chunks), 0.0);
