@@ -92,10 +92,35 @@ def visible_in_any(
     """[N] bool: Gaussians that :func:`project_gaussians` keeps (in front of ``near`` and with
     a 3-sigma box overlapping the image) in at least one of the views ``w2cs``.
 
-    Bitwise the culling of the native, reference and dense renderers (the same operations in
-    the same order), so a Gaussian outside this mask adds nothing to any of these renders
-    and gets an exact zero gradient from them."""
-    keep = torch.zeros(means.shape[0], dtype=torch.bool, device=means.device)
-    for w2c in w2cs:
-        keep |= project_gaussians(means, radii, camera, w2c.to(means.dtype), near).visible
-    return keep
+    Bitwise the culling of the native, reference and dense renderers (the same element-wise
+    operations in the same order as :func:`project_gaussians`, evaluated for all V views at
+    once on [V, N] tensors), so a Gaussian outside this mask adds nothing to any of these
+    renders and gets an exact zero gradient from them."""
+    n = means.shape[0]
+    if not w2cs or n == 0:
+        return torch.zeros(n, dtype=torch.bool, device=means.device)
+    w = torch.stack([t.to(device=means.device, dtype=means.dtype) for t in w2cs])  # [V, 4, 4]
+    m0, m1, m2 = (means[:, k].contiguous() for k in range(3))
+
+    def row(k: int) -> Tensor:  # [V, N]: camera_points' ((R0 m0 + R1 m1) + R2 m2) + t
+        c = w[:, k, :, None]
+        r = c[:, 0] * m0
+        r += c[:, 1] * m1
+        r += c[:, 2] * m2
+        r += c[:, 3]
+        return r
+
+    # project_gaussians' expressions, in place where a temporary is not needed again
+    z = row(2)
+    visible = z >= near
+    z_safe = torch.where(visible, z, 1.0)
+    ext = (2.0 * POWER_MAX) ** 0.5  # 3 sigma
+    u = row(0).mul_(camera.fx).div_(z_safe).add_(camera.cx)  # fx x / z + cx
+    su = ((camera.fx * radii) / z_safe).mul_(ext)  # ext * (fx r / z)
+    visible &= (u + su) >= -0.5
+    visible &= u.sub_(su) <= camera.width - 0.5
+    v = row(1).mul_(camera.fy).div_(z_safe).add_(camera.cy)
+    sv = ((camera.fy * radii) / z_safe).mul_(ext)
+    visible &= (v + sv) >= -0.5
+    visible &= v.sub_(sv) <= camera.height - 0.5
+    return visible.any(0) & (radii > 0)
