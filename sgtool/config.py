@@ -262,6 +262,7 @@ class BAConfig:
     geo_weight: float = 1.0  # x the mean Huber point-to-plane loss in the render stage's objective
     geo_iterations: int = 6  # Gauss-Newton steps of the geometric stage (poses; 0 = none)
     geo_max_pairs: int = 48  # directed pairs of the geometric stage and the guard (0 = all)
+    geo_partners: int = 0  # > 0: only each view's k most co-visible partners pair up (0 = any)
     geo_samples: int = 1200  # pixels per view on a regular grid (as many again held out)
     geo_huber_m: float = 0.01  # Huber threshold of the point-to-plane residual, metres
     geo_edge_rel: float = 0.05  # depth's second difference above this share of it = an edge
@@ -272,9 +273,16 @@ class BAConfig:
     guard: bool = True  # accept a pose change only if the held-out consistency improves
     guard_inlier_m: float = 0.01  # held-out |point-to-plane residual| below = inlier
     guard_min_gain: float = 0.01  # needed relative drop of the held-out truncated residual
-    guard_map: bool = True  # and the map rendered at the new poses must explain the moved
+    guard_photo: bool = True  # and the observed colours of the held-out matches (colour is in
+    # no objective of the geometric stage; no render) must agree as well as before
+    guard_photo_rel: float = 0.01  # allowed relative rise of that colour L1
+    guard_map: bool = False  # and the map rendered at the new poses must explain the moved
     # views as well as at the old ones (depth inlier share, colour L1)
     guard_rgb_rel: float = 0.01  # allowed relative rise of that colour L1
+    guard_map_views: int = 4  # the map check renders the views that moved most (0 = all)
+    move_map: bool = True  # an accepted poses-only result moves the Gaussians with the
+    # correction of the frame they were born at (as a loop correction does), so the frames
+    # tracked after the call see a map that agrees with the corrected keyframes
 
 
 @dataclass
@@ -580,11 +588,14 @@ def validate(cfg: SlamConfig) -> None:
         ),
         (cfg.ba.geo_iterations >= 0, "ba.geo_iterations must be >= 0"),
         (cfg.ba.geo_max_pairs >= 0, "ba.geo_max_pairs must be >= 0 (0 = all)"),
+        (cfg.ba.geo_partners >= 0, "ba.geo_partners must be >= 0 (0 = any pair)"),
         (cfg.ba.geo_samples >= 1, "ba.geo_samples must be >= 1"),
         (cfg.ba.geo_huber_m > 0, "ba.geo_huber_m must be > 0 (metres)"),
         (0 < cfg.ba.geo_normal_deg < 90, "ba.geo_normal_deg must be in (0, 90) degrees"),
         (cfg.ba.guard_inlier_m > 0, "ba.guard_inlier_m must be > 0 (metres)"),
         (0 <= cfg.ba.guard_min_gain < 1, "ba.guard_min_gain must be in [0, 1)"),
+        (cfg.ba.guard_photo_rel >= 0, "ba.guard_photo_rel must be >= 0"),
+        (cfg.ba.guard_map_views >= 0, "ba.guard_map_views must be >= 0 (0 = all)"),
         (
             not bad_terms,
             f"ba.terms has unknown entries {bad_terms}; use any of {', '.join(terms)}",

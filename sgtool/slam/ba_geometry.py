@@ -36,6 +36,7 @@ __all__ = [
     "depth_view",
     "gauss_newton",
     "huber_loss",
+    "photometric",
     "residuals",
 ]
 
@@ -65,6 +66,9 @@ class DepthView:
     fit_normals: Tensor  # [N, 3]
     held: Tensor  # [N', 3] vertices of the held-out pixels (the grid shifted by half a step)
     held_normals: Tensor  # [N', 3]
+    rgb: Tensor | None = None  # [H, W, 3] observed colour in [0, 1] (the photometric check)
+    held_rgb: Tensor | None = None  # [N', 3] colour of the held-out pixels
+    planes: Tensor | None = None  # [H, W, 6] what residuals() samples (see _planes); cached
 
 
 def depth_view(
@@ -73,12 +77,14 @@ def depth_view(
     samples: int,
     edge_rel: float = 0.05,
     agree_deg: float = 3.0,
+    rgb: Tensor | None = None,
 ) -> DepthView:
     """:class:`DepthView` of an observed ``depth`` [H, W] (metres, 0 = invalid).
 
     Normals and their validity: :func:`_normals` (no depth edge or crease nearby). Fit pixels
     lie on a grid of step ``s = round(sqrt(H W / samples))``, held-out pixels on the same grid
-    shifted by ``s // 2`` in both directions (disjoint for s >= 2).
+    shifted by ``s // 2`` in both directions (disjoint for s >= 2). With ``rgb`` [H, W, 3]
+    the view also carries its observed colour, for :func:`photometric`.
     """
     d = depth.detach().to(torch.float64)
     K = K.to(torch.float64)  # noqa: N806
@@ -94,9 +100,14 @@ def depth_view(
         held_mask[:] = False
     fit_mask &= valid
     held_mask &= valid
+    colour = held_colour = None
+    if rgb is not None:
+        colour = rgb.detach().cpu().to(torch.float32)
+        held_colour = colour[held_mask]
     return DepthView(
-        v, normals, valid, v[fit_mask], normals[fit_mask], v[held_mask], normals[held_mask]
-    )
+        v, normals, valid, v[fit_mask], normals[fit_mask], v[held_mask], normals[held_mask],
+        colour, held_colour,
+    )  # fmt: skip
 
 
 def _shift(x: Tensor, du: int, dv: int) -> Tensor:
@@ -164,6 +175,8 @@ class Residuals:
     i: Tensor  # [N] int64 source view of each residual
     j: Tensor  # [N] int64 target view
     landed: Tensor  # [P] per pair: source pixels that landed on valid target depth
+    uv: Tensor | None = None  # [N, 2] target pixel coordinates
+    point: Tensor | None = None  # [N] int64 index of the source point in its view's set
 
 
 def _sample(image: Tensor, uv: Tensor, h: int, w: int) -> Tensor:
@@ -176,12 +189,13 @@ def _sample(image: Tensor, uv: Tensor, h: int, w: int) -> Tensor:
 
 
 def _planes(view: DepthView, dtype) -> Tensor:
-    """[H, W, 6] per pixel: unit normal, plane offset n . V, depth, validity (0 / 1)."""
-    offset = (view.vertices * view.normals).sum(-1, keepdim=True)
-    return torch.cat(
-        [view.normals, offset, view.vertices[..., 2:], view.valid[..., None].to(offset.dtype)],
-        -1,
-    ).to(dtype)
+    """[H, W, 6] per pixel: unit normal, plane offset n . V, depth, validity (0 / 1); computed
+    once per view (every Gauss-Newton step samples it)."""
+    if view.planes is None:
+        offset = (view.vertices * view.normals).sum(-1, keepdim=True)
+        valid = view.valid[..., None].to(offset.dtype)
+        view.planes = torch.cat([view.normals, offset, view.vertices[..., 2:], valid], -1)
+    return view.planes.to(dtype)
 
 
 def residuals(
@@ -198,14 +212,16 @@ def residuals(
     w2c = [c2w_to_w2c(c) for c in c2w]
     h, w = views[0].valid.shape
     cos_min = math.cos(math.radians(settings.max_normal_deg))
-    out: dict[str, list[Tensor]] = {k: [] for k in ("r", "src", "dst", "n", "i", "j")}
+    out: dict[str, list[Tensor]] = {
+        k: [] for k in ("r", "src", "dst", "n", "i", "j", "uv", "point")
+    }
     landed = torch.zeros(len(pairs), dtype=torch.int64)
     source_of = torch.tensor([i for i, _ in pairs], dtype=torch.int64)
     by_target: dict[int, list[int]] = {}
     for p, (_, j) in enumerate(pairs):
         by_target.setdefault(j, []).append(p)
     for j, ps in by_target.items():
-        xs, srcs, nsrc, owner = [], [], [], []
+        xs, srcs, nsrc, owner, index = [], [], [], [], []
         for p in ps:
             i = pairs[p][0]
             pts = views[i].held if held_out else views[i].fit
@@ -216,13 +232,15 @@ def residuals(
             srcs.append(src)
             nsrc.append(nrm.to(dtype) @ t[:3, :3].T)
             owner.append(torch.full((len(pts),), p, dtype=torch.int64))
+            index.append(torch.arange(len(pts)))
         x, src, n_src, own = torch.cat(xs), torch.cat(srcs), torch.cat(nsrc), torch.cat(owner)
+        idx = torch.cat(index)
         z = x[:, 2]
         zs = torch.where(z > settings.near, z, torch.ones_like(z))
         u = camera.fx * x[:, 0] / zs + camera.cx
         v = camera.fy * x[:, 1] / zs + camera.cy
         inside = (z > settings.near) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-        x, src, n_src, own = x[inside], src[inside], n_src[inside], own[inside]
+        x, src, n_src, own, idx = x[inside], src[inside], n_src[inside], own[inside], idx[inside]
         uv = torch.stack([u[inside], v[inside]], dim=-1)
         # the tangent planes (n, n . q) are interpolated, not the vertices: on a plane all four
         # taps agree and the residual is exact wherever the point lands in the cell (bilinear
@@ -245,13 +263,18 @@ def residuals(
         out["n"].append(n[ok])
         out["i"].append(source_of[own[ok]])
         out["j"].append(torch.full((int(ok.sum()),), j, dtype=torch.int64))
+        out["uv"].append(uv[ok].detach())
+        out["point"].append(idx[ok])
     if not by_target:
         e = torch.zeros(0, dtype=dtype)
         e3 = torch.zeros(0, 3, dtype=dtype)
         ei = torch.zeros(0, dtype=torch.int64)
-        return Residuals(e, e3, e3, e3, ei, ei, landed)
+        return Residuals(e, e3, e3, e3, ei, ei, landed, torch.zeros(0, 2, dtype=dtype), ei)
     cat = {k: torch.cat(v) for k, v in out.items()}
-    return Residuals(cat["r"], cat["src"], cat["dst"], cat["n"], cat["i"], cat["j"], landed)
+    return Residuals(
+        cat["r"], cat["src"], cat["dst"], cat["n"], cat["i"], cat["j"], landed, cat["uv"],
+        cat["point"],
+    )  # fmt: skip
 
 
 def huber_loss(r: Tensor, delta: float) -> Tensor:
@@ -359,7 +382,8 @@ def consistency(
     Returns ``{"inlier_share", "residual_mm", "landed"}``: of the held-out pixels that land
     on valid target depth, the share whose point-to-plane residual passes the gates and is
     below ``inlier_m``; the mean of min(|r|, ``inlier_m``) over the landed pixels, a pixel that
-    fails the gates counting ``inlier_m`` (millimetres); and how many landed.
+    fails the gates counting ``inlier_m`` (millimetres); and how many landed. Views built
+    with ``rgb`` add :func:`photometric`'s ``rgb_l1`` and ``matched`` (same residuals).
     """
     poses = [c.detach().to(torch.float64) for c in c2w]
     res = residuals(views, poses, pairs, camera, settings, held_out=True)
@@ -367,8 +391,49 @@ def consistency(
     a = res.r.abs()
     inliers = int((a < inlier_m).sum())
     trunc = float(a.clamp_max(inlier_m).sum()) + inlier_m * (landed - a.numel())
-    return {
+    out = {
         "inlier_share": inliers / landed if landed else math.nan,
         "residual_mm": 1000.0 * trunc / landed if landed else math.nan,
         "landed": float(landed),
     }
+    if all(v.rgb is not None for v in views):
+        out.update(_colour_agreement(views, res))
+    return out
+
+
+@torch.no_grad()
+def photometric(
+    views: list[DepthView],
+    c2w: list[Tensor],
+    pairs: list[tuple[int, int]],
+    camera: Camera,
+    settings: GeoSettings,
+) -> dict[str, float]:
+    """Colour agreement of the *held-out* pixels through the poses: independent of the
+    geometric objective (which never reads colour) and of the map (no render).
+
+    Every held-out pixel of view i that matches in view j (the gates of :func:`residuals`)
+    is compared with j's observed colour there (bilinear): ``{"rgb_l1", "matched"}``, the mean
+    absolute colour difference over channels and matches, and how many matched. Needs views
+    built with ``rgb`` (NaN otherwise).
+    """
+    if any(v.rgb is None for v in views):
+        return {"rgb_l1": math.nan, "matched": 0.0}
+    poses = [c.detach().to(torch.float64) for c in c2w]
+    return _colour_agreement(views, residuals(views, poses, pairs, camera, settings, True))
+
+
+def _colour_agreement(views: list[DepthView], res: Residuals) -> dict[str, float]:
+    """``{"rgb_l1", "matched"}`` of held-out residuals ``res`` (see :func:`photometric`)."""
+    if res.r.numel() == 0:
+        return {"rgb_l1": math.nan, "matched": 0.0}
+    h, w = views[0].valid.shape
+    sizes = torch.tensor([len(v.held_rgb) for v in views])
+    offset = torch.cumsum(sizes, 0) - sizes
+    own = torch.cat([v.held_rgb for v in views])[offset[res.i] + res.point]  # [N, 3]
+    total = 0.0
+    for j in sorted(set(res.j.tolist())):
+        sel = res.j == j
+        seen = _sample(views[j].rgb, res.uv[sel].to(torch.float32), h, w)  # [n, 3]
+        total += float((seen - own[sel]).abs().mean(-1).sum())
+    return {"rgb_l1": total / res.r.numel(), "matched": float(res.r.numel())}

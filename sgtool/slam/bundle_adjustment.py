@@ -169,13 +169,27 @@ def _inside(pts: Tensor, w2c: Tensor, camera: Camera) -> Tensor:
     return inside & (v >= 0) & (v <= camera.height - 1)
 
 
-def select_pairs(overlap: Tensor, min_overlap: float, max_pairs: int) -> list[tuple[int, int]]:
+def select_pairs(
+    overlap: Tensor, min_overlap: float, max_pairs: int, per_view: int = 0
+) -> list[tuple[int, int]]:
     """Directed pairs (i, j), i != j, with overlap >= ``min_overlap``, most co-visible first,
-    at most ``max_pairs`` (0 = no limit). A pair is kept only if both directions qualify."""
+    at most ``max_pairs`` (0 = no limit). A pair is kept only if both directions qualify.
+
+    With ``per_view`` = k > 0 only the pairs of each view with its k most co-visible partners
+    are candidates (both directions), so that every view of a long window keeps links to the
+    views that see it best instead of the cap going to the neighbours of one stretch.
+    """
     m = overlap.shape[0]
     sym = torch.minimum(overlap, overlap.T)
     cands = [(float(sym[i, j]), i, j) for i in range(m) for j in range(m) if i != j]
     cands = [c for c in cands if c[0] >= min_overlap]
+    if per_view > 0:
+        keep: set[tuple[int, int]] = set()
+        for k in range(m):
+            mine = sorted((c for c in cands if c[1] == k), key=lambda c: (-c[0], c[2]))
+            for _, i, j in mine[:per_view]:
+                keep |= {(i, j), (j, i)}
+        cands = [c for c in cands if (c[1], c[2]) in keep]
     cands.sort(key=lambda c: (-c[0], c[1], c[2]))
     if max_pairs > 0:
         cands = cands[:max_pairs]
@@ -259,7 +273,14 @@ def bundle_adjust(
     )
     K = torch.as_tensor(camera.K, dtype=torch.float64)  # noqa: N806
     views = [
-        depth_view(kf.depth.cpu(), K, ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg)
+        depth_view(
+            kf.depth.cpu(),
+            K,
+            ba.geo_samples,
+            ba.geo_edge_rel,
+            ba.geo_normal_deg,
+            kf.rgb.cpu() if ba.guard_photo else None,
+        )  # fmt: skip
         for kf in window
     ]
     start = [kf.c2w.detach().cpu().to(torch.float64) for kf in window]
@@ -279,10 +300,13 @@ def bundle_adjust(
         before = consistency(views, start, all_pairs, camera, settings, ba.guard_inlier_m)
         after = consistency(views, poses, all_pairs, camera, settings, ba.guard_inlier_m)
         ok, why = _guard_verdict(before, after, ba.guard_min_gain)
+        if ok and ba.guard_photo:  # consistency() measured it on the same matches
+            ok, why = _photo_verdict(before, after, ba.guard_photo_rel, why)
         if ok and ba.guard_map:
             params = new_map if new_map is not None else gmap.params
-            before.update(_map_agreement(gmap.params, window, start, moved, camera, renderer, ba))
-            after.update(_map_agreement(params, window, poses, moved, camera, renderer, ba))
+            seen = _most_moved(start, poses, moved, ba.guard_map_views)
+            before.update(_map_agreement(gmap.params, window, start, seen, camera, renderer, ba))
+            after.update(_map_agreement(params, window, poses, seen, camera, renderer, ba))
             ok, why = _map_verdict(before, after, ba.guard_rgb_rel, why)
         stats["guard_before"], stats["guard_after"] = before, after
         stats["reason"] = why
@@ -299,6 +323,7 @@ def bundle_adjust(
             "map only (no pose moved; guard not applicable)" if not moved else "guard off"
         )
     _write_back(window, start, poses, moved, new_map, gmap, stats)
+    stats["poses_moved"], stats["map_changed"] = bool(moved), new_map is not None
     log.info(
         "bundle adjustment: %d views, %d pairs, max pose change %.3f cm (%s)",
         len(window), len(all_pairs), stats["max_pose_change_cm"], stats["reason"],
@@ -320,6 +345,28 @@ def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, st
     if after["inlier_share"] < before["inlier_share"]:
         return False, f"guard: {text} (fewer inliers)"
     return True, f"accepted: {text}"
+
+
+def _most_moved(start: list[Tensor], poses: list[Tensor], moved: list[int], n: int) -> list[int]:
+    """The ``n`` views of ``moved`` whose camera centre moved most (all when ``n`` = 0), in
+    window order: the map check renders each twice, so a long window is checked where it
+    changed most."""
+    if n <= 0 or len(moved) <= n:
+        return list(moved)
+    shift = {k: float((poses[k][:3, 3] - start[k][:3, 3]).norm()) for k in moved}
+    return sorted(sorted(moved, key=lambda k: (-shift[k], k))[:n])
+
+
+def _photo_verdict(before: dict, after: dict, rel: float, why: str) -> tuple[bool, str]:
+    """(accept?, why): the observed colours of the held-out matches must agree at least as
+    well as before (mean L1 not higher by more than the fraction ``rel``)."""
+    b, a = before.get("rgb_l1", math.nan), after.get("rgb_l1", math.nan)
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return True, f"{why}; no colour match"
+    text = f"held-out colour L1 {b:.5f} -> {a:.5f}"
+    if not a <= (1.0 + rel) * b:
+        return False, f"guard: {text} (needs <= +{100 * rel:g} %; the colours disagree more)"
+    return True, f"{why}; {text}"
 
 
 @torch.no_grad()
@@ -416,6 +463,8 @@ def _new_stats(window: list[KeyframeLike]) -> dict[str, Any]:
         "max_pose_change_cm": 0.0,
         "max_pose_change_deg": 0.0,
         "reverted": False,
+        "poses_moved": False,
+        "map_changed": False,
         "reason": "",
         "skipped": "",
     }
@@ -440,7 +489,7 @@ def _pairs_or_skip(
     if len(gmap) == 0:
         return [], [], "the map is empty"
     overlap = covisibility(window, camera, ba.overlap_samples, device)
-    geo = select_pairs(overlap, ba.min_overlap, ba.geo_max_pairs)
+    geo = select_pairs(overlap, ba.min_overlap, ba.geo_max_pairs, ba.geo_partners)
     if not geo:
         return [], [], f"no keyframe pair in the window overlaps by >= {ba.min_overlap}"
     return select_pairs(overlap, ba.min_overlap, ba.max_pairs), geo, ""

@@ -544,7 +544,14 @@ class SlamPipeline:
             self.gmap.params[k] = v.detach()
         new = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         self.ba_frames = []
+        before = self.poses
         self.poses = propagate_corrections(self.poses, old, new)
+        if self.cfg.ba.move_map and stats.get("poses_moved") and not stats.get("map_changed"):
+            from sgtool.slam.loop.correction import frame_corrections, move_gaussians
+
+            stats["gaussians_moved"] = move_gaussians(
+                self.gmap, frame_corrections(before, self.poses)
+            )
         return _ba_outcome(stats)
 
     def run(

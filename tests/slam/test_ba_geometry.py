@@ -177,3 +177,73 @@ def test_guard_reverts_a_ba_that_worsens_held_out_consistency():
     assert stats["guard_after"]["residual_mm"] > stats["guard_before"]["residual_mm"]
     for v, p in zip(views, poses, strict=True):
         assert torch.equal(v.c2w, p)
+
+
+# the guard's photometric check: observed colours through the observed depth ----------------
+def _textured(c2w: Tensor, depth: Tensor) -> Tensor:
+    """[H, W, 3] colour of the room seen from ``c2w`` with ``depth``: a smooth function of the
+    world point (periods of 0.2-0.4 m, several pixels at 80x60), so a pose shift shows."""
+    pts = backproject(depth.double(), K) @ c2w[:3, :3].T + c2w[:3, 3]
+    x, y, z = pts.unbind(-1)
+    rgb = torch.stack(
+        [
+            0.5 + 0.4 * torch.sin(2 * math.pi * (x + 0.5 * z) / 0.3),
+            0.5 + 0.4 * torch.sin(2 * math.pi * (y - 0.3 * x) / 0.25),
+            0.5 + 0.4 * torch.cos(2 * math.pi * (z + y) / 0.4),
+        ],
+        -1,
+    )
+    return torch.where(depth[..., None] > 0, rgb, torch.zeros_like(rgb)).float()
+
+
+def _textured_views(depth_offset=None) -> list[_View]:
+    """The room's views with colour; with ``depth_offset`` [4, 4], view 1's depth map is
+    ray-cast from ``GT[1] @ depth_offset`` (a depth camera off the colour camera: the
+    colour/depth misregistration or time offset of real RGB-D sensors)."""
+    views = []
+    for k, c in enumerate(GT):
+        depth = _raycast(c)
+        rgb = _textured(c, depth)
+        if k == 1 and depth_offset is not None:
+            depth = _raycast(c @ depth_offset)
+        views.append(_View(5 * k, c.float().clone(), rgb, depth))
+    return views
+
+
+def test_guard_accepts_a_ba_that_improves_geometry_and_colour():
+    views = _textured_views()
+    views[1].c2w = (GT[1] @ _pose([0.0, 0.015, 0.0], [0.012, 0.008, -0.01])).float()
+    before = _error_mm(views[1].c2w, GT[1])
+    stats, _ = _ba(views, terms=["geo"], optimise="poses", geo_samples=600)
+    assert not stats["reverted"], stats
+    assert "held-out colour L1" in stats["reason"], stats["reason"]
+    g0, g1 = stats["guard_before"], stats["guard_after"]
+    assert g1["rgb_l1"] < 0.5 * g0["rgb_l1"], (g0, g1)  # the colours agree better
+    assert g1["residual_mm"] < 0.1 * g0["residual_mm"]
+    assert before > 15 and _error_mm(views[1].c2w, GT[1]) < 0.2
+
+
+def test_guard_reverts_a_ba_that_fits_the_depth_camera_off_the_colour_camera():
+    # view 1's depth comes from a camera 2 cm beside its colour camera; its pose (and the
+    # map, the colour and the ground truth) are the colour camera's. The geometric stage
+    # moves view 1 onto the depth camera: the depth maps agree better (held-out residual
+    # down), the observed colours less: the photometric check reverts the call
+    offset = _pose([0.0, 0.0, 0.0], [0.02, 0.0, 0.0])
+    poses = [v.c2w.clone() for v in _textured_views(offset)]
+
+    def run(photo: bool):
+        views = _textured_views(offset)
+        return _ba(views, terms=["geo"], optimise="poses", geo_samples=600,
+                   guard_photo=photo), views  # fmt: skip
+
+    (stats, _), views = run(photo=False)
+    assert not stats["reverted"], stats
+    assert stats["guard_after"]["residual_mm"] < stats["guard_before"]["residual_mm"]
+    moved = _error_mm(views[1].c2w, GT[1])
+    assert moved > 10, moved  # towards the depth camera, 20 mm away
+    (stats, _), views = run(photo=True)
+    assert stats["reverted"], stats
+    assert stats["reason"].startswith("guard: held-out colour L1"), stats["reason"]
+    assert stats["guard_after"]["rgb_l1"] > stats["guard_before"]["rgb_l1"]
+    for v, p in zip(views, poses, strict=True):
+        assert torch.equal(v.c2w, p)  # reverted: bit for bit the poses before the call

@@ -141,6 +141,24 @@ def test_covisibility_and_pairs():
     assert select_pairs(ov, 1.01, 0) == []
 
 
+def test_pairs_per_view_keep_every_view_linked():
+    # a chain of 6 views, each seeing its neighbours best (overlap 0.9 - 0.15 |i - j|):
+    # a plain cap of 6 pairs goes to the most co-visible ones only, per_view = 1 links
+    # every view to its best partner (both directions) before the cap
+    m = 6
+    idx = torch.arange(m, dtype=torch.float32)
+    ov = (0.9 - 0.15 * (idx[:, None] - idx[None, :]).abs()).clamp_min(0.0)
+    ov.fill_diagonal_(1.0)
+    ov[0, 1] = ov[1, 0] = 0.95  # views 0 and 1 see each other best
+    capped = select_pairs(ov, 0.2, 6)
+    assert len(capped) == 6 and {(0, 1), (1, 0)} <= set(capped)
+    linked = select_pairs(ov, 0.2, 0, per_view=1)
+    assert all(any(k in p for p in linked) for k in range(m))  # every view has a partner
+    assert all(abs(i - j) == 1 for i, j in linked)  # its best partner: a neighbour
+    assert all((j, i) in linked for i, j in linked)  # both directions
+    assert len(select_pairs(ov, 0.2, 0, per_view=2)) > len(linked)
+
+
 def test_window_selection_prefers_covisible_keyframes():
     gmap = _scene()
     kfs = _keyframes(gmap)
