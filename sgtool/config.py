@@ -280,6 +280,8 @@ class BAConfig:
     # views as well as at the old ones (depth inlier share, colour L1)
     guard_rgb_rel: float = 0.01  # allowed relative rise of that colour L1
     guard_map_views: int = 4  # the map check renders the views that moved most (0 = all)
+    after_loop: bool = True  # with loop closure: one call over the keyframes a loop
+    # correction moved, after the pose graph (ba.window of them, the most moved)
     move_map: bool = True  # an accepted poses-only result moves the Gaussians with the
     # correction of the frame they were born at (as a loop correction does), so the frames
     # tracked after the call see a map that agrees with the corrected keyframes

@@ -306,11 +306,17 @@ class SlamPipeline:
                     self.keyframes.append(self._keyframe_of(frame, pose))
                 st.keyframe = True
         self.gmap.anchor_new(i)  # this frame's new Gaussians (before a loop moves them)
-        if self.loop is not None and st.keyframe:
-            self.loop.on_keyframe(self, frame)
-        if self.loop is not None and i == len(self) - 1:
-            self.loop.finish(self)
         bc = self.cfg.ba
+        if self.loop is not None and (st.keyframe or i == len(self) - 1):
+            done = self.loop.corrections
+            before = [kf.c2w.clone() for kf in self.keyframes]
+            if st.keyframe:
+                self.loop.on_keyframe(self, frame)
+            if i == len(self) - 1:
+                self.loop.finish(self)
+            if bc.enabled and bc.after_loop and self.loop.corrections > done:
+                with self.timer("ba"):  # BA over the keyframes the loop correction moved
+                    st.ba = "after loop: " + self._bundle_adjust(moved_since=before)
         if (
             bc.enabled and bc.recent_frames > 0 and not bad and not st.keyframe
             and not st.held_out and not st.track_failed
@@ -320,7 +326,7 @@ class SlamPipeline:
         due = i % bc.every == 0 or (bc.final and i == len(self) - 1)
         if bc.enabled and i > 0 and due and len(self.keyframes) > 1:
             with self.timer("ba"):
-                st.ba = self._bundle_adjust()
+                st.ba = "; ".join(filter(None, [st.ba, self._bundle_adjust()]))
         st.num_gaussians = len(self.gmap)
         self.next_frame = i + 1
         st.seconds = time.perf_counter() - t0
@@ -511,7 +517,7 @@ class SlamPipeline:
                 removed = self.prune.step_post_mapping(self.gmap, self.scene_radius)
         return added, removed
 
-    def _bundle_adjust(self) -> str:
+    def _bundle_adjust(self, moved_since: list[torch.Tensor] | None = None) -> str:
         """Call ``bundle_adjust`` (with ``ba``, ``mapping`` and the renderer) and keep the
         trajectory consistent.
 
@@ -523,27 +529,41 @@ class SlamPipeline:
         of jumping at each keyframe. Frames after the last anchor move with its correction,
         so the next constant-velocity guess uses the corrected motion. Returns the call's
         outcome for frames.jsonl (``FrameStats.ba``: accepted / reverted / skipped and why).
+
+        With ``moved_since`` (the keyframes' c2w before a loop correction) the window is the
+        keyframes the correction moved (at most ``ba.window``, the most moved), after the
+        newest keyframe before them that it left in place (the gauge), if any.
         """
         try:
             from sgtool.slam.bundle_adjustment import bundle_adjust
         except ImportError as exc:
             log.warning("bundle adjustment is enabled but unavailable (%s); skipped", exc)
             return f"skipped: unavailable ({exc})"
-        frames = spread(self.ba_frames, self.cfg.ba.recent_frames)
+        frames, window, given = [], self.keyframes, {}
+        if moved_since is None:
+            frames = spread(self.ba_frames, self.cfg.ba.recent_frames)
+        else:  # exactly these keyframes (no co-visible selection)
+            window, given = (
+                _loop_window(self.keyframes, moved_since, self.cfg.ba.window),
+                {"select": False},
+            )
+            if len(window) < 2:
+                return "skipped: the loop correction moved no keyframe"
         for f in frames:  # their pose is the trajectory's (BA calls may have moved it)
             f.set_c2w(torch.from_numpy(self.poses[f.frame_index]))
         anchors = self.keyframes + frames
         old = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
         t0 = time.perf_counter()
         stats = bundle_adjust(
-            self.gmap, self.keyframes, self.camera, self.cfg.ba, self.cfg.mapping, self.renderer,
-            classifier=self.classifier, frames=frames or None,
+            self.gmap, window, self.camera, self.cfg.ba, self.cfg.mapping, self.renderer,
+            classifier=self.classifier, frames=frames or None, **given,
         )  # fmt: skip
         self.ba_seconds += time.perf_counter() - t0
         for k, v in self.gmap.params.items():
             self.gmap.params[k] = v.detach()
         new = {kf.frame_index: kf.c2w.detach().double().cpu().numpy() for kf in anchors}
-        self.ba_frames = []
+        if moved_since is None:
+            self.ba_frames = []
         before = self.poses
         self.poses = propagate_corrections(self.poses, old, new)
         if self.cfg.ba.move_map and stats.get("poses_moved") and not stats.get("map_changed"):
@@ -722,6 +742,22 @@ def _state_attribute(name: str) -> property:
 
 for _f in fields(SlamState):  # pipe.poses, pipe.gmap, ... read and write pipe.state
     setattr(SlamPipeline, _f.name, _state_attribute(_f.name))
+
+
+def _loop_window(keyframes: list, before: list[torch.Tensor], size: int) -> list:
+    """BA window after a loop correction: the keyframes whose c2w differs from ``before``
+    (the ``size`` - 1 most moved, oldest first), after the newest unmoved keyframe older than
+    all of them (the gauge; none when the correction moved the first keyframe)."""
+    shift = {
+        k: float((kf.c2w[:3, 3] - b[:3, 3]).norm())
+        for k, (kf, b) in enumerate(zip(keyframes, before, strict=False))
+        if not torch.equal(kf.c2w, b)
+    }
+    if not shift:
+        return []
+    picked = sorted(sorted(shift, key=lambda k: (-shift[k], k))[: max(size - 1, 1)])
+    gauge = [k for k in range(picked[0]) if k not in shift][-1:]
+    return [keyframes[k] for k in gauge + picked]
 
 
 def _ba_outcome(stats: dict[str, Any]) -> str:

@@ -307,3 +307,19 @@ def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
     # the paper's render-stage BA (the geometric term finds no normals on 1 cm noise at 64x48)
     with_ba = ate_cm(["ba.enabled=true", "ba.every=8", "ba.terms=sem,rgb,depth", "ba.guard=false"])
     assert with_ba < 0.85 * without, (without, with_ba)  # measured 2.06 -> 1.58 cm
+
+
+def test_window_after_a_loop_correction_is_the_moved_keyframes_after_a_gauge():
+    from sgtool.slam.pipeline import _loop_window
+
+    kfs = [_Keyframe(5 * k, torch.eye(4), None, None, None, None) for k in range(6)]
+    before = [kf.c2w.clone() for kf in kfs]
+    assert _loop_window(kfs, before, 8) == []  # nothing moved
+    for k, dx in ((3, 0.01), (4, 0.03), (5, 0.02)):
+        kfs[k].c2w = kfs[k].c2w.clone()
+        kfs[k].c2w[0, 3] = dx
+    assert _loop_window(kfs, before, 8) == kfs[2:]  # gauge: keyframe 2, the newest unmoved
+    assert _loop_window(kfs, before, 3) == [kfs[2], kfs[4], kfs[5]]  # the two most moved
+    kfs[0].c2w = kfs[0].c2w.clone()
+    kfs[0].c2w[1, 3] = 0.05  # the first keyframe moved too: no unmoved gauge before them
+    assert _loop_window(kfs, before, 3) == [kfs[0], kfs[4]]
