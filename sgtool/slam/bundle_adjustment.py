@@ -75,6 +75,9 @@ log = logging.getLogger(__name__)
 
 TERMS = typing.get_args(BATerm)  # ba.terms (checked by config.validate)
 RENDER_TERMS = ("sem", "rgb", "depth")  # the paper's warp terms (need renders)
+# the held-out inlier share may fall by this much (a handful of the ~50k held-out pixels of a
+# long window: seed 2's second call lost 0.9999 -> 0.9999 while its residual fell 2.8x)
+INLIER_SLACK = 1e-3
 
 
 class KeyframeLike(Protocol):
@@ -333,7 +336,7 @@ def bundle_adjust(
 
 def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, str]:
     """(accept?, why): the held-out truncated residual must fall by ``min_gain`` (relative) and
-    the held-out inlier share must not fall."""
+    the held-out inlier share must not fall (by more than ``INLIER_SLACK``)."""
     text = (
         f"held-out residual {before['residual_mm']:.4f} -> {after['residual_mm']:.4f} mm, "
         f"inliers {before['inlier_share']:.4f} -> {after['inlier_share']:.4f}"
@@ -342,7 +345,7 @@ def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, st
         return False, "guard: no held-out pixel lands in a partner view"
     if not after["residual_mm"] < (1.0 - min_gain) * before["residual_mm"]:
         return False, f"guard: {text} (needs -{100 * min_gain:g} %)"
-    if after["inlier_share"] < before["inlier_share"]:
+    if after["inlier_share"] < before["inlier_share"] - INLIER_SLACK:
         return False, f"guard: {text} (fewer inliers)"
     return True, f"accepted: {text}"
 

@@ -207,6 +207,53 @@ def test_bundle_adjustment_hook_keeps_trajectory_consistent(monkeypatch, recent)
     assert len(calls) == 2 and calls[1] == ([0, 2, 4], [])
 
 
+@pytest.mark.parametrize("move_map", [True, False])
+def test_accepted_poses_only_ba_moves_the_gaussians_with_their_frames(monkeypatch, move_map):
+    """A fake poses-only BA moves keyframe 2 by 1 cm (x) and says so (``poses_moved``): with
+    ``ba.move_map`` the Gaussians born at frame 2 move by the same 1 cm, those born at frame 0
+    (whose keyframe stayed) do not move; without it nothing in the map changes."""
+    import types
+
+    def fake_bundle_adjust(gmap, keyframes, camera, ba, mapping, renderer, *, classifier,
+                           frames=None):  # fmt: skip
+        new = keyframes[-1].c2w.clone()
+        new[0, 3] += 0.01
+        keyframes[-1].set_c2w(new)
+        return {"seconds": 0.0, "poses_moved": True, "map_changed": False}
+
+    fake = types.ModuleType("sgtool.slam.bundle_adjustment")
+    fake.bundle_adjust = fake_bundle_adjust
+    monkeypatch.setitem(sys.modules, "sgtool.slam.bundle_adjustment", fake)
+    extra = ["ba.enabled=true", "ba.every=2", "keyframes.every=2", "ba.recent_frames=0",
+             "ba.final=false", f"ba.move_map={str(move_map).lower()}"]  # fmt: skip
+    p = _pipeline(n=5, extra=extra)
+    p.step(p.load_frame(0))
+    p.step(p.load_frame(1))
+    means = {}
+
+    def snapshot(pipe, frame_index):
+        # the box scene adds few Gaussians after frame 0: say every other one was born at 2
+        anchors = pipe.gmap.anchors.clone()
+        anchors[1::2] = 2
+        pipe.gmap.anchors = anchors
+        means[frame_index] = pipe.gmap.params["means"].detach().clone()
+
+    orig = p._bundle_adjust
+    monkeypatch.setattr(p, "_bundle_adjust", lambda **kw: (snapshot(p, 2), orig(**kw))[1])
+    p.step(p.load_frame(2))  # keyframe 2 (mapped), then BA moves it
+    anchors = p.gmap.anchors
+    after = p.gmap.params["means"]
+    born0, born2 = anchors == 0, anchors == 2
+    assert born0.any() and born2.any()
+    assert torch.equal(after[born0], means[2][born0])
+    shift = after[born2] - means[2][born2]
+    if move_map:
+        torch.testing.assert_close(shift, torch.tensor([0.01, 0.0, 0.0]).expand_as(shift),
+                                   atol=1e-5, rtol=0)  # fmt: skip
+    else:
+        assert torch.equal(after, means[2])
+
+
 def _yaw(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
     a = np.radians(deg)
     p = np.eye(4)
