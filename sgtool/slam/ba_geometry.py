@@ -37,6 +37,7 @@ __all__ = [
     "gauss_newton",
     "huber_loss",
     "photometric",
+    "planes",
     "residuals",
 ]
 
@@ -68,7 +69,7 @@ class DepthView:
     held_normals: Tensor  # [N', 3]
     rgb: Tensor | None = None  # [H, W, 3] observed colour in [0, 1] (the photometric check)
     held_rgb: Tensor | None = None  # [N', 3] colour of the held-out pixels
-    planes: Tensor | None = None  # [H, W, 6] what residuals() samples (see _planes); cached
+    planes: Tensor | None = None  # [H, W, 6] what residuals() samples (see planes()); cached
 
 
 def depth_view(
@@ -188,7 +189,7 @@ def _sample(image: Tensor, uv: Tensor, h: int, w: int) -> Tensor:
     return out[0, :, 0].T
 
 
-def _planes(view: DepthView, dtype) -> Tensor:
+def planes(view: DepthView, dtype=torch.float64) -> Tensor:
     """[H, W, 6] per pixel: unit normal, plane offset n . V, depth, validity (0 / 1); computed
     once per view (every Gauss-Newton step samples it)."""
     if view.planes is None:
@@ -245,7 +246,7 @@ def residuals(
         # the tangent planes (n, n . q) are interpolated, not the vertices: on a plane all four
         # taps agree and the residual is exact wherever the point lands in the cell (bilinear
         # vertices sag off a slanted plane: 0.8 mm at 80x60 in the unit test)
-        smp = _sample(_planes(views[j], dtype), uv, h, w)
+        smp = _sample(planes(views[j], dtype), uv, h, w)
         n, d, qz, ok = smp[:, :3], smp[:, 3], smp[:, 4], smp[:, 5] > 1.0 - 1e-6
         landed.index_add_(0, own[ok], torch.ones_like(own[ok]))
         norm = n.norm(dim=-1).clamp_min(1e-12)
@@ -304,6 +305,7 @@ def gauss_newton(
     settings: GeoSettings,
     iterations: int,
     fixed: int = 0,
+    final_loss: bool = True,
 ) -> tuple[list[Tensor], dict[str, float]]:
     """Refine the poses (all but ``fixed``, the gauge) on the fit pixels' residuals.
 
@@ -314,12 +316,16 @@ def gauss_newton(
 
     Returns:
         the new [4, 4] float64 poses and ``{"loss_before", "loss_after", "steps"}`` (mean
-        Huber loss of the fit residuals at the start and at the end, metres).
+        Huber loss of the fit residuals at the start and at the end, metres; with
+        ``final_loss=False`` "the end" is before the last step, which saves one association
+        of every pair and leaves the poses the same).
     """
     poses = [c.detach().to(torch.float64).clone() for c in c2w]
     m = len(poses)
     info = {"loss_before": math.nan, "loss_after": math.nan, "steps": 0}
     for it in range(iterations + 1):
+        if it == iterations and it > 0 and not final_loss:
+            break
         res = residuals(views, poses, pairs, camera, settings)
         loss = float(huber_loss(res.r, settings.huber_m)) if res.r.numel() else math.nan
         if it == 0:

@@ -65,6 +65,7 @@ from sgtool.slam.ba_geometry import (
     depth_view,
     gauss_newton,
     huber_loss,
+    planes,
     residuals,
 )
 from sgtool.slam.losses import cross_entropy_loss, l1_loss
@@ -275,22 +276,14 @@ def bundle_adjust(
         ba.occlusion_threshold_m, ba.geo_max_normal_deg, ba.geo_huber_m, renderer.near
     )
     K = torch.as_tensor(camera.K, dtype=torch.float64)  # noqa: N806
-    views = [
-        depth_view(
-            kf.depth.cpu(),
-            K,
-            ba.geo_samples,
-            ba.geo_edge_rel,
-            ba.geo_normal_deg,
-            kf.rgb.cpu() if ba.guard_photo else None,
-        )  # fmt: skip
-        for kf in window
-    ]
+    views = [_view_of(kf, K, ba) for kf in window]
     start = [kf.c2w.detach().cpu().to(torch.float64) for kf in window]
     poses = start
     moves_poses = ba.optimise in ("poses", "both")
     if "geo" in ba.terms and moves_poses and ba.geo_iterations > 0:
-        poses, info = gauss_newton(views, start, all_pairs, camera, settings, ba.geo_iterations)
+        poses, info = gauss_newton(
+            views, start, all_pairs, camera, settings, ba.geo_iterations, final_loss=False
+        )  # the guard measures the result on the held-out pixels anyway
         stats["geo_steps"] = info["steps"]
         stats["geo_loss_before"], stats["geo_loss_after"] = info["loss_before"], info["loss_after"]
     new_map = None
@@ -332,6 +325,24 @@ def bundle_adjust(
         len(window), len(all_pairs), stats["max_pose_change_cm"], stats["reason"],
     )  # fmt: skip
     return _finish(stats, t0)
+
+
+def _view_of(kf: KeyframeLike, K: Tensor, ba: BAConfig) -> DepthView:  # noqa: N803
+    """``kf``'s observed geometry (:func:`depth_view`), built once per keyframe and settings and
+    kept on it (a keyframe's depth never changes and it joins many windows; only the target
+    planes, the sample points and colour are kept, about 1 MB at 160x120)."""
+    key = (ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg, ba.guard_photo,
+           kf.depth.data_ptr(), tuple(K.flatten().tolist()))  # fmt: skip
+    cached = getattr(kf, "_ba_view", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    rgb = kf.rgb.cpu() if ba.guard_photo else None
+    view = depth_view(kf.depth.cpu(), K, ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg, rgb)
+    planes(view)
+    view.vertices = view.normals = torch.empty(0, dtype=torch.float64)  # in the planes now
+    with contextlib.suppress(AttributeError):  # a frozen / slotted stand-in: no cache
+        kf._ba_view = (key, view)  # type: ignore[attr-defined]
+    return view
 
 
 def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, str]:

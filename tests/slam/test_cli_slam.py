@@ -59,10 +59,11 @@ def test_ten_synthetic_frames_end_to_end(sgtool_cli, scene, tmp_path):
     assert m["psnr_db"] > 26.0
     assert m["miou"] > 85.0
     assert m["depth_l1_cm"] < 3.0
-    assert m["ba_seconds"] == 0.0
+    # the synthetic recipe runs bundle adjustment (its [ba] section): once, after frame 9
+    assert 0.0 < m["ba_seconds"] < m["seconds"]
     t = m["timing_s"]
     assert sum(t.values()) == pytest.approx(m["seconds"], rel=1e-9)
-    assert t["track_render"] > 0 and t["map_backward"] > 0 and t["ba"] == 0.0
+    assert t["track_render"] > 0 and t["map_backward"] > 0 and t["ba"] > 0.0
     rows = {line.split()[0]: line.split() for line in err.splitlines() if line.strip()}
     assert float(rows["map_backward"][1]) == pytest.approx(t["map_backward"], abs=0.006)
     assert float(rows["total"][1]) == pytest.approx(m["seconds"], abs=0.006)
