@@ -303,9 +303,13 @@ def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
         p.run(None)
         return ate(p.estimated_c2w(), np.stack(p.gt_poses))["rmse_cm"]
 
-    without = ate_cm([])
-    # the paper's render-stage BA (the geometric term finds no normals on 1 cm noise at 64x48)
-    with_ba = ate_cm(["ba.enabled=true", "ba.every=8", "ba.terms=sem,rgb,depth", "ba.guard=false"])
+    without = ate_cm(["ba.enabled=false"])  # the synthetic recipe turns (geometric) BA on
+    # the paper's render-stage BA (the geometric term finds no normals on 1 cm noise at 64x48),
+    # with the [ba] defaults the synthetic recipe changes put back
+    defaults = ["ba.optimise=both", "ba.recent_frames=4", "ba.geo_partners=0",
+                "ba.geo_max_pairs=48", "ba.geo_samples=1200", "ba.geo_iterations=6"]  # fmt: skip
+    with_ba = ate_cm(["ba.enabled=true", "ba.every=8", "ba.terms=sem,rgb,depth", "ba.guard=false",
+                      *defaults])  # fmt: skip
     assert with_ba < 0.85 * without, (without, with_ba)  # measured 2.06 -> 1.58 cm
 
 

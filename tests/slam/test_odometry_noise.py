@@ -55,7 +55,7 @@ def _run(scene, out, extra=()):
     from sgtool.slam.run import run_slam
 
     # every frame is the odometry reference: the noise of each frame stays in the chain
-    cfg = load_config("synthetic", ["device=cpu", "checkpoint.every=0",
+    cfg = load_config("synthetic", ["device=cpu", "checkpoint.every=0", "ba.enabled=false",
                                     "tracking.odometry_reference_every=1", *extra])  # fmt: skip
     run_slam(scene, out, cfg)
     return read_tum_trajectory(out / "trajectory.txt")[1]

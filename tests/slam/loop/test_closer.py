@@ -16,7 +16,9 @@ from sgtool.slam.pipeline import SlamPipeline
 pytest.importorskip("open3d")
 pytest.importorskip("cv2")
 
-BASE = ["device=cpu", "data.downscale=1.0", "checkpoint.every=0", "eval.every=1000"]
+#: (BA off: the synthetic recipe turns it on since issue 29; these runs measure loop closure)
+BASE = ["device=cpu", "data.downscale=1.0", "checkpoint.every=0", "eval.every=1000",
+        "ba.enabled=false"]  # fmt: skip
 #: drift injected on every tracking guess (a heading / height bias plus jitter), stronger than
 #: docs/slam.md's 600-frame setting (0.0005 / 0.03) since this run is 100 frames long
 DRIFT = ["tracking.odometry_noise_m=0.002", "tracking.odometry_noise_deg=0.15"]
