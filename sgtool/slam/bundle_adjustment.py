@@ -230,7 +230,10 @@ def bundle_adjust(
        ``ba.min_gain``;
     3. guard (``ba.guard``, when a pose moved): the held-out pixels' consistency
        (:func:`sgtool.slam.ba_geometry.consistency`) must improve: truncated residual down by
-       ``ba.guard_min_gain`` and inlier share not lower, else everything is reverted.
+       ``ba.guard_min_gain`` and inlier share not lower; with ``ba.guard_photo`` the observed
+       colours of the held-out matches must agree as well as before (L1 up by at most
+       ``ba.guard_photo_rel``); with ``ba.guard_map`` the map rendered at the new poses must
+       explain the most moved views as well. Else everything is reverted.
 
     Args:
         gmap: the map; its parameters are updated in place (same tensor objects).
