@@ -65,6 +65,7 @@ from sgtool.slam.ba_geometry import (
     depth_view,
     gauss_newton,
     huber_loss,
+    planes,
     residuals,
 )
 from sgtool.slam.losses import cross_entropy_loss, l1_loss
@@ -75,6 +76,9 @@ log = logging.getLogger(__name__)
 
 TERMS = typing.get_args(BATerm)  # ba.terms (checked by config.validate)
 RENDER_TERMS = ("sem", "rgb", "depth")  # the paper's warp terms (need renders)
+# the held-out inlier share may fall by this much (a handful of the ~50k held-out pixels of a
+# long window: seed 2's second call lost 0.9999 -> 0.9999 while its residual fell 2.8x)
+INLIER_SLACK = 1e-3
 
 
 class KeyframeLike(Protocol):
@@ -169,13 +173,27 @@ def _inside(pts: Tensor, w2c: Tensor, camera: Camera) -> Tensor:
     return inside & (v >= 0) & (v <= camera.height - 1)
 
 
-def select_pairs(overlap: Tensor, min_overlap: float, max_pairs: int) -> list[tuple[int, int]]:
+def select_pairs(
+    overlap: Tensor, min_overlap: float, max_pairs: int, per_view: int = 0
+) -> list[tuple[int, int]]:
     """Directed pairs (i, j), i != j, with overlap >= ``min_overlap``, most co-visible first,
-    at most ``max_pairs`` (0 = no limit). A pair is kept only if both directions qualify."""
+    at most ``max_pairs`` (0 = no limit). A pair is kept only if both directions qualify.
+
+    With ``per_view`` = k > 0 only the pairs of each view with its k most co-visible partners
+    are candidates (both directions), so that every view of a long window keeps links to the
+    views that see it best instead of the cap going to the neighbours of one stretch.
+    """
     m = overlap.shape[0]
     sym = torch.minimum(overlap, overlap.T)
     cands = [(float(sym[i, j]), i, j) for i in range(m) for j in range(m) if i != j]
     cands = [c for c in cands if c[0] >= min_overlap]
+    if per_view > 0:
+        keep: set[tuple[int, int]] = set()
+        for k in range(m):
+            mine = sorted((c for c in cands if c[1] == k), key=lambda c: (-c[0], c[2]))
+            for _, i, j in mine[:per_view]:
+                keep |= {(i, j), (j, i)}
+        cands = [c for c in cands if (c[1], c[2]) in keep]
     cands.sort(key=lambda c: (-c[0], c[1], c[2]))
     if max_pairs > 0:
         cands = cands[:max_pairs]
@@ -212,7 +230,10 @@ def bundle_adjust(
        ``ba.min_gain``;
     3. guard (``ba.guard``, when a pose moved): the held-out pixels' consistency
        (:func:`sgtool.slam.ba_geometry.consistency`) must improve: truncated residual down by
-       ``ba.guard_min_gain`` and inlier share not lower, else everything is reverted.
+       ``ba.guard_min_gain`` and inlier share not lower; with ``ba.guard_photo`` the observed
+       colours of the held-out matches must agree as well as before (L1 up by at most
+       ``ba.guard_photo_rel``); with ``ba.guard_map`` the map rendered at the new poses must
+       explain the most moved views as well. Else everything is reverted.
 
     Args:
         gmap: the map; its parameters are updated in place (same tensor objects).
@@ -258,15 +279,14 @@ def bundle_adjust(
         ba.occlusion_threshold_m, ba.geo_max_normal_deg, ba.geo_huber_m, renderer.near
     )
     K = torch.as_tensor(camera.K, dtype=torch.float64)  # noqa: N806
-    views = [
-        depth_view(kf.depth.cpu(), K, ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg)
-        for kf in window
-    ]
+    views = [_view_of(kf, K, ba) for kf in window]
     start = [kf.c2w.detach().cpu().to(torch.float64) for kf in window]
     poses = start
     moves_poses = ba.optimise in ("poses", "both")
     if "geo" in ba.terms and moves_poses and ba.geo_iterations > 0:
-        poses, info = gauss_newton(views, start, all_pairs, camera, settings, ba.geo_iterations)
+        poses, info = gauss_newton(
+            views, start, all_pairs, camera, settings, ba.geo_iterations, final_loss=False
+        )  # the guard measures the result on the held-out pixels anyway
         stats["geo_steps"] = info["steps"]
         stats["geo_loss_before"], stats["geo_loss_after"] = info["loss_before"], info["loss_after"]
     new_map = None
@@ -279,10 +299,13 @@ def bundle_adjust(
         before = consistency(views, start, all_pairs, camera, settings, ba.guard_inlier_m)
         after = consistency(views, poses, all_pairs, camera, settings, ba.guard_inlier_m)
         ok, why = _guard_verdict(before, after, ba.guard_min_gain)
+        if ok and ba.guard_photo:  # consistency() measured it on the same matches
+            ok, why = _photo_verdict(before, after, ba.guard_photo_rel, why)
         if ok and ba.guard_map:
             params = new_map if new_map is not None else gmap.params
-            before.update(_map_agreement(gmap.params, window, start, moved, camera, renderer, ba))
-            after.update(_map_agreement(params, window, poses, moved, camera, renderer, ba))
+            seen = _most_moved(start, poses, moved, ba.guard_map_views)
+            before.update(_map_agreement(gmap.params, window, start, seen, camera, renderer, ba))
+            after.update(_map_agreement(params, window, poses, seen, camera, renderer, ba))
             ok, why = _map_verdict(before, after, ba.guard_rgb_rel, why)
         stats["guard_before"], stats["guard_after"] = before, after
         stats["reason"] = why
@@ -299,6 +322,7 @@ def bundle_adjust(
             "map only (no pose moved; guard not applicable)" if not moved else "guard off"
         )
     _write_back(window, start, poses, moved, new_map, gmap, stats)
+    stats["poses_moved"], stats["map_changed"] = bool(moved), new_map is not None
     log.info(
         "bundle adjustment: %d views, %d pairs, max pose change %.3f cm (%s)",
         len(window), len(all_pairs), stats["max_pose_change_cm"], stats["reason"],
@@ -306,9 +330,27 @@ def bundle_adjust(
     return _finish(stats, t0)
 
 
+def _view_of(kf: KeyframeLike, K: Tensor, ba: BAConfig) -> DepthView:  # noqa: N803
+    """``kf``'s observed geometry (:func:`depth_view`), built once per keyframe and settings and
+    kept on it (a keyframe's depth never changes and it joins many windows; only the target
+    planes, the sample points and colour are kept, about 1 MB at 160x120)."""
+    key = (ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg, ba.guard_photo,
+           kf.depth.data_ptr(), tuple(K.flatten().tolist()))  # fmt: skip
+    cached = getattr(kf, "_ba_view", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    rgb = kf.rgb.cpu() if ba.guard_photo else None
+    view = depth_view(kf.depth.cpu(), K, ba.geo_samples, ba.geo_edge_rel, ba.geo_normal_deg, rgb)
+    planes(view)
+    view.vertices = view.normals = torch.empty(0, dtype=torch.float64)  # in the planes now
+    with contextlib.suppress(AttributeError):  # a frozen / slotted stand-in: no cache
+        kf._ba_view = (key, view)  # type: ignore[attr-defined]
+    return view
+
+
 def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, str]:
     """(accept?, why): the held-out truncated residual must fall by ``min_gain`` (relative) and
-    the held-out inlier share must not fall."""
+    the held-out inlier share must not fall (by more than ``INLIER_SLACK``)."""
     text = (
         f"held-out residual {before['residual_mm']:.4f} -> {after['residual_mm']:.4f} mm, "
         f"inliers {before['inlier_share']:.4f} -> {after['inlier_share']:.4f}"
@@ -317,9 +359,31 @@ def _guard_verdict(before: dict, after: dict, min_gain: float) -> tuple[bool, st
         return False, "guard: no held-out pixel lands in a partner view"
     if not after["residual_mm"] < (1.0 - min_gain) * before["residual_mm"]:
         return False, f"guard: {text} (needs -{100 * min_gain:g} %)"
-    if after["inlier_share"] < before["inlier_share"]:
+    if after["inlier_share"] < before["inlier_share"] - INLIER_SLACK:
         return False, f"guard: {text} (fewer inliers)"
     return True, f"accepted: {text}"
+
+
+def _most_moved(start: list[Tensor], poses: list[Tensor], moved: list[int], n: int) -> list[int]:
+    """The ``n`` views of ``moved`` whose camera centre moved most (all when ``n`` = 0), in
+    window order: the map check renders each twice, so a long window is checked where it
+    changed most."""
+    if n <= 0 or len(moved) <= n:
+        return list(moved)
+    shift = {k: float((poses[k][:3, 3] - start[k][:3, 3]).norm()) for k in moved}
+    return sorted(sorted(moved, key=lambda k: (-shift[k], k))[:n])
+
+
+def _photo_verdict(before: dict, after: dict, rel: float, why: str) -> tuple[bool, str]:
+    """(accept?, why): the observed colours of the held-out matches must agree at least as
+    well as before (mean L1 not higher by more than the fraction ``rel``)."""
+    b, a = before.get("rgb_l1", math.nan), after.get("rgb_l1", math.nan)
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return True, f"{why}; no colour match"
+    text = f"held-out colour L1 {b:.5f} -> {a:.5f}"
+    if not a <= (1.0 + rel) * b:
+        return False, f"guard: {text} (needs <= +{100 * rel:g} %; the colours disagree more)"
+    return True, f"{why}; {text}"
 
 
 @torch.no_grad()
@@ -416,6 +480,8 @@ def _new_stats(window: list[KeyframeLike]) -> dict[str, Any]:
         "max_pose_change_cm": 0.0,
         "max_pose_change_deg": 0.0,
         "reverted": False,
+        "poses_moved": False,
+        "map_changed": False,
         "reason": "",
         "skipped": "",
     }
@@ -440,7 +506,7 @@ def _pairs_or_skip(
     if len(gmap) == 0:
         return [], [], "the map is empty"
     overlap = covisibility(window, camera, ba.overlap_samples, device)
-    geo = select_pairs(overlap, ba.min_overlap, ba.geo_max_pairs)
+    geo = select_pairs(overlap, ba.min_overlap, ba.geo_max_pairs, ba.geo_partners)
     if not geo:
         return [], [], f"no keyframe pair in the window overlaps by >= {ba.min_overlap}"
     return select_pairs(overlap, ba.min_overlap, ba.max_pairs), geo, ""

@@ -141,6 +141,24 @@ def test_covisibility_and_pairs():
     assert select_pairs(ov, 1.01, 0) == []
 
 
+def test_pairs_per_view_keep_every_view_linked():
+    # a chain of 6 views, each seeing its neighbours best (overlap 0.9 - 0.15 |i - j|):
+    # a plain cap of 6 pairs goes to the most co-visible ones only, per_view = 1 links
+    # every view to its best partner (both directions) before the cap
+    m = 6
+    idx = torch.arange(m, dtype=torch.float32)
+    ov = (0.9 - 0.15 * (idx[:, None] - idx[None, :]).abs()).clamp_min(0.0)
+    ov.fill_diagonal_(1.0)
+    ov[0, 1] = ov[1, 0] = 0.95  # views 0 and 1 see each other best
+    capped = select_pairs(ov, 0.2, 6)
+    assert len(capped) == 6 and {(0, 1), (1, 0)} <= set(capped)
+    linked = select_pairs(ov, 0.2, 0, per_view=1)
+    assert all(any(k in p for p in linked) for k in range(m))  # every view has a partner
+    assert all(abs(i - j) == 1 for i, j in linked)  # its best partner: a neighbour
+    assert all((j, i) in linked for i, j in linked)  # both directions
+    assert len(select_pairs(ov, 0.2, 0, per_view=2)) > len(linked)
+
+
 def test_window_selection_prefers_covisible_keyframes():
     gmap = _scene()
     kfs = _keyframes(gmap)
@@ -285,7 +303,27 @@ def test_ba_reduces_drift_on_a_tiny_noisy_synthetic_sequence(tmp_path):
         p.run(None)
         return ate(p.estimated_c2w(), np.stack(p.gt_poses))["rmse_cm"]
 
-    without = ate_cm([])
-    # the paper's render-stage BA (the geometric term finds no normals on 1 cm noise at 64x48)
-    with_ba = ate_cm(["ba.enabled=true", "ba.every=8", "ba.terms=sem,rgb,depth", "ba.guard=false"])
+    without = ate_cm(["ba.enabled=false"])  # the synthetic recipe turns (geometric) BA on
+    # the paper's render-stage BA (the geometric term finds no normals on 1 cm noise at 64x48),
+    # with the [ba] defaults the synthetic recipe changes put back
+    defaults = ["ba.optimise=both", "ba.recent_frames=4", "ba.geo_partners=0",
+                "ba.geo_max_pairs=48", "ba.geo_samples=1200", "ba.geo_iterations=6"]  # fmt: skip
+    with_ba = ate_cm(["ba.enabled=true", "ba.every=8", "ba.terms=sem,rgb,depth", "ba.guard=false",
+                      *defaults])  # fmt: skip
     assert with_ba < 0.85 * without, (without, with_ba)  # measured 2.06 -> 1.58 cm
+
+
+def test_window_after_a_loop_correction_is_the_moved_keyframes_after_a_gauge():
+    from sgtool.slam.pipeline import _loop_window
+
+    kfs = [_Keyframe(5 * k, torch.eye(4), None, None, None, None) for k in range(6)]
+    before = [kf.c2w.clone() for kf in kfs]
+    assert _loop_window(kfs, before, 8) == []  # nothing moved
+    for k, dx in ((3, 0.01), (4, 0.03), (5, 0.02)):
+        kfs[k].c2w = kfs[k].c2w.clone()
+        kfs[k].c2w[0, 3] = dx
+    assert _loop_window(kfs, before, 8) == kfs[2:]  # gauge: keyframe 2, the newest unmoved
+    assert _loop_window(kfs, before, 3) == [kfs[2], kfs[4], kfs[5]]  # the two most moved
+    kfs[0].c2w = kfs[0].c2w.clone()
+    kfs[0].c2w[1, 3] = 0.05  # the first keyframe moved too: no unmoved gauge before them
+    assert _loop_window(kfs, before, 3) == [kfs[0], kfs[4]]
