@@ -68,6 +68,7 @@ from sgtool.slam.ba_geometry import (
     planes,
     residuals,
 )
+from sgtool.slam.fused import FusedAdam
 from sgtool.slam.losses import cross_entropy_loss, l1_loss
 
 __all__ = ["bundle_adjust", "covisibility", "select_keyframes", "select_pairs"]
@@ -544,7 +545,7 @@ class _Problem:
     movable: list[int]  # views whose pose is optimised (all but the gauge; none: map only)
     views: list[DepthView]  # observed geometry for the geometric term
     geo: GeoSettings
-    opt: torch.optim.Adam
+    opt: torch.optim.Optimizer
     base_lrs: list[float]
     camera: Camera
     K: Tensor  # [3, 3]  # noqa: N815
@@ -581,7 +582,9 @@ class _Problem:
             movable = [k for k in range(len(window)) if k != fixed]
             groups.append({"params": [quats[k] for k in movable], "lr": ba.lr_quat})
             groups.append({"params": [trans[k] for k in movable], "lr": ba.lr_trans})
-        opt = torch.optim.Adam(groups)
+        # FusedAdam on CPU: torch.optim's first optimiser in a process imports torch._dynamo
+        # (seconds; docs/native.md, "FusedAdam"), even for a geometry-only call never stepping it
+        opt = FusedAdam(groups) if device.type == "cpu" else torch.optim.Adam(groups)
         base_lrs = [g["lr"] for g in opt.param_groups]
         geo = GeoSettings(ba.occlusion_threshold_m, ba.geo_max_normal_deg, ba.geo_huber_m,
                           renderer.near)  # fmt: skip
