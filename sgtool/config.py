@@ -82,6 +82,8 @@ class DataConfig:
     rgb_topic: str = ""  # ROS bags: the colour image topic ("" = the only one)
     depth_topic: str = ""  # ROS bags: the depth image topic ("" = the only one)
     max_time_diff_ms: float = 20.0  # recordings / TUM: largest colour-depth gap of a frame
+    prefetch: bool = True  # read frame i+1 (and run its odometry) on a background thread
+    # while frame i is processed; the same results byte for byte (docs/slam.md, "Read-ahead")
 
 
 @dataclass

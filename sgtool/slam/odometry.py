@@ -9,11 +9,16 @@ Open3D is imported inside the functions (``import sgtool`` never needs it).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from sgtool.geometry.camera import Camera
+
+#: held while an odometry runs with Open3D limited to one thread (a process-wide setting),
+#: so the read-ahead thread (sgtool/slam/prefetch.py) and the main thread never interleave
+_SINGLE_THREAD = threading.Lock()
 
 
 @dataclass
@@ -66,18 +71,19 @@ def rgbd_odometry(
     while len(levels) > 1 and min(src_depth_m.shape) / 2 ** (len(levels) - 1) < 16:
         levels = levels[1:]
     crit = [odo.OdometryConvergenceCriteria(int(n)) for n in levels]
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)  # its parallel float32 reductions vary run to run
-    try:
-        res = odo.rgbd_odometry_multi_scale(
-            rgbd(src_rgb, src_depth_m), rgbd(dst_rgb, dst_depth_m),
-            o3c.Tensor(camera.K), o3c.Tensor(init), 1.0, float(depth_max_m), crit,
-            methods[method],
-        )  # fmt: skip
-    except RuntimeError:
-        return OdometryResult(False, init.copy())
-    finally:
-        o3d.utility.set_max_threads(threads)
+    src, dst = rgbd(src_rgb, src_depth_m), rgbd(dst_rgb, dst_depth_m)
+    with _SINGLE_THREAD:  # the limit is process-wide: one odometry at a time may set it
+        threads = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)  # its parallel float32 reductions vary run to run
+        try:
+            res = odo.rgbd_odometry_multi_scale(
+                src, dst, o3c.Tensor(camera.K), o3c.Tensor(init), 1.0, float(depth_max_m),
+                crit, methods[method],
+            )  # fmt: skip
+        except RuntimeError:
+            return OdometryResult(False, init.copy())
+        finally:
+            o3d.utility.set_max_threads(threads)
     t = res.transformation.numpy().astype(np.float64)
     if not np.isfinite(t).all():
         return OdometryResult(False, init.copy())

@@ -59,6 +59,7 @@ from sgtool.slam.frames import SlamFrame, check_opened, prepare_frame
 from sgtool.slam.keyframes import Keyframe, select_window
 from sgtool.slam.mapper import Mapper
 from sgtool.slam.odometry_noise import odometry_noise
+from sgtool.slam.prefetch import OdometryKey, Prefetcher
 from sgtool.slam.state import FrameStats, SlamState
 from sgtool.slam.timing import PhaseTimer
 from sgtool.slam.tracker import Tracker
@@ -131,6 +132,8 @@ class SlamPipeline:
             self.state.loop = LoopCloser(config.loop, self.camera, self.timer, kf, config.seed)
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
         self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
+        # data.prefetch: the read-ahead thread while run() runs (sgtool/slam/prefetch.py)
+        self._prefetch: Prefetcher | None = None
         # odometry images at tracking.odometry_downscale: a dataset on disk is reopened at that
         # scale (the same frames resized from the source); an in-memory sequence (opened at
         # scale 1) has its own frames resized (_resized_source_frame)
@@ -159,7 +162,15 @@ class SlamPipeline:
 
     def load_frame(self, i: int) -> SlamFrame:
         """Processed frame ``i`` at the SLAM resolution on the SLAM device."""
+        return self._read(self._read_frame, i)
+
+    def _read_frame(self, i: int) -> SlamFrame:
         return prepare_frame(self.sequence[i], i, self.device, self.cfg.data.depth_max_m)
+
+    def _read(self, fn: Callable[[int], Any], i: int) -> Any:
+        """``fn(i)``, a read of the sequence: on the read-ahead thread while it runs, so a
+        reader is never used from two threads at once."""
+        return fn(i) if self._prefetch is None else self._prefetch.call(fn, i)
 
     def is_held_out(self, i: int) -> bool:
         k = self.cfg.eval.holdout_every
@@ -295,6 +306,7 @@ class SlamPipeline:
         self.poses.append(pose)
         self.timestamps.append(frame.timestamp)
         self.gt_poses.append(frame.gt_c2w)
+        self._speculate_odometry(i, st)  # frame i+1's odometry, in the background while i maps
 
         if not bad and not st.mapped and not st.held_out and not st.track_failed:
             if i % self.cfg.mapping.every == 0:
@@ -370,8 +382,12 @@ class SlamPipeline:
         for suffix, rgb, depth, ref_rgb, ref_depth, ref_c2w, cam in refs:
             for m in methods:
                 name = "odometry" + (f":{m}" if len(methods) > 1 else "") + suffix
-                res = rgbd_odometry(
-                    rgb, depth, ref_rgb, ref_depth, cam, init=np.linalg.inv(ref_c2w) @ guess,
+                init = np.linalg.inv(ref_c2w) @ guess
+                ahead = None  # the read-ahead's odometry, when it had these very inputs
+                if suffix == "" and self._prefetch is not None:
+                    ahead = self._prefetch.take(OdometryKey.of(frame.index, j, m, init))
+                res = ahead.result() if ahead is not None else rgbd_odometry(
+                    rgb, depth, ref_rgb, ref_depth, cam, init=init,
                     depth_max_m=float(depth.max()) + 0.01, method=m,
                 )  # fmt: skip
                 fitness[name] = res.fitness
@@ -428,13 +444,24 @@ class SlamPipeline:
         if not d or d == self.cfg.data.downscale:
             return frame.rgb.cpu().numpy(), frame.depth.cpu().numpy()
         if self._odo_cur is None or self._odo_cur[0] != frame.index:
-            if self._odo_sequence is not None:
-                raw = self._odo_sequence[frame.index]
-            else:  # an in-memory sequence (opened at scale 1): resize its own frames
-                raw = self._resized_source_frame(frame.index)
-            f = prepare_frame(raw, frame.index, "cpu", self.cfg.data.depth_max_m)
-            self._odo_cur = (frame.index, f.rgb.numpy(), f.depth.numpy())
+            ahead = None if self._prefetch is None else self._prefetch.take(
+                ("odometry_images", frame.index)
+            )  # fmt: skip
+            if ahead is not None:
+                rgb, depth = ahead.result()
+            else:
+                rgb, depth = self._read(self._read_odometry_images, frame.index)
+            self._odo_cur = (frame.index, rgb, depth)
         return self._odo_cur[1], self._odo_cur[2]
+
+    def _read_odometry_images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i`` at ``tracking.odometry_downscale``: colour [h, w, 3], depth [h, w]."""
+        if self._odo_sequence is not None:
+            raw = self._odo_sequence[i]
+        else:  # an in-memory sequence (opened at scale 1): resize its own frames
+            raw = self._resized_source_frame(i)
+        f = prepare_frame(raw, i, "cpu", self.cfg.data.depth_max_m)
+        return f.rgb.numpy(), f.depth.numpy()
 
     def _resized_source_frame(self, i: int):
         """Frame ``i`` of an in-memory sequence resized to :attr:`odometry_camera` with the
@@ -554,7 +581,21 @@ class SlamPipeline:
     ) -> None:
         """Process all remaining frames; checkpoint every ``checkpoint.every`` frames and at the
         end when ``run_dir`` is given. On KeyboardInterrupt (or an SgtoolError such as a corrupt
-        frame) the state of the last completed frame is checkpointed before it propagates."""
+        frame) the state of the last completed frame is checkpointed before it propagates.
+
+        With ``data.prefetch`` the next frame is read (and its odometry run) on a background
+        thread while the current one is processed (:mod:`sgtool.slam.prefetch`): the same
+        results, byte for byte, and the same errors on the same frames."""
+        if self.cfg.data.prefetch and self.next_frame < len(self):
+            self._prefetch = Prefetcher()
+        try:
+            self._run(run_dir, on_frame)
+        finally:
+            if self._prefetch is not None:
+                self._prefetch.close()
+                self._prefetch = None
+
+    def _run(self, run_dir: Path | None, on_frame) -> None:
         every = self.cfg.checkpoint.every
         while self.next_frame < len(self):
             t0 = time.perf_counter()
@@ -563,7 +604,7 @@ class SlamPipeline:
             self.elapsed += time.perf_counter() - t0  # phase "other"
             try:
                 t0 = time.perf_counter()
-                frame = self.load_frame(self.next_frame)
+                frame = self._take_frame(self.next_frame)
                 self._add_io(time.perf_counter() - t0)
                 st = self.step(frame)
             except KeyboardInterrupt:
@@ -584,6 +625,52 @@ class SlamPipeline:
                 self.save_checkpoint(run_dir)
         if run_dir is not None:
             self.save_checkpoint(run_dir)
+
+    def _take_frame(self, i: int) -> SlamFrame:
+        """Frame ``i`` (read ahead when prefetching) and, when prefetching, frame i+1's read
+        queued on the read-ahead thread."""
+        pf = self._prefetch
+        if pf is None:
+            return self.load_frame(i)
+        pf.discard_where(lambda key: isinstance(key, OdometryKey) and key.frame < i)  # unused
+        ahead = pf.take(("frame", i))
+        frame = ahead.result() if ahead is not None else self.load_frame(i)
+        if i + 1 < len(self):
+            pf.submit(("frame", i + 1), self._read_frame, i + 1)
+            if self.cfg.tracking.odometry in ("previous", "both") and self._odometry_resized:
+                pf.submit(("odometry_images", i + 1), self._read_odometry_images, i + 1)
+        return frame
+
+    @property
+    def _odometry_resized(self) -> bool:
+        """Whether the odometry images are read at their own size (not the SLAM frame's)."""
+        d = self.cfg.tracking.odometry_downscale
+        return bool(d) and d != self.cfg.data.downscale
+
+    def _speculate_odometry(self, i: int, st: FrameStats) -> None:
+        """When prefetching: queue frame i+1's ``previous`` odometry against the reference
+        and from the initial guess the loop will use if no pose moves before frame i+1
+        (frame i's ``st`` counted as done); :meth:`_odometry_guesses` takes the result only
+        when its own inputs match (:class:`~sgtool.slam.prefetch.OdometryKey`)."""
+        tc, pf = self.cfg.tracking, self._prefetch
+        if pf is None or tc.odometry not in ("previous", "both") or i + 1 >= len(self):
+            return
+        images = pf.peek(("odometry_images", i + 1) if self._odometry_resized else ("frame", i + 1))
+        if images is None:
+            return
+        self.stats.append(st)  # the state frame i+1 starts from, as far as frame i decides it
+        try:
+            j, guess = self._odometry_reference(), self.guess_pose(i + 1)
+        finally:
+            self.stats.pop()
+        if j is None or self._odo_ref is None or self._odo_ref[0] != j:
+            return
+        init = np.linalg.inv(self.poses[j]) @ guess
+        for m in tc.odometry_method:
+            pf.submit(
+                OdometryKey.of(i + 1, j, m, init), _odometry_job, images, *self._odo_ref[1:],
+                self.odometry_camera, init, m,
+            )  # fmt: skip
 
     def _add_io(self, seconds: float) -> None:
         """Reading frames and writing checkpoints count in ``seconds`` (phase ``io``)."""
@@ -698,6 +785,21 @@ class SlamPipeline:
 
     def feature_target_of(self, labels: torch.Tensor) -> torch.Tensor:
         return feature_targets(labels, self.semantics.prototypes)
+
+
+def _odometry_job(images, ref_rgb, ref_depth, camera, init: np.ndarray, method: str):
+    """The ``previous`` odometry of :meth:`SlamPipeline._odometry_guesses` on the read-ahead
+    thread; ``images`` is the future of the frame's odometry images (or of its SLAM frame)."""
+    from sgtool.slam.odometry import rgbd_odometry
+
+    got = images.result()
+    rgb, depth = (
+        (got.rgb.cpu().numpy(), got.depth.cpu().numpy()) if isinstance(got, SlamFrame) else got
+    )
+    return rgbd_odometry(
+        rgb, depth, ref_rgb, ref_depth, camera, init=init,
+        depth_max_m=float(depth.max()) + 0.01, method=method,
+    )  # fmt: skip
 
 
 def _good(s: FrameStats) -> bool:
