@@ -105,6 +105,9 @@ class SlamPipeline:
         # processed frame i is sequence frame i, raw frame start + i * stride
         self.source_ids = [d.start + i * d.stride for i in range(n)]
         self.camera = sequence.camera
+        # data.prefetch: the read-ahead thread while run() runs (sgtool/slam/prefetch.py); set
+        # before anything reads a frame (--semantics net calibrates on frame 0 below)
+        self._prefetch: Prefetcher | None = None
         self.renderer = Renderer.from_config(config.render, self.device)
         self.semantics = make_source(
             config.semantics.source, sequence.class_names, config.semantics.num_features,
@@ -132,8 +135,6 @@ class SlamPipeline:
             self.state.loop = LoopCloser(config.loop, self.camera, self.timer, kf, config.seed)
         self._odo_ref: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry reference
         self._odo_cur: tuple[int, np.ndarray, np.ndarray] | None = None  # odometry-size frame
-        # data.prefetch: the read-ahead thread while run() runs (sgtool/slam/prefetch.py)
-        self._prefetch: Prefetcher | None = None
         # odometry images at tracking.odometry_downscale: a dataset on disk is reopened at that
         # scale (the same frames resized from the source); an in-memory sequence (opened at
         # scale 1) has its own frames resized (_resized_source_frame)
