@@ -293,6 +293,8 @@ class LoopConfig:
     min_inliers: int = 20  # verification: 3D-3D RANSAC inliers of the feature matches
     min_fitness: float = 0.3  # ... Open3D ICP fitness (share of points matched)
     max_rmse_m: float = 0.02  # ... ICP inlier RMSE
+    max_accepted: int = 2  # verification of a keyframe's candidates (best first) stops after
+    # this many accepted loops (0 = verify every candidate)
     max_correspondence_distance: float = 0.05  # pose graph: line-process scale, metres
     edge_prune_threshold: float = 0.25  # loops whose line-process weight ends below are pruned
     preference_loop_closure: float = 1.0  # weight of loop edges against odometry edges
@@ -595,6 +597,7 @@ def validate(cfg: SlamConfig) -> None:
         ),
         (cfg.loop.exclude_recent >= 1, "loop.exclude_recent must be >= 1"),
         (cfg.loop.top_k >= 1, "loop.top_k must be >= 1"),
+        (cfg.loop.max_accepted >= 0, "loop.max_accepted must be >= 0 (0 = no limit)"),
         (cfg.loop.max_points >= 100, "loop.max_points must be >= 100"),
         (cfg.loop.num_features >= 50, "loop.num_features must be >= 50"),
         (cfg.loop.relocalise_after >= 1, "loop.relocalise_after must be >= 1"),

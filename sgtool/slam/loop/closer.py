@@ -183,7 +183,9 @@ class LoopCloser:
         with tm("loop_detect"):
             self.db.add(entry)
         accepted = []
-        for cand in cands:
+        for cand in cands:  # best first; enough accepted loops end the verification
+            if cfg.max_accepted and len(accepted) >= cfg.max_accepted:
+                break
             target = self.db[cand.kf_id]
             init = np.linalg.inv(target.c2w) @ c2w if cand.source == "pose" else None
             tested = self._verify(entry, target, init, cand.source, cand.score)
@@ -192,7 +194,10 @@ class LoopCloser:
         if accepted:
             for e in accepted:
                 self.graph.add_loop(e)
-            self._solve_and_correct(pipe, i)
+            # loops the trajectory already satisfies cannot move a keyframe by
+            # min_correction_m: they wait in the graph for the next solve (or the last)
+            if max(self._disagreement_m(pipe, e) for e in accepted) >= cfg.min_correction_m:
+                self._solve_and_correct(pipe, i)
 
     def on_lost(self, pipe, frame, stats, pose: np.ndarray) -> np.ndarray:
         """Tracking failed on ``frame`` (or it had no valid depth): mark it lost and, from
@@ -270,6 +275,17 @@ class LoopCloser:
             info = np.asarray(reg.information, np.float64)
             edge = LoopEdge(int(source.kf_id), int(target.kf_id), T, info)
         return _Tested(row, edge)
+
+    def _disagreement_m(self, pipe, edge: LoopEdge) -> float:
+        """RMS distance (m) between the source keyframe's points placed in the target camera
+        by the loop and by the current trajectory (0: the trajectory satisfies the loop)."""
+        pts = self.db[edge.source].points.astype(np.float64)
+        if not len(pts):
+            return float("inf")
+        T_now = np.linalg.inv(pipe.poses[edge.target]) @ pipe.poses[edge.source]
+        D = T_now - edge.T_target_source
+        diff = pts @ D[:3, :3].T + D[:3, 3]
+        return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
 
     def _solve_and_correct(self, pipe, frame_index: int) -> None:
         cfg, tm = self.cfg, self.timer

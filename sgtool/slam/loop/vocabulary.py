@@ -26,37 +26,43 @@ def unpack_bits(descriptors: np.ndarray) -> np.ndarray:
     )
 
 
-def hamming(bits: np.ndarray, centre_bits: np.ndarray) -> np.ndarray:
-    """[D, 256] x [K, 256] 0/1 float32 -> [D, K] float32 Hamming distances (exact)."""
-    return (
-        bits.sum(axis=1, keepdims=True)
-        + centre_bits.sum(axis=1)[None, :]
-        - 2.0 * (bits @ centre_bits.T)
-    )
+def hamming(
+    bits: np.ndarray, centre_bits: np.ndarray, ones: np.ndarray | None = None
+) -> np.ndarray:
+    """[D, 256] x [K, 256] 0/1 float32 -> [D, K] float32 Hamming distances (exact);
+    ``ones`` [D]: the rows' bit counts, when already known."""
+    ones = bits.sum(axis=1) if ones is None else ones
+    return ones[:, None] + centre_bits.sum(axis=1)[None, :] - 2.0 * (bits @ centre_bits.T)
 
 
-def nearest_words(bits: np.ndarray, word_bits: np.ndarray) -> np.ndarray:
+def nearest_words(
+    bits: np.ndarray, word_bits: np.ndarray, ones: np.ndarray | None = None
+) -> np.ndarray:
     """Index of the nearest centre (Hamming) of every descriptor; ties go to the lower index.
 
     Args:
         bits: [D, 256] float32 0/1 (:func:`unpack_bits`).
         word_bits: [K, 256] float32 0/1.
+        ones: [D] bit counts of ``bits`` (float32), or None.
 
     Returns:
         [D] int64 centre indices.
     """
+    ones = bits.sum(axis=1) if ones is None else ones
     out = np.empty(len(bits), dtype=np.int64)
     for start in range(0, len(bits), _CHUNK):
-        out[start : start + _CHUNK] = np.argmin(
-            hamming(bits[start : start + _CHUNK], word_bits), axis=1
-        )
+        block = slice(start, start + _CHUNK)
+        out[block] = np.argmin(hamming(bits[block], word_bits, ones[block]), axis=1)
     return out
 
 
-def _kmeanspp_init(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+def _kmeanspp_init(
+    bits: np.ndarray, k: int, rng: np.random.Generator, ones: np.ndarray | None = None
+) -> np.ndarray:
     """k-means++ seeding under the Hamming distance: [D, 256] 0/1 -> [<= k, 256] centres
-    (each next centre drawn with probability ~ squared distance to the nearest so far)."""
-    ones = bits.sum(axis=1)
+    (each next centre drawn with probability ~ squared distance to the nearest so far);
+    ``ones`` [D]: the rows' bit counts, when already known."""
+    ones = bits.sum(axis=1) if ones is None else ones
     chosen = [int(rng.integers(len(bits)))]
     nearest = ones + ones[chosen[0]] - 2.0 * (bits @ bits[chosen[0]])
     while len(chosen) < k:
@@ -78,9 +84,10 @@ def k_majority(
     Returns:
         centres [K', 256] float32 0/1 and the assignment [D] int64.
     """
-    centres = _kmeanspp_init(bits, k, rng)
+    ones_d = bits.sum(axis=1)  # [D] bit counts, exact
+    centres = _kmeanspp_init(bits, k, rng, ones_d)
     k = len(centres)
-    assign = nearest_words(bits, centres)
+    assign = nearest_words(bits, centres, ones_d)
     for _ in range(iterations):
         counts = np.bincount(assign, minlength=k).astype(np.float32)  # [K]
         onehot = np.zeros((k, len(bits)), dtype=np.float32)
@@ -93,7 +100,7 @@ def k_majority(
             np.where(2 * ones < counts[:, None], 0.0, centres),
         ).astype(np.float32)
         centres = np.where((counts > 0)[:, None], majority, centres).astype(np.float32)
-        new = nearest_words(bits, centres)
+        new = nearest_words(bits, centres, ones_d)
         if np.array_equal(new, assign):
             break
         assign = new

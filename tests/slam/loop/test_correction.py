@@ -91,3 +91,36 @@ def test_anchors_survive_edits_and_state_dict():
     assert back.anchors.tolist() == [7, 7, 9] and back.detached().anchors.tolist() == [7, 7, 9]
     old = {k: v for k, v in g.state_dict().items() if k != "anchors"}  # a map saved before
     assert GaussianMap.from_state_dict(old).anchors.tolist() == [0, 0, 0]
+
+
+def test_corrected_trajectory_is_the_bundle_adjustment_rule_batched():
+    """Same poses as slam/trajectory.propagate_corrections (frame-by-frame blending): moved and
+    unmoved keyframes, blends between them, frames after the last keyframe."""
+    from scipy.spatial.transform import Rotation
+
+    from sgtool.slam.trajectory import propagate_corrections
+
+    rng = np.random.default_rng(3)
+    poses = []
+    for j in range(47):
+        p = np.eye(4)
+        p[:3, :3] = Rotation.from_rotvec([0.0, 0.05 * j, 0.01 * j]).as_matrix()
+        p[:3, 3] = [0.02 * j, 0.001 * j, 0.3]
+        poses.append(p)
+    keys = list(range(0, 45, 5))
+    old = {k: poses[k] for k in keys}
+    new = {}
+    for k in keys:
+        d = np.eye(4)
+        if k not in (0, 15, 20):  # 15 and 20: an unmoved pair (frames between stay exactly)
+            d[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.02).as_matrix()
+            d[:3, 3] = rng.normal(size=3) * 0.01
+        new[k] = d @ poses[k]
+    want = propagate_corrections(poses, old, new)
+    got = corrected_trajectory(poses, old, new)
+    assert len(got) == len(want)
+    for j, (a, b) in enumerate(zip(got, want, strict=True)):
+        np.testing.assert_allclose(a, b, atol=1e-12, err_msg=f"frame {j}")
+    for j in [0, *range(15, 21)]:  # unmoved keyframes and the frames between two: bit for bit
+        assert np.array_equal(got[j], poses[j]), j
+    assert not np.allclose(got[46], poses[46])  # after the last keyframe: moved with it
