@@ -129,3 +129,41 @@ def test_loop_figure_script_compares_two_runs(tmp_path, capsys):
     write_tum_trajectory(tmp_path / "after" / "trajectory.txt", ts[:20], gt[:20])
     assert script.main([str(tmp_path / "before"), str(tmp_path / "after"), str(out)]) == 2
     assert "hold different frames" in capsys.readouterr().err
+
+
+def test_loop_edge_errors_scores_a_run_folders_loops_against_the_truth(tmp_path, capsys):
+    import open3d as o3d
+
+    gt = _circle(30)
+    ts = [i / 30 for i in range(30)]
+    write_tum_trajectory(tmp_path / "trajectory.txt", ts, gt)
+    write_tum_trajectory(tmp_path / "trajectory_gt.txt", ts, gt)
+    keyframes = list(range(0, 30, 5))
+    frames = [{"index": i, "keyframe": i in keyframes} for i in range(30)]
+    (tmp_path / "frames.jsonl").write_text("".join(json.dumps(f) + "\n" for f in frames))
+    reg = o3d.pipelines.registration
+    pg = reg.PoseGraph()
+    for k in keyframes:
+        pg.nodes.append(reg.PoseGraphNode(gt[k]))
+    truth = np.linalg.inv(gt[0]) @ gt[25]  # node 5 (frame 25) -> node 0 (frame 0)
+    off = truth.copy()
+    off[:3, 3] += [0.06, 0.0, 0.0]  # 6 cm off: a false accept
+    near = truth.copy()
+    near[:3, 3] += [0.01, 0.0, 0.0]
+    pg.edges.append(reg.PoseGraphEdge(0, 1, np.eye(4), np.eye(6), uncertain=False))  # odometry
+    pg.edges.append(reg.PoseGraphEdge(5, 0, near, np.eye(6), uncertain=True))
+    pg.edges.append(
+        reg.PoseGraphEdge(4, 0, off @ np.linalg.inv(gt[25]) @ gt[20], np.eye(6), uncertain=True)
+    )
+    o3d.io.write_pose_graph(str(tmp_path / "posegraph.json"), pg)
+    script = _script("loop_edge_errors")
+    rows = script.edge_errors(tmp_path)
+    assert [(r["source"], r["target"]) for r in rows] == [(25, 0), (20, 0)]
+    np.testing.assert_allclose(rows[0]["error_cm"], 1.0, atol=1e-6)
+    assert rows[1]["error_cm"] > 5.0
+    assert script.main([str(tmp_path), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["loop_edges"] == 2 and res["false_accepts"] == 1
+    (tmp_path / "posegraph.json").unlink()
+    assert script.main([str(tmp_path)]) == 2
+    assert "posegraph.json: missing" in capsys.readouterr().err
