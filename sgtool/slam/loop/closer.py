@@ -8,12 +8,15 @@ calls it at three points and never otherwise:
   keyframe is described and added to the database and the graph (odometry edge from the
   previous keyframe, its information from the two point clouds); candidates older than the
   ``loop.exclude_recent`` newest keyframes come from appearance (bag of words, ignores the
-  pose) and from pose proximity with co-visibility; each is verified (:func:`.verify.register`)
-  and logged. Accepted loops enter the graph as uncertain edges, the graph is solved
-  (LM + line process) and, when the solution moves a keyframe by at least
-  ``loop.min_correction_m``, the map is corrected (:mod:`.correction`): the trajectory
-  follows the keyframes, Gaussians move with their anchor frame, duplicates are removed and
-  the moved keyframes get ``loop.correction_iterations`` mapping iterations each.
+  pose) and from pose proximity with co-visibility; they are verified best first
+  (:func:`.verify.register`) until ``loop.max_accepted`` are accepted, and logged. Accepted
+  loops enter the graph as uncertain edges; unless the trajectory already satisfies them
+  (within ``loop.min_correction_m`` RMS, :meth:`LoopCloser._disagreement_m`: then they wait
+  for the next solve), the graph is solved (LM + line process) and, when the solution moves
+  a keyframe by at least ``loop.min_correction_m``, the map is corrected (:mod:`.correction`):
+  the trajectory follows the keyframes, Gaussians move with their anchor frame, duplicates
+  are removed and the moved keyframes get ``loop.correction_iterations`` mapping iterations
+  each.
 - :meth:`LoopCloser.on_lost` when tracking failed or the frame had no valid depth: the
   frame is ``lost`` (the pipeline then guesses the next frame at the last good pose); from
   the ``loop.relocalise_after``-th lost frame in a row on, a frame with depth is registered
