@@ -8,12 +8,15 @@ calls it at three points and never otherwise:
   keyframe is described and added to the database and the graph (odometry edge from the
   previous keyframe, its information from the two point clouds); candidates older than the
   ``loop.exclude_recent`` newest keyframes come from appearance (bag of words, ignores the
-  pose) and from pose proximity with co-visibility; each is verified (:func:`.verify.register`)
-  and logged. Accepted loops enter the graph as uncertain edges, the graph is solved
-  (LM + line process) and, when the solution moves a keyframe by at least
-  ``loop.min_correction_m``, the map is corrected (:mod:`.correction`): the trajectory
-  follows the keyframes, Gaussians move with their anchor frame, duplicates are removed and
-  the moved keyframes get ``loop.correction_iterations`` mapping iterations each.
+  pose) and from pose proximity with co-visibility; they are verified best first
+  (:func:`.verify.register`) until ``loop.max_accepted`` are accepted, and logged. Accepted
+  loops enter the graph as uncertain edges; unless the trajectory already satisfies them
+  (within ``loop.min_correction_m`` RMS, :meth:`LoopCloser._disagreement_m`: then they wait
+  for the next solve), the graph is solved (LM + line process) and, when the solution moves
+  a keyframe by at least ``loop.min_correction_m``, the map is corrected (:mod:`.correction`):
+  the trajectory follows the keyframes, Gaussians move with their anchor frame, duplicates
+  are removed and the moved keyframes get ``loop.correction_iterations`` mapping iterations
+  each.
 - :meth:`LoopCloser.on_lost` when tracking failed or the frame had no valid depth: the
   frame is ``lost`` (the pipeline then guesses the next frame at the last good pose); from
   the ``loop.relocalise_after``-th lost frame in a row on, a frame with depth is registered
@@ -183,7 +186,9 @@ class LoopCloser:
         with tm("loop_detect"):
             self.db.add(entry)
         accepted = []
-        for cand in cands:
+        for cand in cands:  # best first; enough accepted loops end the verification
+            if cfg.max_accepted and len(accepted) >= cfg.max_accepted:
+                break
             target = self.db[cand.kf_id]
             init = np.linalg.inv(target.c2w) @ c2w if cand.source == "pose" else None
             tested = self._verify(entry, target, init, cand.source, cand.score)
@@ -192,7 +197,10 @@ class LoopCloser:
         if accepted:
             for e in accepted:
                 self.graph.add_loop(e)
-            self._solve_and_correct(pipe, i)
+            # loops the trajectory already satisfies cannot move a keyframe by
+            # min_correction_m: they wait in the graph for the next solve (or the last)
+            if max(self._disagreement_m(pipe, e) for e in accepted) >= cfg.min_correction_m:
+                self._solve_and_correct(pipe, i)
 
     def on_lost(self, pipe, frame, stats, pose: np.ndarray) -> np.ndarray:
         """Tracking failed on ``frame`` (or it had no valid depth): mark it lost and, from
@@ -270,6 +278,17 @@ class LoopCloser:
             info = np.asarray(reg.information, np.float64)
             edge = LoopEdge(int(source.kf_id), int(target.kf_id), T, info)
         return _Tested(row, edge)
+
+    def _disagreement_m(self, pipe, edge: LoopEdge) -> float:
+        """RMS distance (m) between the source keyframe's points placed in the target camera
+        by the loop and by the current trajectory (0: the trajectory satisfies the loop)."""
+        pts = self.db[edge.source].points.astype(np.float64)
+        if not len(pts):
+            return float("inf")
+        T_now = np.linalg.inv(pipe.poses[edge.target]) @ pipe.poses[edge.source]
+        D = T_now - edge.T_target_source
+        diff = pts @ D[:3, :3].T + D[:3, 3]
+        return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
 
     def _solve_and_correct(self, pipe, frame_index: int) -> None:
         cfg, tm = self.cfg, self.timer
