@@ -368,8 +368,6 @@ class SlamPipeline:
         ``odometry_min_fitness`` matched pixels, and every odometry's matched share by name.
         Names: ``odometry`` for one method against the previous frame; otherwise
         ``odometry`` + ``:<method>`` when several methods, + ``@model`` against the map."""
-        from sgtool.slam.odometry import rgbd_odometry
-
         tc = self.cfg.tracking
         methods = list(tc.odometry_method)
         refs = []  # (suffix, rgb, depth, c2w of the reference camera)
@@ -394,19 +392,17 @@ class SlamPipeline:
                 ahead = None  # the read-ahead's odometry, when it had these very inputs
                 if suffix == "" and self._prefetch is not None:
                     ahead = self._prefetch.take(OdometryKey.of(frame.index, j, m, init))
-                res = ahead.result() if ahead is not None else rgbd_odometry(
-                    rgb, depth, ref_rgb, ref_depth, cam, init=init,
-                    depth_max_m=float(depth.max()) + 0.01, method=m,
+                res = ahead.result() if ahead is not None else _odometry(
+                    rgb, depth, ref_rgb, ref_depth, cam, init, m
                 )  # fmt: skip
                 fitness[name] = res.fitness
                 if res.ok and res.fitness >= tc.odometry_min_fitness:
                     out.append((name, ref_c2w @ res.source_to_target))
                 elif suffix == "" and last is not None:  # retry against the last good frame
                     last_rgb, last_depth = self._odometry_images(self.load_frame(last))
-                    res = rgbd_odometry(
+                    res = _odometry(
                         rgb, depth, last_rgb, last_depth, cam,
-                        init=np.linalg.inv(self.poses[last]) @ guess,
-                        depth_max_m=float(depth.max()) + 0.01, method=m,
+                        np.linalg.inv(self.poses[last]) @ guess, m,
                     )  # fmt: skip
                     fitness[name + "@last"] = res.fitness
                     if res.ok and res.fitness >= tc.odometry_min_fitness:
@@ -819,12 +815,18 @@ class SlamPipeline:
 def _odometry_job(images, ref_rgb, ref_depth, camera, init: np.ndarray, method: str):
     """The ``previous`` odometry of :meth:`SlamPipeline._odometry_guesses` on the read-ahead
     thread; ``images`` is the future of the frame's odometry images (or of its SLAM frame)."""
-    from sgtool.slam.odometry import rgbd_odometry
-
     got = images.result()
     rgb, depth = (
         (got.rgb.cpu().numpy(), got.depth.cpu().numpy()) if isinstance(got, SlamFrame) else got
     )
+    return _odometry(rgb, depth, ref_rgb, ref_depth, camera, init, method)
+
+
+def _odometry(rgb, depth, ref_rgb, ref_depth, camera, init: np.ndarray, method: str):
+    """Open3D RGB-D odometry of ``rgb``/``depth`` against the reference (one call for the
+    main loop and the read-ahead, so both see the same depth cut-off)."""
+    from sgtool.slam.odometry import rgbd_odometry
+
     return rgbd_odometry(
         rgb, depth, ref_rgb, ref_depth, camera, init=init,
         depth_max_m=float(depth.max()) + 0.01, method=method,
